@@ -1,0 +1,239 @@
+"""The simulator against independent references (scipy, closed forms, MODEL.md statements)."""
+
+import numpy as np
+import pytest
+import scipy.linalg
+
+from reference import TABLE2, reference_run
+from vbmsweep import integrate
+from vbmsweep.controllers import Controller
+from vbmsweep.params import make_params, n_periods
+
+
+def run_traj(method="exact", substeps=1, controller=None, **values):
+    p, st = make_params(values)
+    n = n_periods(values.get("horizon_s", 3600.0), values.get("ts_s", 0.1))
+    kw = {} if controller is None else {"controller": controller}
+    return integrate.simulate_trajectory(p, n_periods=n, substeps=substeps or st["substeps"], method=method, **kw)
+
+
+STABLE = dict(u_switch_v=14.0, a_m=0.5, b_n=0.035, z_ref_m=50.0, e0_m=1.0, horizon_s=600.0)
+# 2 V cannot beat the pressure load (kz/ku)*Z = 3.0 V at 90 m: the VBM cannot regain buoyancy
+# once the vehicle overshoots, so it sinks away past the 150 m divergence depth.
+DIVERGING = dict(u_switch_v=2.0, a_m=0.5, b_n=0.035, z_ref_m=90.0, e0_m=3.0, horizon_s=600.0, div_depth_m=95.0)
+
+
+@pytest.mark.parametrize("case", [STABLE, DIVERGING], ids=["stable", "diverging"])
+@pytest.mark.parametrize("method", ["exact", "rk4"])
+def test_matches_scipy_dop853_over_600s(case, method):
+    m, tr = run_traj(method=method, **case)
+    us, zs, _ = reference_run(u_switch=case["u_switch_v"], a=case["a_m"], b=case["b_n"], z_ref=case["z_ref_m"],
+                              e0=case["e0_m"], horizon=case["horizon_s"])
+    if m["diverged"]:
+        k = int(round(m["diverged_at_s"] / 0.1))  # frozen after the period that left the envelope
+        assert case is DIVERGING
+        assert np.array_equal(tr.u_v[:k], us[:k]), "switching sequence differs"
+        assert zs[k] > case["div_depth_m"] and np.all(zs[:k] <= case["div_depth_m"])
+        assert abs(tr.z_m[k] - zs[k]) < 1e-9
+        assert abs(m["final_error_m"] - (case["z_ref_m"] - zs[k])) < 1e-9
+    else:
+        assert case is STABLE
+        assert np.array_equal(tr.u_v[:-1], us), "switching sequence differs"
+        # 1e-9 m over 600 s: the issue's tolerance; rounding amplification stays below it here
+        assert abs(m["final_error_m"] - (case["z_ref_m"] - zs[-1])) < 1e-9
+        assert np.max(np.abs(tr.z_m - zs)) < 1e-9
+
+
+def test_exact_and_rk4_agree_over_an_hour_in_statistics():
+    # MODEL.md: over 3600 s the two agree only to ~1e-6 m, and a switching decision may move by a
+    # sample; compare the statistics, with tolerances stated by kind.
+    a, _ = run_traj(method="exact", **{**STABLE, "horizon_s": 3600.0})
+    b, _ = run_traj(method="rk4", **{**STABLE, "horizon_s": 3600.0})
+    assert a["diverged"] == b["diverged"]
+    assert abs(a["switch_count"] - b["switch_count"]) <= 2
+    assert abs(a["on_time_s"] - b["on_time_s"]) <= 0.2 + 1e-9  # two samples
+    assert abs(a["cycle_amplitude_m"] - b["cycle_amplitude_m"]) < 1e-3
+
+
+def _released_closed_form(u, x0, t):
+    """x(t) for dx/dt = A x + B u (brake released, U held, F_dist = 0) from scipy's expm."""
+    p = TABLE2
+    rg = p["rho"] * p["g"]
+    k = p["K2"] / (p["T2_s"] * rg)
+    kf = rg * p["K1"] * p["A_m2"]
+    m = np.zeros((4, 4))
+    m[0, 1] = 1.0
+    m[1, 0], m[1, 1], m[1, 2] = k * p["psi"] * rg, -1.0 / p["T2_s"], -k
+    m[2, 0], m[2, 3] = -kf * p["kz_ku"], kf * u
+    return (scipy.linalg.expm(m * t) @ np.r_[x0, 1.0])[:3]
+
+
+# 1.6 V, just below the pressure load (kz/ku)*Z(0) = 1.62 V: over 200 s the vehicle sinks from
+# 49 m to ~74 m with |F| < 1.1 N, far from the volume stops and the surface: one linear mode.
+CONST_U = Controller("const-1.6V", lambda p: (), lambda obs, s, p: (1.6 + 0.0 * obs.z_m, s))
+
+
+def test_rk4_converges_at_order_4_on_the_released_mode():
+    horizon, ts = 200.0, 20.0
+    z0 = 50.0 - 1.0
+    exact_x = _released_closed_form(1.6, [z0, 0.0, TABLE2["psi"] * 9810.0 * z0], horizon)
+    assert abs(exact_x[2]) < 3.0 and exact_x[0] > 0
+    errs = []
+    for sub in (1, 2, 4, 8, 16, 32):  # > 4 also exercises the fori_loop path
+        _, tr = run_traj(method="rk4", substeps=sub, controller=CONST_U, horizon_s=horizon, ts_s=ts,
+                         u_switch_v=5.0, a_m=0.5, z_ref_m=50.0, e0_m=1.0, div_error_m=1e4, div_depth_m=1e4)
+        assert tr.u_v[0] == 1.6
+        errs.append(abs(tr.z_m[-1] - exact_x[0]))
+    orders = np.log2(np.array(errs[:-1]) / np.array(errs[1:]))
+    # observed order approaches 4 from below as h shrinks (3.73 at h = 20 s, pre-asymptotic)
+    assert np.all(np.diff(orders) > 0) and np.all(np.abs(orders[-3:] - 4.0) < 0.1), (errs, orders)
+    _, tr = run_traj(method="exact", controller=CONST_U, horizon_s=horizon, ts_s=ts, u_switch_v=5.0,
+                     a_m=0.5, z_ref_m=50.0, e0_m=1.0, div_error_m=1e4, div_depth_m=1e4)
+    assert abs(tr.z_m[-1] - exact_x[0]) < 1e-9 * max(1.0, abs(exact_x[0]))
+    assert abs(tr.f_vbm_n[-1] - exact_x[2]) < 1e-11
+
+
+@pytest.mark.parametrize("method", ["exact", "rk4"])
+def test_brake_on_keeps_f_exactly_constant(method):
+    m, tr = run_traj(method=method, **{**STABLE, "horizon_s": 1200.0})
+    held = tr.u_v[:-1] == 0
+    same_next = tr.f_vbm_n[1:][held] == tr.f_vbm_n[:-1][held]
+    assert held.sum() > 1000 and np.all(same_next)
+
+
+def test_steady_sinking_speed_is_k2_fnet_over_rho_g():
+    # psi = 0 and the brake on (a huge dead band): a load step leaves F_net constant, and V tends to
+    # -K2 F_net/(rho g) with time constant T2 (MODEL.md; 0.809 m/s per newton).
+    f_net = -0.02  # sinking force
+    m, tr = run_traj(psi=0.0, a_m=100.0, e0_m=0.0, z_ref_m=200.0, step0_time_s=0.0001, step0_n=f_net,
+                     ts_s=1.0, horizon_s=20 * 36.3, div_depth_m=1e4, div_error_m=1e4)
+    v_inf = -TABLE2["K2"] * f_net / (TABLE2["rho"] * TABLE2["g"])
+    assert v_inf == pytest.approx(0.809 * 0.02, rel=1e-3)
+    assert tr.v_mps[-1] == pytest.approx(v_inf, rel=1e-7)  # exp(-20) of the transient remains
+    assert np.all(tr.u_v == 0)
+
+
+def test_volume_stop_holds_the_piston():
+    # A 4 N upward load step at 50 s: the VSC sinks the VBM until it reaches its stop; F never
+    # passes rho*g*350 cm^3 = 3.43 N, and the vehicle rises away (diverges).
+    m, tr = run_traj(step0_time_s=50.0, step0_n=4.0, z_ref_m=60.0, e0_m=2.0, horizon_s=600.0)
+    f_lim = 1000 * 9.81 * 350e-6
+    assert np.min(tr.f_vbm_n) >= -f_lim - 1e-12
+    assert np.any(np.isclose(tr.f_vbm_n, -f_lim))
+    assert m["diverged"]
+
+
+def test_diverged_runs_are_frozen_and_finite():
+    m, tr = run_traj(**{**DIVERGING, "horizon_s": 3600.0})
+    assert m["diverged"] and 0 < m["diverged_at_s"] < 3600
+    k = int(round(m["diverged_at_s"] / 0.1))
+    assert np.all(tr.z_m[k:] == tr.z_m[k])
+    for name, v in m.items():
+        if name != "alpha_errors_m":
+            assert np.all(np.isfinite(v)), name
+
+
+def test_metrics_against_the_trajectory():
+    m, tr = run_traj(**STABLE)
+    e = tr.e_m
+    u = tr.u_v[:-1]
+    ts = 0.1
+    assert m["max_abs_error_m"] == pytest.approx(np.max(np.abs(e)), rel=1e-12)
+    assert m["rms_error_m"] == pytest.approx(np.sqrt(np.mean(e[1:] ** 2)), rel=1e-12)
+    assert m["final_error_m"] == pytest.approx(e[-1], rel=1e-12)
+    t_after = tr.t_s[1:]
+    assert m["cycle_amplitude_m"] == pytest.approx(np.max(np.abs(e[1:][t_after >= 450.0 - 1e-9])), rel=1e-12)
+    assert m["on_time_s"] == pytest.approx(ts * np.count_nonzero(u), rel=1e-12)
+    assert m["volt_seconds"] == pytest.approx(ts * np.sum(np.abs(u)), rel=1e-12)
+    u_prev = np.r_[0.0, u[:-1]]
+    assert m["switch_count"] == np.count_nonzero(u != u_prev)
+    assert m["brake_releases"] == np.count_nonzero((u_prev == 0) & (u != 0))
+    alpha = [abs(e[k]) for k in range(len(u)) if u_prev[k] != 0 and u[k] == 0 and abs(e[k]) > 0.5][:8]
+    got = m["alpha_errors_m"]
+    assert np.allclose(got[: len(alpha)], alpha, rtol=1e-12) and np.all(np.isnan(got[len(alpha):]))
+    assert len(alpha) >= 4
+
+
+def test_batch_equals_single_runs_and_compiles_once():
+    rng = np.random.default_rng(1)
+    vals = dict(u_switch_v=rng.uniform(4, 14.8, 6), e0_m=rng.uniform(-2, 2, 6), horizon_s=300.0)
+    p, _ = make_params(vals)
+    before = integrate.TRACE_COUNT
+    out = integrate.simulate(p, n_periods=3000, chunk_size=4)  # 2 chunks, the last one padded
+    p2, _ = make_params({**vals, "u_switch_v": rng.uniform(4, 14.8, 6)})
+    integrate.simulate(p2, n_periods=3000, chunk_size=4)
+    assert integrate.TRACE_COUNT - before == 1
+    for i in (0, 5):
+        single, _ = run_traj(u_switch_v=vals["u_switch_v"][i], e0_m=vals["e0_m"][i], horizon_s=300.0)
+        for k in ("final_error_m", "switch_count", "on_time_s"):
+            assert out[k][i] == pytest.approx(single[k], rel=1e-12, abs=1e-12)
+
+
+SWEEPABLE = ["u_switch_v", "a_m", "b_n", "z_ref_m", "e0_m", "f_dist_n", "ts_s", "A_m2", "K1", "K2",
+             "kz_ku", "T2_s", "psi", "rho", "g"]
+
+
+@pytest.mark.parametrize("name", SWEEPABLE)
+def test_every_sweepable_parameter_changes_the_result(name):
+    from vbmsweep.params import PARAMETERS
+
+    base = dict(STABLE, horizon_s=300.0)
+    x0 = base.get(name, PARAMETERS[name].default)
+    bumped = x0 * (0.6 if name == "u_switch_v" else 1.5) if x0 != 0 else 0.01
+    a, _ = run_traj(**base)
+    b, _ = run_traj(**{**base, name: bumped})
+    assert a["final_error_m"] != b["final_error_m"] or a["switch_count"] != b["switch_count"]
+
+
+def test_float32_is_selectable_and_close():
+    p, _ = make_params(dict(STABLE))
+    f64 = integrate.simulate(p if np.ndim(p.K2) else _batch(p), n_periods=6000, dtype="float64")
+    f32 = integrate.simulate(_batch(p), n_periods=6000, dtype="float32")
+    assert f32["final_error_m"].dtype == np.float32
+    assert f64["switch_count"][0] == f32["switch_count"][0]
+    # float32 resolves Z to ~4e-6 m at 50 m; a threshold decision can move by one sample, which
+    # moves F_net by U_switch*rho*g*K1*A*ts = 0.047 N and the cycle's extremes by millimetres.
+    assert abs(f64["cycle_amplitude_m"][0] - f32["cycle_amplitude_m"][0]) < 1e-2
+
+
+def _batch(p):
+    from vbmsweep.params import RunParams
+
+    return RunParams(*(np.asarray(x)[None] for x in p))
+
+
+@pytest.mark.parametrize("kind", ["steps", "sine", "ramp"])
+def test_disturbances_follow_their_definition(kind):
+    vals = {"steps": dict(step0_time_s=30.0, step0_n=0.05, step1_time_s=60.0, step1_n=-0.02),
+            "sine": dict(sine_amp_n=0.02, sine_period_s=40.0, sine_phase_rad=0.3),
+            "ramp": dict(ramp_start_s=20.0, ramp_end_s=70.0, ramp_delta_n=0.04)}[kind]
+    _, tr = run_traj(horizon_s=100.0, f_dist_n=0.01, **vals)
+    t = tr.t_s
+    want = {"steps": 0.01 + 0.05 * (t >= 30.0) - 0.02 * (t >= 60.0),
+            "sine": 0.01 + 0.02 * np.sin(2 * np.pi * t / 40.0 + 0.3),
+            "ramp": 0.01 + 0.04 * np.clip((t - 20.0) / 50.0, 0, 1)}[kind]
+    assert np.allclose(tr.f_dist_n, want, atol=1e-14)
+
+
+def test_rk4_with_a_wave_matches_scipy():
+    # time-varying F_dist: RK4 with substeps against DOP853 over 120 s (1e-9 m: 4th order at 0.025 s)
+    from scipy.integrate import solve_ivp
+
+    amp, period = 0.03, 30.0
+    m, tr = run_traj(method="rk4", substeps=4, horizon_s=120.0, sine_amp_n=amp, sine_period_s=period)
+    p = TABLE2
+    rg = p["rho"] * p["g"]
+
+    def fd(t):
+        return amp * np.sin(2 * np.pi * t / period)
+
+    def rhs(t, x, u):
+        z, v, f = x
+        fn = f + fd(t) - p["psi"] * rg * z
+        return [v, -v / p["T2_s"] - p["K2"] / (p["T2_s"] * rg) * fn,
+                rg * p["K1"] * p["A_m2"] * (u - p["kz_ku"] * z) if u != 0 else 0.0]
+
+    x = np.array([tr.z_m[0], 0.0, tr.f_vbm_n[0]])
+    for k, u in enumerate(tr.u_v[:-1]):
+        x = solve_ivp(rhs, (k * 0.1, (k + 1) * 0.1), x, args=(u,), method="DOP853", rtol=1e-11, atol=1e-13).y[:, -1]
+    assert abs(x[0] - tr.z_m[-1]) < 1e-9

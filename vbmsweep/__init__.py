@@ -1,0 +1,22 @@
+"""vbmsweep: batched simulation of a VBM depth controller (VSC) against its analytic bounds."""
+
+from __future__ import annotations
+
+__version__ = "0.1.0"
+
+
+def use_cpu_devices(n: int | None = None) -> int:
+    """Expose ``n`` (default: all cores) CPU devices to JAX so batches shard over cores.
+
+    Must run before JAX creates its first array; returns the device count then in effect.
+    An explicit call, never done at import (it changes process-wide JAX state)."""
+    import os
+
+    import jax
+
+    n = int(n or os.cpu_count() or 1)
+    try:
+        jax.config.update("jax_num_cpu_devices", n)
+    except RuntimeError:  # backend already initialised: keep what it has
+        pass
+    return len(jax.devices())

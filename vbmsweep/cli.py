@@ -1,0 +1,157 @@
+"""Command line: ``vbmsweep simulate`` (one run) and ``vbmsweep bench`` (batched throughput)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from typing import Sequence
+
+from .params import PARAMETERS, ParameterError, make_params, n_periods, validate_value
+
+
+class CliError(Exception):
+    """A user error: printed as one line, exit code 2."""
+
+
+def _parse_sets(items: Sequence[str]) -> dict[str, float]:
+    values: dict[str, float] = {}
+    for item in items:
+        if "=" not in item:
+            raise CliError(f"--set expects name=value, got {item!r}")
+        name, raw = item.split("=", 1)
+        name = name.strip()
+        values[name] = validate_value(name, raw.strip())
+    return values
+
+
+def _jsonable(x):
+    import numpy as np
+
+    a = np.asarray(x)
+    if a.ndim > 0:
+        return [_jsonable(v) for v in a]
+    v = a.item()
+    if isinstance(v, float) and math.isnan(v):
+        return None
+    return v
+
+
+def cmd_simulate(args) -> int:
+    from . import use_cpu_devices
+
+    use_cpu_devices(1)
+    from .integrate import simulate_trajectory
+
+    values = _parse_sets(args.set or [])
+    params, static = make_params(values)
+    merged = {**{k: s.default for k, s in PARAMETERS.items()}, **values}
+    n = n_periods(merged["horizon_s"], merged["ts_s"])
+    metrics, traj = simulate_trajectory(params, n_periods=n, substeps=static["substeps"],
+                                        method=args.method, dtype=args.dtype)
+    if args.csv:
+        import pandas as pd
+
+        pd.DataFrame(traj._asdict()).to_csv(args.csv, index=False)
+    if args.plot:
+        from .plots import plot_run
+
+        plot_run(traj, merged, metrics, args.plot)
+    out = {k: _jsonable(v) for k, v in metrics.items()}
+    if args.json:
+        print(json.dumps(out))
+    else:
+        for k, v in out.items():
+            print(f"{k:18s} {v}")
+        if args.plot:
+            print(f"plot written to {args.plot}")
+    return 0
+
+
+def cmd_bench(args) -> int:
+    from . import use_cpu_devices
+
+    n_dev = use_cpu_devices(args.devices)
+    import jax
+    import numpy as np
+
+    from .integrate import simulate
+
+    if args.runs < 1:
+        raise CliError(f"--runs must be an integer >= 1, got {args.runs}")
+    for name in ("horizon_s", "ts_s"):
+        validate_value(name, getattr(args, name))
+    rng = np.random.default_rng(args.seed)
+    n = args.runs
+    params, static = make_params(
+        u_switch_v=rng.uniform(4.0, 14.8, n), a_m=rng.uniform(0.2, 1.0, n), b_n=rng.uniform(0.01, 0.07, n),
+        z_ref_m=rng.uniform(5.0, 95.0, n), e0_m=rng.uniform(-3.0, 3.0, n),
+        horizon_s=args.horizon_s, ts_s=args.ts_s,
+    )
+    steps = n_periods(args.horizon_s, args.ts_s)
+    kw = dict(n_periods=steps, method=args.method, dtype=args.dtype, chunk_size=args.chunk_size)
+    t0 = time.perf_counter()
+    simulate(params, **kw)  # compiles, then runs once
+    first = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    out = simulate(params, **kw)
+    seconds = time.perf_counter() - t0
+    result = {
+        "runs": n, "steps": n * steps, "seconds": seconds, "steps_per_s": n * steps / seconds,
+        "compile_s": max(0.0, first - seconds), "dtype": args.dtype, "method": args.method,
+        "devices": n_dev, "backend": jax.default_backend(),
+        "diverged_fraction": float(np.mean(out["diverged"])),
+    }
+    if args.json:
+        print(json.dumps(result))
+    else:
+        for k, v in result.items():
+            print(f"{k:18s} {v}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="vbmsweep", description=__doc__)
+    sub = ap.add_subparsers(dest="command", required=True)
+
+    sim = sub.add_parser("simulate", help="simulate one run of the plant + VSC",
+                         description="Simulate one run. Parameters: " + ", ".join(
+                             f"{k} {s.range_text()}" for k, s in PARAMETERS.items()))
+    sim.add_argument("--set", action="append", metavar="NAME=VALUE",
+                     help="set a parameter (repeatable); see the list above")
+    sim.add_argument("--json", action="store_true", help="print the metrics as one JSON object")
+    sim.add_argument("--plot", metavar="FILE.png", help="write the time series and phase-plane figure")
+    sim.add_argument("--csv", metavar="FILE", help="write the trajectory as CSV")
+    sim.add_argument("--method", choices=("exact", "rk4"), default="exact",
+                     help="exact per-period step of each linear mode (default) or RK4 with 'substeps'")
+    sim.add_argument("--dtype", choices=("float64", "float32"), default="float64")
+    sim.set_defaults(func=cmd_simulate)
+
+    b = sub.add_parser("bench", help="throughput of the batched engine")
+    b.add_argument("--runs", type=int, default=10_000)
+    b.add_argument("--horizon-s", dest="horizon_s", type=float, default=3600.0)
+    b.add_argument("--ts-s", dest="ts_s", type=float, default=0.1)
+    b.add_argument("--dtype", choices=("float64", "float32"), default="float64")
+    b.add_argument("--method", choices=("exact", "rk4"), default="exact")
+    b.add_argument("--chunk-size", dest="chunk_size", type=int, default=16384)
+    b.add_argument("--devices", type=int, default=None, help="CPU devices to shard over (default: all cores)")
+    b.add_argument("--seed", type=int, default=0)
+    b.add_argument("--json", action="store_true")
+    b.set_defaults(func=cmd_bench)
+    return ap
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    ap = build_parser()
+    args = ap.parse_args(argv)
+    try:
+        return args.func(args)
+    except (CliError, ParameterError) as exc:
+        print(f"vbmsweep {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,287 @@
+"""The sampled hybrid loop: ``lax.scan`` over control periods, U held between samples.
+
+At each sample instant t_k = k*ts the controller reads the state and F_net and picks U; the plant
+is then advanced over [t_k, t_k + ts] either by ``substeps`` fixed RK4 steps (``method="rk4"``) or
+by the exact discretisation of the active linear mode (``method="exact"``, with F_dist taken at the
+period's midpoint: exact for disturbances constant over each period, second order otherwise).  Volume stops: a piston pressed against a stop in the
+direction it would move is held for the period, and F is projected onto the stops after every
+step.  A run that leaves the envelope is frozen there (state and metrics stop changing), so a
+diverged run is a row of finite numbers, never an exception or a NaN.
+
+``simulate_one`` is one run; ``simulate_batch`` is ``jit(vmap(simulate_one))``; ``simulate``
+chunks any number of runs through it with one compilation per chunk shape.
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+from . import metrics as mx
+from .controllers import VSC, Controller, Observation
+from .disturbances import DisturbanceTerms, f_dist_n
+from .model import (actuator_released, clip_to_stops, exact_step_matrices, net_force_n, rhs)
+from .params import PlantState, RunParams, initial_depth_m, rho_g
+
+METHODS = ("rk4", "exact")
+DTYPES = ("float64", "float32")
+
+TRACE_COUNT = 0
+"""Number of times ``simulate_one`` has been traced (a test checks one trace per batch shape)."""
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Compile-time options: changing one of these compiles a new program."""
+
+    n_periods: int
+    substeps: int = 1
+    method: str = "exact"
+    controller: Controller = VSC
+    terms: DisturbanceTerms = DisturbanceTerms()
+    record: bool = False  # keep the trajectory (single runs and plots; not for sweeps)
+
+    def __post_init__(self):
+        if self.method not in METHODS:
+            raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
+        if int(self.substeps) < 1:
+            raise ValueError(f"substeps must be an integer >= 1, got {self.substeps!r}")
+        if int(self.n_periods) < 1:
+            raise ValueError(f"n_periods must be >= 1, got {self.n_periods!r}")
+
+
+class Trajectory(NamedTuple):
+    """Per-sample record, each field shape ``(n_periods + 1,)`` (last row: the final state; its
+    ``u_v`` repeats the last held voltage)."""
+
+    t_s: Any
+    z_m: Any
+    v_mps: Any
+    f_vbm_n: Any
+    f_dist_n: Any
+    f_net_n: Any
+    u_v: Any
+    e_m: Any
+
+
+def initial_state(p: RunParams, terms: DisturbanceTerms) -> PlantState:
+    """At rest at Z(0) = Z_ref - E0 with F_net(0) = 0, i.e. F(0) = psi*rho*g*Z(0) - F_dist(0)."""
+    z0 = initial_depth_m(p)
+    fd0 = f_dist_n(jnp.zeros_like(z0), p, terms)
+    return PlantState(z0, jnp.zeros_like(z0), p.psi * rho_g(p) * z0 - fd0)
+
+
+def _rk4_period(x: PlantState, u, released, t0, p: RunParams, cfg: SimConfig) -> PlantState:
+    h = p.ts_s / cfg.substeps
+
+    def one(i, x):
+        t = t0 + i * h
+
+        def f(xs, ts):
+            return rhs(xs, u, f_dist_n(ts, p, cfg.terms), released, p)
+
+        def axpy(a, k):
+            return PlantState(*(xi + a * ki for xi, ki in zip(x, k)))
+
+        k1 = f(x, t)
+        k2 = f(axpy(h / 2, k1), t + h / 2)
+        k3 = f(axpy(h / 2, k2), t + h / 2)
+        k4 = f(axpy(h, k3), t + h)
+        xn = PlantState(*(xi + h / 6 * (a + 2 * b + 2 * c + d) for xi, a, b, c, d in zip(x, k1, k2, k3, k4)))
+        return clip_to_stops(xn, p)
+
+    if cfg.substeps <= 4:
+        for i in range(cfg.substeps):
+            x = one(i, x)
+        return x
+    return lax.fori_loop(0, cfg.substeps, one, x)
+
+
+def _exact_period(x: PlantState, u, released, fd, mats) -> PlantState:
+    # Written out row by row: a vmapped 3x3 matmul lowers to a batched dot that is far slower on
+    # the CPU than these fused multiply-adds.
+    (phi1, gam1), (phi0, gam0) = mats
+    xs = (x.z_m, x.v_mps, x.f_vbm_n)
+    rows = []
+    for i in range(3):
+        r1 = sum(phi1[i, j] * xs[j] for j in range(3)) + gam1[i, 0] * u + gam1[i, 1] * fd
+        if i == 2:  # brake engaged: F is frozen exactly, not to the rounding of expm
+            r0 = xs[2]
+        else:
+            r0 = sum(phi0[i, j] * xs[j] for j in range(3)) + gam0[i, 1] * fd
+        rows.append(jnp.where(released, r1, r0))
+    return PlantState(*rows)
+
+
+def simulate_one(p: RunParams, cfg: SimConfig):
+    """Simulate one run (scalar leaves).  Returns ``(metrics_dict, trajectory_or_None)``."""
+    global TRACE_COUNT
+    TRACE_COUNT += 1
+    dtype = p.K2.dtype
+    n_run = jnp.round(p.horizon_s / p.ts_s).astype(jnp.int32)
+    horizon = n_run.astype(dtype) * p.ts_s
+    cycle_from_s = 0.75 * horizon
+    mats = None
+    if cfg.method == "exact":
+        mats = (exact_step_matrices(p, True, p.ts_s), exact_step_matrices(p, False, p.ts_s))
+    x0 = initial_state(p, cfg.terms)
+    carry0 = (x0, cfg.controller.init(p), jnp.zeros_like(p.K2), mx.init(p.e0_m))
+
+    def period(carry, k):
+        x, cstate, u_prev, m = carry
+        t = k.astype(dtype) * p.ts_s
+        fd = f_dist_n(t, p, cfg.terms)
+        f_net = net_force_n(x, fd, p)
+        e = p.z_ref_m - x.z_m
+        obs = Observation(t, x.z_m, x.v_mps, x.f_vbm_n, f_net, e)
+        u, cstate_next = cfg.controller.step(obs, cstate, p)
+        u = jnp.clip(u, -p.battery_v, p.battery_v).astype(dtype)
+        released = actuator_released(x, u, p)
+        if cfg.method == "rk4":
+            xn = _rk4_period(x, u, released, t, p, cfg)
+        else:
+            fd_mid = f_dist_n(t + 0.5 * p.ts_s, p, cfg.terms) if any(cfg.terms) else fd
+            xn = clip_to_stops(_exact_period(x, u, released, fd_mid, mats), p)
+        # Materialise U and the new state once: without the barrier XLA's CPU backend fuses the
+        # whole controller and step into each of the ~15 accumulator updates and recomputes it.
+        u, released, xn = lax.optimization_barrier((u, released, xn))
+        e_next = p.z_ref_m - xn.z_m
+        t_next = t + p.ts_s
+        live = (k < n_run) & ~mx.diverged(m)
+        diverged_now = ((xn.z_m < 0) & (p.div_surface > 0.5)) | (xn.z_m > p.div_depth_m) | (
+            jnp.abs(e_next) > p.div_error_m) | ~jnp.isfinite(xn.z_m)
+        m_next = mx.update(
+            m, live=live, ts_s=p.ts_s, u_prev_v=u_prev, u_v=u, e_sample_m=e, a_m=p.a_m,
+            e_next_m=e_next, t_next_s=t_next, in_cycle_window=t_next >= cycle_from_s - 1e-9 * horizon,
+            diverged_now=diverged_now,
+        )
+        x_keep = PlantState(*(jnp.where(live, a, b) for a, b in zip(xn, x)))
+        cstate_keep = jax.tree.map(lambda a, b: jnp.where(live, a, b), cstate_next, cstate)
+        u_keep = jnp.where(live, u, u_prev)
+        out = Trajectory(t, x.z_m, x.v_mps, x.f_vbm_n, fd, f_net, u, e) if cfg.record else None
+        return (x_keep, cstate_keep, u_keep, m_next), out
+
+    ks = jnp.arange(cfg.n_periods, dtype=jnp.int32)
+    (xf, _, uf, mf), traj = lax.scan(period, carry0, ks)
+    final_e = p.z_ref_m - xf.z_m
+    metrics = mx.finalize(mf, final_e, horizon, p.ts_s)
+    if cfg.record:
+        tf = jnp.minimum(n_run, cfg.n_periods).astype(dtype) * p.ts_s
+        fdf = f_dist_n(tf, p, cfg.terms)
+        last = Trajectory(tf, xf.z_m, xf.v_mps, xf.f_vbm_n, fdf, net_force_n(xf, fdf, p), uf, final_e)
+        traj = Trajectory(*(jnp.concatenate([a, jnp.reshape(b, (1,))]) for a, b in zip(traj, last)))
+    return metrics, traj
+
+
+_RUN_RANK = tuple(1 if f in ("step_times_s", "step_n") else 0 for f in RunParams._fields)
+"""Rank of each leaf for one run (the step-disturbance leaves hold N_STEPS_MAX slots)."""
+
+
+@functools.lru_cache(maxsize=None)
+def _batched(in_axes: RunParams, axis_size: int):
+    return jax.jit(jax.vmap(simulate_one, in_axes=(in_axes, None), axis_size=axis_size), static_argnums=1)
+
+
+def simulate_batch(p: RunParams, cfg: SimConfig, n_runs: int | None = None):
+    """``jit(vmap(simulate_one))`` over a batch: leaves with a leading axis N vary per run, 0-d
+    leaves are shared by the whole batch (they enter the loop as constants, which is faster).
+    One compilation per (shapes, which leaves vary, ``cfg``)."""
+    axes = RunParams(*(0 if jnp.ndim(x) > _RUN_RANK[i] else None for i, x in enumerate(p)))
+    sizes = {int(jnp.shape(x)[0]) for x, a in zip(p, axes) if a == 0}
+    if n_runs is None:
+        if len(sizes) != 1:
+            raise ValueError("simulate_batch: pass n_runs when no leaf is batched")
+        n_runs = sizes.pop()
+    return _batched(axes, int(n_runs))(p, cfg)
+
+
+def varying_leaves(p: RunParams) -> RunParams:
+    """For a numpy batch: True for each leaf whose values differ between runs."""
+    def varies(x):
+        x = np.asarray(x)
+        return bool(x.shape[0] > 1 and np.any(x != x[:1]))
+    return RunParams(*(varies(x) for x in p))
+
+
+def _enable_x64() -> None:
+    # float64 is the default precision of the engine; JAX needs the flag before arrays exist.
+    if not jax.config.jax_enable_x64:
+        jax.config.update("jax_enable_x64", True)
+
+
+def _put(x, dtype, sharding):
+    arr = jnp.asarray(x, dtype=dtype)
+    return jax.device_put(arr, sharding) if sharding is not None else arr
+
+
+def as_device_params(p: RunParams, dtype: str = "float64", varying: RunParams | None = None,
+                     sharding=None) -> RunParams:
+    """Cast a (numpy) batch to JAX arrays of ``dtype``; leaves not ``varying`` become 0-d."""
+    if dtype not in DTYPES:
+        raise ValueError(f"dtype must be one of {DTYPES}, got {dtype!r}")
+    _enable_x64()
+    varying = varying_leaves(p) if varying is None else varying
+    leaves = []
+    for x, v in zip(p, varying):
+        x = np.asarray(x)
+        leaves.append(_put(x if v else x[0], dtype, sharding if v else None))
+    return RunParams(*leaves)
+
+
+def batch_sharding(n_devices: int | None = None):
+    """A sharding that splits the batch axis over the local devices (one per CPU core when JAX
+    was configured so; see :func:`vbmsweep.use_cpu_devices`), or None for one device."""
+    devices = jax.local_devices()
+    if n_devices is not None:
+        devices = devices[: max(1, int(n_devices))]
+    if len(devices) <= 1:
+        return None
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+    return NamedSharding(Mesh(np.array(devices), ("runs",)), PartitionSpec("runs"))
+
+
+def simulate(p: RunParams, *, n_periods: int, substeps: int = 1, method: str = "exact",
+             controller: Controller = VSC, dtype: str = "float64", chunk_size: int = 16384,
+             terms: DisturbanceTerms | None = None, varying: RunParams | None = None,
+             n_devices: int | None = None) -> dict[str, np.ndarray]:
+    """Metrics of every run of a (numpy) batch, computed ``chunk_size`` runs at a time.
+
+    Memory is bounded by the chunk whatever the horizon (no trajectory is kept).  Every chunk is
+    padded to the same shape (a multiple of the device count), so one compiled program serves all
+    of them; ``terms`` and ``varying`` default to those of the whole batch for the same reason."""
+    terms = DisturbanceTerms.of(p) if terms is None else terms
+    varying = varying_leaves(p) if varying is None else varying
+    n = int(np.shape(p.K2)[0])
+    sharding = batch_sharding(n_devices)
+    n_dev = 1 if sharding is None else len(sharding.device_set)
+    size = max(1, min(int(chunk_size), n))
+    size = -(-size // n_dev) * n_dev
+    cfg = SimConfig(n_periods=int(n_periods), substeps=int(substeps), method=method,
+                    controller=controller, terms=terms)
+    parts: list[dict[str, np.ndarray]] = []
+    for start in range(0, n, size):
+        stop = min(n, start + size)
+        idx = np.arange(start, start + size).clip(max=n - 1)  # pad by repeating the last run
+        chunk = RunParams(*(np.asarray(x)[idx] for x in p))
+        out, _ = simulate_batch(as_device_params(chunk, dtype, varying, sharding), cfg, size)
+        parts.append({k: np.asarray(out[k])[: stop - start] for k in mx.METRIC_NAMES})
+    return {k: np.concatenate([q[k] for q in parts]) for k in mx.METRIC_NAMES}
+
+
+def simulate_trajectory(p: RunParams, *, n_periods: int, substeps: int = 1, method: str = "exact",
+                        controller: Controller = VSC, dtype: str = "float64"):
+    """One run (scalar leaves) with its trajectory: ``(metrics, Trajectory)`` as numpy."""
+    terms = DisturbanceTerms.of(p)
+    cfg = SimConfig(n_periods=int(n_periods), substeps=int(substeps), method=method,
+                    controller=controller, terms=terms, record=True)
+    batch = RunParams(*(np.asarray(x)[None] for x in p))
+    ones = RunParams(*(True for _ in p))
+    out, traj = simulate_batch(as_device_params(batch, dtype, ones), cfg, 1)
+    metrics = {k: np.asarray(out[k])[0] for k in mx.METRIC_NAMES}
+    return metrics, Trajectory(*(np.asarray(a)[0] for a in traj))

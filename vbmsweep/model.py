@@ -1,0 +1,83 @@
+"""Plant right-hand side per brake mode and the exact per-period step of each linear mode.
+
+State x = (Z, V, F) (MODEL.md; paper eqs. 1, 4, 22-25):
+
+    F_net = F + F_dist - psi*rho*g*Z
+    dZ/dt = V
+    dV/dt = -V/T2 - K2/(T2*rho*g) * F_net
+    dF/dt = rho*g*K1*A * (U - (kz/ku)*Z)   brake released (U != 0, not at a volume stop)
+    dF/dt = 0                              brake engaged (U = 0) or piston at a stop
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+import jax.scipy.linalg as jsl
+
+from .params import PlantState, RunParams, f_vbm_limit_n, rho_g
+
+
+def net_force_n(state: PlantState, f_dist_n, p: RunParams):
+    """Net upward force F_net = F + F_dist - psi*rho*g*Z [N] (eq. 1/22)."""
+    return state.f_vbm_n + f_dist_n - p.psi * rho_g(p) * state.z_m
+
+
+def piston_rate_n_per_s(state: PlantState, u_v, p: RunParams):
+    """dF/dt with the brake released: rho*g*K1*A*(U - (kz/ku)*Z) [N/s] (eq. 25, i = 2)."""
+    return rho_g(p) * p.K1 * p.A_m2 * (u_v - p.kz_ku * state.z_m)
+
+
+def actuator_released(state: PlantState, u_v, p: RunParams):
+    """True where the piston moves during the coming period: U != 0 (brake released) and the
+    piston is not pressed against a volume stop in the direction it would move."""
+    rate = piston_rate_n_per_s(state, u_v, p)
+    f_lim = f_vbm_limit_n(p)
+    blocked = ((state.f_vbm_n >= f_lim) & (rate > 0)) | ((state.f_vbm_n <= -f_lim) & (rate < 0))
+    return (u_v != 0) & ~blocked
+
+
+def rhs(state: PlantState, u_v, f_dist_n, released, p: RunParams) -> PlantState:
+    """Time derivative of the plant state for a held U and a given brake mode."""
+    f_net = net_force_n(state, f_dist_n, p)
+    dz = state.v_mps
+    dv = -state.v_mps / p.T2_s - p.K2 / (p.T2_s * rho_g(p)) * f_net
+    df = jnp.where(released, piston_rate_n_per_s(state, u_v, p), jnp.zeros_like(state.f_vbm_n))
+    return PlantState(dz, dv, df)
+
+
+def clip_to_stops(state: PlantState, p: RunParams) -> PlantState:
+    """Project F onto the VBM volume stops |F| <= rho*g*vbm_volume_m3."""
+    f_lim = f_vbm_limit_n(p)
+    return state._replace(f_vbm_n=jnp.clip(state.f_vbm_n, -f_lim, f_lim))
+
+
+def mode_matrices(p: RunParams, released: bool):
+    """Continuous-time (A, B) of one brake mode: dx/dt = A x + B [U, F_dist], x = (Z, V, F)."""
+    rg = rho_g(p)
+    k = p.K2 / (p.T2_s * rg)
+    zero = jnp.zeros_like(p.K2)
+    one_if = 1.0 if released else 0.0
+    kf = one_if * rg * p.K1 * p.A_m2
+    a = jnp.stack([
+        jnp.stack([zero, zero + 1.0, zero]),
+        jnp.stack([k * p.psi * rg, -1.0 / p.T2_s, -k]),
+        jnp.stack([-kf * p.kz_ku, zero, zero]),
+    ])
+    b = jnp.stack([
+        jnp.stack([zero, zero]),
+        jnp.stack([zero, -k]),
+        jnp.stack([kf + zero, zero]),
+    ])
+    return a, b
+
+
+def exact_step_matrices(p: RunParams, released: bool, dt_s):
+    """Exact zero-order-hold discretisation over ``dt_s`` of one linear mode.
+
+    Returns ``(Phi, Gamma)`` with x(t+dt) = Phi x(t) + Gamma [U, F_dist] for U and F_dist held
+    constant over the period, from the matrix exponential of the augmented system."""
+    a, b = mode_matrices(p, released)
+    aug = jnp.zeros((5, 5), dtype=a.dtype)
+    aug = aug.at[:3, :3].set(a).at[:3, 3:].set(b)
+    e = jsl.expm(aug * dt_s)
+    return e[:3, :3], e[:3, 3:]
