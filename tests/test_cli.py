@@ -47,3 +47,44 @@ def test_bench_json_keys(capsys):
         assert k in out
     assert out["runs"] == 64 and out["steps"] == 64 * 600
     assert out["steps_per_s"] == pytest.approx(out["steps"] / out["seconds"])
+
+
+def test_bounds_json_eta(capsys):
+    assert main(["bounds", "--b-n", "0.035", "--e-alpha-m", "1", "--eta", "0.3", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert list(out) == ["lower_v", "upper_95_v", "upper_107_v"]
+    # by hand (test_bounds): 29.8165*0.3 + 3.3132, 56.1742*0.3, 56.1742*0.3 - 3.31
+    assert out["lower_v"] == pytest.approx(29.8165 * 0.3 + 3.3132, rel=1e-5)
+    assert out["upper_95_v"] == pytest.approx(56.1742 * 0.3, rel=1e-5)
+    assert out["upper_95_v"] - out["upper_107_v"] == pytest.approx(3.31, rel=1e-12)
+
+
+def test_bounds_json_admissible_both_variants(capsys):
+    assert main(["bounds", "--b-n", "0.035", "--e-alpha-m", "1", "--u-switch-v", "14", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["admissible"] is True and out["eta_min"] < out["eta_max"]
+    assert main(["bounds", "--b-n", "0.035", "--e-alpha-m", "1", "--u-switch-v", "14", "--json",
+                 "--variant", "consistent", "--z-max-m", "50"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out == {"admissible": False, "eta_min": None, "eta_max": None}
+
+
+@pytest.mark.parametrize("argv, words", [
+    (["--e-alpha-m", "1", "--eta", "0.3"], ["--b-n is required", "(0, 3.5] N"]),
+    (["--b-n", "0.035", "--e-alpha-m", "-1", "--eta", "0.3"], ["--e-alpha-m", "(0, 1000] m"]),
+    (["--b-n", "0.035", "--e-alpha-m", "1", "--u-switch-v", "20"], ["--u-switch-v", "(0, 14.8] V"]),
+    (["--b-n", "0.035", "--e-alpha-m", "1"], ["exactly one of --eta"]),
+    (["--b-n", "0.035", "--e-alpha-m", "1", "--eta", "0.3", "--z-max-m", "0"], ["--z-max-m"]),
+])
+def test_bounds_bad_input(capsys, argv, words):
+    assert main(["bounds", *argv]) == 2
+    err = capsys.readouterr().err
+    for w in words:
+        assert w in err
+
+
+def test_figures_paper_writes_six_pngs(tmp_path, capsys):
+    assert main(["figures", "paper", "--out-dir", str(tmp_path)]) == 0
+    names = sorted(p.name for p in tmp_path.glob("*.png"))
+    assert names == sorted(f"fig{n}_{v}.png" for n in (8, 9, 10) for v in ("paper", "consistent"))
+    assert all((tmp_path / n).stat().st_size > 20_000 for n in names)

@@ -1,4 +1,4 @@
-"""Command line: ``vbmsweep simulate`` (one run) and ``vbmsweep bench`` (batched throughput)."""
+"""Command line: ``simulate`` (one run), ``bench`` (throughput), ``bounds`` and ``figures`` (paper bounds)."""
 
 from __future__ import annotations
 
@@ -112,6 +112,61 @@ def cmd_bench(args) -> int:
     return 0
 
 
+_BOUNDS_RANGES = {
+    "b_n": (0.0, 3.5, "N"), "e_alpha_m": (0.0, 1000.0, "m"), "eta": (0.0, 1000.0, "N/s"),
+    "u_switch_v": (0.0, 14.8, "V"), "z_max_m": (0.0, 1.0e4, "m"), "a_m": (0.0, 100.0, "m"),
+}
+
+
+def _check_bounds_arg(name: str, value) -> float:
+    lo, hi, unit = _BOUNDS_RANGES[name]
+    flag = "--" + name.replace("_", "-")
+    if value is None:
+        raise CliError(f"{flag} is required: a number in ({lo:g}, {hi:g}] {unit}")
+    if not (math.isfinite(value) and lo < value <= hi):
+        raise CliError(f"{flag} = {value:g} is outside its allowed range ({lo:g}, {hi:g}] {unit}")
+    return float(value)
+
+
+def cmd_bounds(args) -> int:
+    from . import bounds
+
+    b = _check_bounds_arg("b_n", args.b_n)
+    ea = _check_bounds_arg("e_alpha_m", args.e_alpha_m)
+    zmax = _check_bounds_arg("z_max_m", args.z_max_m)
+    a = _check_bounds_arg("a_m", args.a_m)
+    if (args.eta is None) == (args.u_switch_v is None):
+        raise CliError("give exactly one of --eta (N/s, prints the bounds) or --u-switch-v (V, prints admissibility)")
+    if args.eta is not None:
+        eta = _check_bounds_arg("eta", args.eta)
+        out = {
+            "lower_v": float(bounds.lower_113_v(eta, ea, b, a, zmax)),
+            "upper_95_v": float(bounds.upper_95_v(eta, ea, b, a, variant=args.variant)),
+            "upper_107_v": float(bounds.upper_107_v(eta, ea, b, a, zmax, variant=args.variant)),
+        }
+    else:
+        u = _check_bounds_arg("u_switch_v", args.u_switch_v)
+        adm = bounds.admissible(u, ea, b, a, zmax, variant=args.variant)
+        out = {"admissible": bool(adm.admissible), "eta_min": _jsonable(adm.eta_min),
+               "eta_max": _jsonable(adm.eta_max)}
+    if args.json:
+        print(json.dumps(out))
+    else:
+        for k, v in out.items():
+            print(f"{k:12s} {v}")
+    return 0
+
+
+def cmd_figures(args) -> int:
+    from .figures import paper_figures
+
+    if args.which != "paper":
+        raise CliError(f"unknown figure set {args.which!r}; known: paper")
+    for path in paper_figures(args.out_dir):
+        print(path)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="vbmsweep", description=__doc__)
     sub = ap.add_subparsers(dest="command", required=True)
@@ -140,6 +195,24 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--seed", type=int, default=0)
     b.add_argument("--json", action="store_true")
     b.set_defaults(func=cmd_bench)
+
+    bd = sub.add_parser("bounds", help="the paper's bounds on U_switch (eqs. 95, 107, 113)")
+    bd.add_argument("--b-n", dest="b_n", type=float, help="force band b [N], (0, 3.5]")
+    bd.add_argument("--e-alpha-m", dest="e_alpha_m", type=float, help="|E| at point alpha [m], (0, 1000]")
+    bd.add_argument("--eta", type=float, help="F_net rate eta [N/s]: print the three bounds")
+    bd.add_argument("--u-switch-v", dest="u_switch_v", type=float,
+                    help="U_switch [V]: print whether some eta > 0 admits it, and the eta interval")
+    bd.add_argument("--z-max-m", dest="z_max_m", type=float, default=100.0, help="mission depth Z_max [m] (100)")
+    bd.add_argument("--a-m", dest="a_m", type=float, default=0.5, help="dead band a [m] (0.5)")
+    bd.add_argument("--variant", choices=("paper", "consistent"), default="paper",
+                    help="region-2 crossing time to F_net = 0 (paper) or to +-b (consistent)")
+    bd.add_argument("--json", action="store_true")
+    bd.set_defaults(func=cmd_bounds)
+
+    fg = sub.add_parser("figures", help="write figure sets: 'paper' = Figs. 8-10 for both variants")
+    fg.add_argument("which", choices=("paper",))
+    fg.add_argument("--out-dir", dest="out_dir", default="results/figures")
+    fg.set_defaults(func=cmd_figures)
     return ap
 
 

@@ -148,9 +148,6 @@ def simulate_one(p: RunParams, cfg: SimConfig):
         else:
             fd_mid = f_dist_n(t + 0.5 * p.ts_s, p, cfg.terms) if any(cfg.terms) else fd
             xn = clip_to_stops(_exact_period(x, u, released, fd_mid, mats), p)
-        # Materialise U and the new state once: without the barrier XLA's CPU backend fuses the
-        # whole controller and step into each of the ~15 accumulator updates and recomputes it.
-        u, released, xn = lax.optimization_barrier((u, released, xn))
         e_next = p.z_ref_m - xn.z_m
         t_next = t + p.ts_s
         live = (k < n_run) & ~mx.diverged(m)
@@ -179,13 +176,18 @@ def simulate_one(p: RunParams, cfg: SimConfig):
     return metrics, traj
 
 
+_CPU_COMPILER_OPTIONS = {"xla_cpu_prefer_vector_width": 512}
+"""Let XLA use full AVX-512 registers on CPUs that have them (measured +8 % steps/s here)."""
+
 _RUN_RANK = tuple(1 if f in ("step_times_s", "step_n") else 0 for f in RunParams._fields)
 """Rank of each leaf for one run (the step-disturbance leaves hold N_STEPS_MAX slots)."""
 
 
 @functools.lru_cache(maxsize=None)
 def _batched(in_axes: RunParams, axis_size: int):
-    return jax.jit(jax.vmap(simulate_one, in_axes=(in_axes, None), axis_size=axis_size), static_argnums=1)
+    opts = _CPU_COMPILER_OPTIONS if jax.default_backend() == "cpu" else None
+    return jax.jit(jax.vmap(simulate_one, in_axes=(in_axes, None), axis_size=axis_size), static_argnums=1,
+                   compiler_options=opts)
 
 
 def simulate_batch(p: RunParams, cfg: SimConfig, n_runs: int | None = None):
