@@ -20,3 +20,10 @@ def use_cpu_devices(n: int | None = None) -> int:
     except RuntimeError:  # backend already initialised: keep what it has
         pass
     return len(jax.devices())
+
+
+def load(path, filters=None, columns=None):
+    """Rows of a dataset as a pandas DataFrame (see :func:`vbmsweep.store.load`)."""
+    from .store import load as _load
+
+    return _load(path, filters=filters, columns=columns)

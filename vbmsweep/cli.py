@@ -167,6 +167,72 @@ def cmd_figures(args) -> int:
     return 0
 
 
+DEFAULT_EXPERIMENT = "experiments/quickstart.toml"
+
+
+def _default_experiment_path() -> str:
+    from pathlib import Path
+
+    here = Path(DEFAULT_EXPERIMENT)
+    if here.exists():
+        return str(here)
+    repo = Path(__file__).resolve().parents[1] / DEFAULT_EXPERIMENT
+    return str(repo if repo.exists() else here)
+
+
+def cmd_run(args) -> int:
+    from pathlib import Path
+
+    from . import use_cpu_devices
+    from .config import ConfigError, load
+    from .runner import RunError, run_experiment
+
+    path = args.experiment or _default_experiment_path()
+    try:
+        exp = load(path, output=args.out)
+    except ConfigError as exc:
+        raise CliError(str(exc)) from None
+    use_cpu_devices(args.devices)
+    executor = None
+    if args.scheduler or args.workers:
+        from .distributed import dask_executor
+
+        executor = dask_executor(scheduler=args.scheduler, n_workers=args.workers)
+    t0 = time.perf_counter()
+    try:
+        out = run_experiment(exp, force=args.force, progress=not args.no_progress, executor=executor)
+    except RunError as exc:
+        raise CliError(str(exc)) from None
+    dt = time.perf_counter() - t0
+    print(f"dataset: {out} ({len(exp)} runs, {dt:.1f} s)")
+    if not args.no_figure:
+        from .maps import overview_figure
+
+        fig = overview_figure(out, Path(out) / "stability.png")
+        if fig is not None:
+            print(f"stability figure: {fig}")
+    return 0
+
+
+def cmd_query(args) -> int:
+    from .query import query
+
+    try:
+        df = query(args.dataset, args.sql)
+    except (FileNotFoundError, ValueError) as exc:
+        raise CliError(str(exc)) from None
+    if args.json:
+        print(df.to_json(orient="records"))
+    elif args.csv:
+        print(df.to_csv(index=False), end="")
+    else:
+        import pandas as pd
+
+        with pd.option_context("display.max_rows", args.max_rows, "display.width", 200):
+            print(df.to_string(index=False))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="vbmsweep", description=__doc__)
     sub = ap.add_subparsers(dest="command", required=True)
@@ -213,6 +279,26 @@ def build_parser() -> argparse.ArgumentParser:
     fg.add_argument("which", choices=("paper",))
     fg.add_argument("--out-dir", dest="out_dir", default="results/figures")
     fg.set_defaults(func=cmd_figures)
+
+    rn = sub.add_parser("run", help="run a sweep from an experiment file into a Parquet dataset")
+    rn.add_argument("experiment", nargs="?", help=f"experiment TOML (default {DEFAULT_EXPERIMENT})")
+    rn.add_argument("--out", help="dataset folder (default: the file's 'output', else results/<name>)")
+    rn.add_argument("--force", action="store_true", help="replace a dataset of a different experiment")
+    rn.add_argument("--no-progress", action="store_true")
+    rn.add_argument("--no-figure", action="store_true")
+    rn.add_argument("--devices", type=int, default=None, help="CPU devices to shard over (default: all cores)")
+    rn.add_argument("--scheduler", help="Dask scheduler address tcp://HOST:PORT (chunks become tasks)")
+    rn.add_argument("--workers", type=int, help="start a local Dask cluster with N worker processes")
+    rn.set_defaults(func=cmd_run)
+
+    q = sub.add_parser("query", help="SQL over a dataset (DuckDB; the table is named runs)")
+    q.add_argument("dataset")
+    q.add_argument("sql")
+    fmt = q.add_mutually_exclusive_group()
+    fmt.add_argument("--csv", action="store_true")
+    fmt.add_argument("--json", action="store_true")
+    q.add_argument("--max-rows", type=int, default=200)
+    q.set_defaults(func=cmd_query)
     return ap
 
 

@@ -186,6 +186,18 @@ def validate_value(name: str, value: float) -> float:
     return x
 
 
+def _validate_array(name: str, arr: np.ndarray) -> None:
+    spec = PARAMETERS[name]
+    a = np.atleast_1d(arr).ravel()
+    ok = np.isfinite(a)
+    ok &= (a > spec.lo) if spec.lo_open else (a >= spec.lo)
+    ok &= (a < spec.hi) if spec.hi_open else (a <= spec.hi)
+    if spec.integer:
+        ok &= a == np.round(a)
+    if not np.all(ok):
+        validate_value(name, float(a[~ok][0]))  # raises with the offending value
+
+
 def check_consistency(values: dict[str, Any]) -> None:
     """Cross-parameter checks on a dict of (possibly array) values; raises ParameterError."""
     v = {k: np.asarray(x, dtype=float) for k, x in values.items()}
@@ -234,9 +246,12 @@ def make_params(values: dict[str, Any] | None = None, **overrides: Any) -> tuple
     for k, x in {**(values or {}), **overrides}.items():
         if k not in PARAMETERS:
             validate_value(k, 0.0)  # raises the unknown-name error
-        arr = np.asarray(x, dtype=float)
-        for item in np.atleast_1d(arr).ravel():
-            validate_value(k, float(item))
+        try:
+            arr = np.asarray(x, dtype=float)
+        except (TypeError, ValueError):
+            validate_value(k, x)  # raises the not-a-number error
+            raise
+        _validate_array(k, arr)
         merged[k] = arr
     check_consistency(merged)
     static = {k: int(np.asarray(merged.pop(k)).ravel()[0]) for k in STATIC_NAMES}

@@ -1,0 +1,262 @@
+"""Experiment files, design expansion, datasets, resume after SIGKILL, metadata and queries."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+import vbmsweep
+from vbmsweep import store
+from vbmsweep.cli import main
+from vbmsweep.config import ConfigError, parse
+from vbmsweep.runner import RunError, run_experiment
+
+REPO = Path(__file__).resolve().parents[1]
+
+SMALL = """
+name = "small"
+seed = 7
+horizon_s = 120.0
+ts_s = 0.1
+chunk_size = 8
+[design.axes]
+u_switch_v = { linspace = [2.0, 14.0, 4] }
+e0_m = [-2.0, 2.0]
+[monte_carlo]
+replicates = 2
+relative_std = { K2 = 0.05 }
+[[scenarios]]
+name = "calm"
+[[scenarios]]
+name = "load step"
+step0_time_s = 30.0
+step0_n = 0.02
+"""
+
+
+def test_grid_design_counts_order_and_lookup():
+    exp = parse(SMALL)
+    assert len(exp) == 4 * 2 * 2 * 2
+    rows = exp.design.rows(0, len(exp))
+    assert list(rows["run_id"]) == list(range(32))
+    # point-major, then scenario, then replicate
+    assert list(rows["scenario"][:4]) == ["calm", "calm", "load step", "load step"]
+    assert list(rows["replicate"][:4]) == [0, 1, 0, 1]
+    assert sorted(set(zip(rows["u_switch_v"], rows["e0_m"]))) == sorted(
+        (u, e) for u in np.linspace(2, 14, 4) for e in (-2.0, 2.0))
+    # lookup by index range equals the slice of the whole
+    part = exp.design.rows(9, 21)
+    for k, v in part.items():
+        assert np.array_equal(np.asarray(v), np.asarray(rows[k])[9:21]), k
+    # replicate 0 is the nominal plant, the others are perturbed by about 5 %
+    assert np.all(rows["K2"][rows["replicate"] == 0] == 7.9355e3)
+    pert = rows["K2"][rows["replicate"] == 1] / 7.9355e3 - 1
+    assert np.all(pert != 0) and np.all(np.abs(pert) < 0.05 * 5)
+
+
+@pytest.mark.parametrize("kind", ["random", "lhs", "sobol"])
+def test_random_designs_are_deterministic_and_in_range(kind):
+    text = f"""
+name = "r"
+[design]
+kind = "{kind}"
+n = 64
+[design.axes]
+u_switch_v = {{ low = 2.0, high = 14.0 }}
+b_n = {{ low = 0.01, high = 0.1, dist = "loguniform" }}
+"""
+    a, b = parse(text), parse(text)
+    ra, rb = a.design.rows(0, 64), b.design.rows(0, 64)
+    assert np.array_equal(ra["u_switch_v"], rb["u_switch_v"])
+    assert np.all((ra["u_switch_v"] >= 2) & (ra["u_switch_v"] <= 14))
+    assert np.all((ra["b_n"] >= 0.01) & (ra["b_n"] <= 0.1))
+    if kind == "lhs":  # one point in each of the 64 strata of each axis
+        assert sorted(np.floor((ra["u_switch_v"] - 2) / 12 * 64).astype(int)) == list(range(64))
+    c = parse(text.replace('name = "r"', 'name = "r"\nseed = 1'))
+    assert not np.array_equal(ra["u_switch_v"], c.design.rows(0, 64)["u_switch_v"])
+
+
+def test_normal_axis_statistics():
+    exp = parse('name="n"\n[design]\nkind="random"\nn=4000\n[design.axes]\nz_ref_m={dist="normal", mean=50.0, std=5.0}')
+    z = exp.design.rows(0, 4000)["z_ref_m"]
+    assert abs(z.mean() - 50) < 0.5 and abs(z.std() - 5) < 0.3
+
+
+BAD = [
+    ('name="x"\nfoo=1', "unknown key 'foo'"),
+    ('name="x"\n[design.axes]\nu_switch_v=[20.0]', "(0, 14.8] V"),
+    ('name="x"\n[base]\na_m=0.0', "(0, 100] m"),
+    ('name="x"\n[base]\nb_n=-1.0', "'b_n'"),
+    ('name="x"\nts_s=0.0', "(0, 60] s"),
+    ('name="x"\nsubsteps=0', "substeps = 0 is outside its allowed range [1, 1000]"),
+    ('name="x"\n[design.axes]\ne0_m=[]', "design would be empty"),
+    ('name="x"\n[design]\nkind="random"\n[design.axes]\ne0_m={low=0.0, high=1.0}', "design.n: required"),
+    ('name="x"\nchunk_size=4000000', "chunk_size = 4000000 needs"),
+    ('name="x"\nhorizon_s="long"', "expected a number"),
+    ('name="x"\n[base]\nwhat=1.0', "unknown parameter 'what'"),
+    ('name="x"\n[design.axes]\nsubsteps=[1, 2]', "cannot be swept"),
+    ('name="x"\n[design.axes]\ne0_m=[60.0]', "Z(0)"),
+    ('name="x"\n[design]\nkind="sobol"\nn=100\n[design.axes]\ne0_m={low=0.0, high=1.0}', "power of 2"),
+    ('[base]\na_m=1.0', "name: required"),
+    ('name="x"\n[monte_carlo]\nreplicates=3\nrelative_std={K1=0.9}', "(0, 0.5]"),
+    ('name="x"\nmethod="euler"', "method = 'euler' is not one of exact, rk4"),
+    ('name="x"\n[[scenarios]]\nname="a"\n[[scenarios]]\nname="a"', "unique"),
+]
+
+
+@pytest.mark.parametrize("text, words", BAD, ids=[w for _, w in BAD])
+def test_validation_names_the_key_and_range(text, words):
+    with pytest.raises(ConfigError) as info:
+        parse(text)
+    assert words in str(info.value)
+    assert "\n" not in str(info.value)
+
+
+def test_cli_bad_experiment_exits_2_and_writes_nothing(tmp_path, capsys):
+    f = tmp_path / "bad.toml"
+    f.write_text('name="bad"\n[design.axes]\nu_switch_v=[20.0]\n')
+    out = tmp_path / "out"
+    assert main(["run", str(f), "--out", str(out), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "u_switch_v" in err and "(0, 14.8] V" in err
+    assert not out.exists()
+
+
+def _run(text, out, **kw):
+    exp = parse(text, output=out)
+    return run_experiment(exp, progress=False, **kw), exp
+
+
+def test_dataset_rows_metadata_and_reproducibility(tmp_path):
+    out, exp = _run(SMALL, tmp_path / "a")
+    df = vbmsweep.load(out)
+    assert list(df["run_id"]) == list(range(len(exp)))
+    assert len(store.chunk_files(out)) == 4
+    for k in ("u_switch_v", "e0_m", "K2", "step0_n", "scenario", "diverged", "alpha_errors_m", "on_time_s"):
+        assert k in df
+    assert len(df["alpha_errors_m"].iloc[0]) == 8
+    # each row equals a single simulation with the same inputs
+    from vbmsweep.integrate import simulate_trajectory
+    from vbmsweep.params import make_params, n_periods
+
+    r = df.iloc[13]
+    p, _ = make_params(u_switch_v=r.u_switch_v, e0_m=r.e0_m, K2=r.K2, step0_time_s=r.step0_time_s,
+                       step0_n=r.step0_n, horizon_s=120.0)
+    m, _ = simulate_trajectory(p, n_periods=n_periods(120.0, 0.1))
+    assert m["final_error_m"] == pytest.approx(r.final_error_m, rel=1e-12, abs=1e-12)
+    assert m["switch_count"] == r.switch_count
+    meta = store.read_metadata(out)
+    assert meta["experiment"] == SMALL
+    assert meta["experiment_sha256"] == exp.sha256
+    assert meta["version"] == vbmsweep.__version__
+    assert meta["git_revision"] and meta["jax_version"] and meta["jax_device"].startswith("cpu")
+    man = store.read_manifest(out)
+    assert man["complete"] and man["n_runs"] == 32
+    # same experiment and seed => identical rows, whatever the chunk size
+    out2, _ = _run(SMALL.replace("chunk_size = 8", "chunk_size = 5"), tmp_path / "b")
+    df2 = vbmsweep.load(out2)
+    pd.testing.assert_frame_equal(df.drop(columns="alpha_errors_m"), df2.drop(columns="alpha_errors_m"))
+    assert all(np.array_equal(a, b, equal_nan=True) for a, b in zip(df["alpha_errors_m"], df2["alpha_errors_m"]))
+
+
+def test_changed_experiment_is_refused_unless_forced(tmp_path):
+    out, _ = _run(SMALL, tmp_path / "a")
+    changed = SMALL.replace("seed = 7", "seed = 8")
+    with pytest.raises(RunError, match="--force"):
+        _run(changed, out)
+    _run(changed, out, force=True)
+    assert store.read_metadata(out)["experiment"] == changed
+
+
+def test_rerun_skips_finished_chunks(tmp_path):
+    out, _ = _run(SMALL, tmp_path / "a")
+    stamps = {p.name: p.stat().st_mtime_ns for p in store.chunk_files(out)}
+    (out / store.chunk_name(2)).unlink()
+    _run(SMALL, out)
+    after = {p.name: p.stat().st_mtime_ns for p in store.chunk_files(out)}
+    assert set(after) == set(stamps)
+    assert all(after[k] == stamps[k] for k in stamps if k != store.chunk_name(2))
+
+
+KILL = """
+name = "kill"
+horizon_s = 600.0
+ts_s = 0.1
+chunk_size = 16
+[design.axes]
+u_switch_v = { linspace = [2.0, 14.0, 16] }
+e0_m = { linspace = [-3.0, 3.0, 12] }
+"""
+
+
+def test_sigkill_then_resume_gives_the_uninterrupted_rows(tmp_path):
+    exp_file = tmp_path / "kill.toml"
+    exp_file.write_text(KILL)
+    out = tmp_path / "killed"
+    cmd = [sys.executable, "-m", "vbmsweep.cli", "run", str(exp_file), "--out", str(out), "--no-progress", "--no-figure"]
+    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while time.time() < deadline and len(store.chunk_files(out)) < 3:
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    n_before = len(store.chunk_files(out))
+    assert 3 <= n_before < 12, "the run should have been killed mid-way"
+    assert not store.read_manifest(out)["complete"]
+    # a reader sees only complete chunk files (no partial file under a chunk name)
+    partial = vbmsweep.load(out)
+    assert len(partial) == 16 * n_before
+    subprocess.run(cmd, cwd=REPO, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    resumed = vbmsweep.load(out)
+    ref_out, _ = _run(KILL, tmp_path / "clean")
+    clean = vbmsweep.load(ref_out)
+    assert list(resumed["run_id"]) == list(range(192))
+    pd.testing.assert_frame_equal(resumed.drop(columns="alpha_errors_m"), clean.drop(columns="alpha_errors_m"))
+    assert store.read_manifest(out)["complete"]
+    assert not list(out.glob(".chunk-*"))
+
+
+def test_query_equals_pandas(tmp_path, capsys):
+    out, _ = _run(SMALL, tmp_path / "a")
+    df = vbmsweep.load(out)
+    sql = ("SELECT scenario, count(*) AS n, avg(on_time_s) AS on_time, sum(CAST(diverged AS INT)) AS n_div "
+           "FROM runs GROUP BY scenario ORDER BY scenario")
+    from vbmsweep.query import query
+
+    got = query(out, sql)
+    want = df.groupby("scenario").agg(n=("run_id", "size"), on_time=("on_time_s", "mean"),
+                                      n_div=("diverged", "sum")).reset_index()
+    assert list(got["scenario"]) == list(want["scenario"])
+    assert np.array_equal(got["n"], want["n"]) and np.array_equal(got["n_div"], want["n_div"])
+    assert np.allclose(got["on_time"], want["on_time"], rtol=1e-12)
+    assert main(["query", str(out), "SELECT count(*) AS n FROM runs WHERE u_switch_v > 10", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out) == [{"n": int((df["u_switch_v"] > 10).sum())}]
+    assert main(["query", str(out), "SELECT run_id FROM runs ORDER BY run_id LIMIT 2", "--csv"]) == 0
+    assert capsys.readouterr().out.splitlines() == ["run_id", "0", "1"]
+    assert main(["query", str(out), "SELECT nope FROM runs"]) == 2
+
+
+def test_load_filters_and_columns(tmp_path):
+    out, _ = _run(SMALL, tmp_path / "a")
+    df = vbmsweep.load(out, filters=[("u_switch_v", ">", 10.0)], columns=["u_switch_v", "diverged"])
+    assert list(df.columns) == ["u_switch_v", "diverged"]
+    assert len(df) == 8 and np.all(df["u_switch_v"] > 10)
+
+
+def test_shipped_experiments_validate():
+    files = sorted((REPO / "experiments").glob("*.toml"))
+    names = {f.stem for f in files}
+    assert {"quickstart", "paper-fig8", "paper-fig9", "paper-fig10", "disturbances", "sample-time",
+            "uncertainty"} <= names
+    for f in files:
+        text = f.read_text()
+        assert text.lstrip().startswith("#"), f"{f.name} needs a comment saying what it answers"
+        exp = parse(text, str(f))
+        assert len(exp) > 0

@@ -1,0 +1,143 @@
+"""Run an experiment: design chunks -> batched engine -> Parquet chunk files, resumable."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Iterable
+
+import numpy as np
+
+from . import store
+from .config import Experiment
+from .controllers import CONTROLLERS
+from .disturbances import DisturbanceTerms
+from .metrics import METRIC_NAMES
+from .params import N_STEPS_MAX, RunParams, make_params, n_periods, params_to_columns
+
+
+class RunError(RuntimeError):
+    """The run cannot proceed (e.g. the output holds another experiment); message says why."""
+
+
+def _varying_mask(exp: Experiment) -> RunParams:
+    names = exp.design.varying_names()
+    fields = []
+    for f in RunParams._fields:
+        if f == "step_times_s":
+            fields.append(any(f"step{i}_time_s" in names for i in range(N_STEPS_MAX)))
+        elif f == "step_n":
+            fields.append(any(f"step{i}_n" in names for i in range(N_STEPS_MAX)))
+        else:
+            fields.append(f in names)
+    return RunParams(*fields)
+
+
+def _terms(exp: Experiment) -> DisturbanceTerms:
+    d = exp.design
+    vals: dict[str, list[float]] = {}
+    for k in [f"step{i}_n" for i in range(N_STEPS_MAX)] + ["sine_amp_n", "ramp_delta_n"]:
+        vals[k] = [d.base.get(k, 0.0)] + [s.values.get(k, 0.0) for s in d.scenarios]
+        if k in d.points:
+            vals[k] += list(np.asarray(d.points[k]))
+    return DisturbanceTerms(
+        steps=any(v != 0 for i in range(N_STEPS_MAX) for v in vals[f"step{i}_n"]),
+        sine=any(v != 0 for v in vals["sine_amp_n"]),
+        ramp=any(v != 0 for v in vals["ramp_delta_n"]),
+    )
+
+
+def n_chunks(exp: Experiment) -> int:
+    return -(-len(exp) // exp.chunk_size)
+
+
+def chunk_rows(exp: Experiment, index: int) -> dict[str, np.ndarray]:
+    start = index * exp.chunk_size
+    return exp.design.rows(start, min(len(exp), start + exp.chunk_size))
+
+
+def simulate_chunk(exp: Experiment, index: int, varying: RunParams | None = None,
+                   terms: DisturbanceTerms | None = None) -> dict[str, np.ndarray]:
+    """Input and metric columns of one chunk (pure function of the experiment and the index)."""
+    from .integrate import simulate
+
+    rows = chunk_rows(exp, index)
+    n = len(rows["run_id"])
+    values = {k: rows.get(k, v) for k, v in exp.design.base.items()}
+    params, _ = make_params({k: np.broadcast_to(np.asarray(v, float), (n,)) for k, v in values.items()})
+    steps = int(np.max(np.round(np.asarray(params.horizon_s) / np.asarray(params.ts_s))))
+    out = simulate(params, n_periods=max(1, steps), substeps=exp.substeps, method=exp.method,
+                   controller=CONTROLLERS[exp.controller], dtype=exp.dtype, chunk_size=exp.chunk_size,
+                   terms=terms or _terms(exp), varying=varying or _varying_mask(exp))
+    cols: dict[str, np.ndarray] = {k: rows[k] for k in ("run_id", "point", "scenario", "replicate")}
+    cols.update(params_to_columns(params))
+    cols["substeps"] = np.full(n, exp.substeps, dtype=np.int32)
+    for k in METRIC_NAMES:
+        cols[k] = out[k]
+    return cols
+
+
+def _manifest(exp: Experiment, complete: bool, prov: dict) -> dict:
+    return {"experiment": exp.name, "sha256": exp.sha256, "n_runs": len(exp), "chunk_size": exp.chunk_size,
+            "n_chunks": n_chunks(exp), "complete": complete, "updated": store.now_iso(), **prov}
+
+
+def prepare_output(exp: Experiment, force: bool = False) -> Path:
+    """Create or check the output folder; refuse another experiment's dataset unless ``force``."""
+    out = Path(exp.output)
+    out.mkdir(parents=True, exist_ok=True)
+    man = store.read_manifest(out)
+    if man is not None and man.get("sha256") != exp.sha256:
+        if not force:
+            raise RunError(f"{out} holds a dataset of a different experiment text (sha256 {man.get('sha256', '?')[:12]}); "
+                           "rerun with --force to replace it, or choose another --out")
+        store.clear(out)
+    elif man is None and store.chunk_files(out):
+        if not force:
+            raise RunError(f"{out} holds chunk files without a manifest; rerun with --force or choose another --out")
+        store.clear(out)
+    store.remove_stale_temporaries(out)
+    return out
+
+
+def pending_chunks(exp: Experiment) -> list[int]:
+    done = store.done_chunks(exp.output)
+    return [i for i in range(n_chunks(exp)) if i not in done]
+
+
+def run_experiment(exp: Experiment, *, force: bool = False, progress: bool = True,
+                   executor=None) -> Path:
+    """Run every chunk not yet on disk; return the dataset folder.
+
+    ``executor``, if given, is a callable ``(exp, chunk_indices, metadata) -> iterable of finished
+    chunk indices`` (the Dask backend); by default chunks run here, in order."""
+    out = prepare_output(exp, force)
+    prov = store.provenance()
+    meta = {"experiment": exp.text, "experiment_sha256": exp.sha256, "experiment_name": exp.name, **prov}
+    (out / "experiment.toml").write_text(exp.text)
+    store.write_manifest(out, _manifest(exp, False, prov))
+    todo = pending_chunks(exp)
+    total = len(exp)
+    done_runs = total - sum(min(exp.chunk_size, total - i * exp.chunk_size) for i in todo)
+    bar = _progress(total, done_runs, exp.name, enabled=progress)
+    finished: Iterable[int] = (executor or run_local)(exp, todo, meta)
+    for i in finished:
+        bar.update(min(exp.chunk_size, total - i * exp.chunk_size))
+    bar.close()
+    complete = not pending_chunks(exp)
+    store.write_manifest(out, _manifest(exp, complete, prov))
+    return out
+
+
+def run_local(exp: Experiment, todo: list[int], meta: dict) -> Iterable[int]:
+    varying, terms = _varying_mask(exp), _terms(exp)
+    for i in todo:
+        store.write_chunk(exp.output, i, simulate_chunk(exp, i, varying, terms), meta)
+        yield i
+
+
+def _progress(total: int, initial: int, name: str, enabled: bool):
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, initial=initial, unit="runs", desc=name, disable=not enabled,
+                file=sys.stderr, dynamic_ncols=True, smoothing=0.1)

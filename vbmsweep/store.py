@@ -1,0 +1,165 @@
+"""Parquet datasets: one file per chunk, written atomically, a manifest, and provenance metadata.
+
+Layout of ``results/<name>/``::
+
+    manifest.json          experiment name, hash, run and chunk counts, provenance, complete flag
+    experiment.toml        the experiment text the rows came from
+    chunk-000000.parquet   rows of runs [0, chunk_size), ...
+
+A chunk file is written under a hidden temporary name (``.chunk-*.tmp-<pid>``), flushed to disk
+and renamed into place, so a reader never sees a partial file under a chunk name and a chunk whose
+file exists is complete.  Readers (``load``, DuckDB) look only at ``chunk-*.parquet``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import time
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+MANIFEST = "manifest.json"
+META_PREFIX = "vbmsweep."
+
+
+def chunk_name(index: int) -> str:
+    return f"chunk-{index:06d}.parquet"
+
+
+def chunk_files(path: str | Path) -> list[Path]:
+    return sorted(Path(path).glob("chunk-*.parquet"))
+
+
+def done_chunks(path: str | Path) -> set[int]:
+    return {int(p.name[6:12]) for p in chunk_files(path)}
+
+
+def git_revision() -> str:
+    """The package's git revision (with ``-dirty`` for uncommitted changes), or ``unknown``."""
+    here = Path(__file__).resolve().parent
+    try:
+        rev = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True,
+                             timeout=10, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=here,
+                               capture_output=True, text=True, timeout=10).stdout.strip()
+        return rev + ("-dirty" if dirty else "")
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def provenance() -> dict[str, str]:
+    import jax
+
+    from . import __version__
+
+    dev = jax.devices()[0]
+    return {"version": __version__, "git_revision": git_revision(), "jax_version": jax.__version__,
+            "jax_device": f"{dev.platform}:{getattr(dev, 'device_kind', '')} x{len(jax.devices())}"}
+
+
+def _atomic_write_bytes(path: Path, data: bytes) -> None:
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    with open(tmp, "wb") as fh:
+        fh.write(data)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+
+
+def read_manifest(path: str | Path) -> dict | None:
+    p = Path(path) / MANIFEST
+    if not p.exists():
+        return None
+    return json.loads(p.read_text())
+
+
+def write_manifest(path: str | Path, manifest: dict) -> None:
+    _atomic_write_bytes(Path(path) / MANIFEST, (json.dumps(manifest, indent=2) + "\n").encode())
+
+
+def remove_stale_temporaries(path: str | Path) -> None:
+    for p in Path(path).glob(".chunk-*.tmp-*"):
+        p.unlink(missing_ok=True)
+
+
+def clear(path: str | Path) -> None:
+    """Remove a dataset's chunk files and manifest (``--force``)."""
+    for p in chunk_files(path):
+        p.unlink()
+    remove_stale_temporaries(path)
+    for name in (MANIFEST, "experiment.toml"):
+        (Path(path) / name).unlink(missing_ok=True)
+
+
+def to_table(columns: dict[str, Any], metadata: dict[str, str]):
+    """A pyarrow Table from columns (2-D float arrays become list columns)."""
+    import pyarrow as pa
+
+    arrays, names = [], []
+    for k, v in columns.items():
+        a = np.asarray(v)
+        if a.ndim == 2:
+            flat = pa.array(a.ravel(), type=pa.float64())
+            offsets = pa.array(np.arange(0, a.size + 1, a.shape[1], dtype=np.int32))
+            arrays.append(pa.ListArray.from_arrays(offsets, flat))
+        elif a.dtype == object:
+            arrays.append(pa.array(a.tolist(), type=pa.string()))
+        else:
+            arrays.append(pa.array(a))
+        names.append(k)
+    meta = {(META_PREFIX + k).encode(): str(v).encode() for k, v in metadata.items()}
+    return pa.Table.from_arrays(arrays, names=names).replace_schema_metadata(meta)
+
+
+def write_chunk(path: str | Path, index: int, columns: dict[str, Any], metadata: dict[str, str]) -> Path:
+    """Write one chunk atomically (temporary name, fsync, rename)."""
+    import pyarrow.parquet as pq
+
+    path = Path(path)
+    final = path / chunk_name(index)
+    tmp = path / f".{final.name}.tmp-{os.getpid()}"
+    pq.write_table(to_table(columns, {**metadata, "chunk": str(index)}), tmp)
+    with open(tmp, "rb") as fh:
+        os.fsync(fh.fileno())
+    os.replace(tmp, final)
+    return final
+
+
+def read_metadata(path: str | Path) -> dict[str, str]:
+    """The vbmsweep key-value metadata of a dataset (from its first chunk file) or of one file."""
+    import pyarrow.parquet as pq
+
+    p = Path(path)
+    f = p if p.is_file() else chunk_files(p)[0]
+    meta = pq.read_schema(f).metadata or {}
+    return {k.decode()[len(META_PREFIX):]: v.decode() for k, v in meta.items() if k.decode().startswith(META_PREFIX)}
+
+
+def load(path: str | Path, filters=None, columns: Sequence[str] | None = None):
+    """The rows of a dataset as a pandas DataFrame, sorted by ``run_id``.
+
+    Reads through ``pyarrow.dataset`` so that only the needed columns are read and ``filters``
+    (a pyarrow expression or DNF list such as ``[("u_switch_v", ">", 10)]``) prune row groups."""
+    import pyarrow.dataset as ds
+    import pyarrow.parquet as pq
+
+    files = [str(p) for p in chunk_files(path)]
+    if not files:
+        raise FileNotFoundError(f"no chunk files under {str(path)!r}")
+    dset = ds.dataset(files, format="parquet")
+    expr = pq.filters_to_expression(filters) if isinstance(filters, list) else filters
+    cols = None if columns is None else list(dict.fromkeys(["run_id", *columns]))
+    table = dset.to_table(columns=cols, filter=expr)
+    df = table.to_pandas()
+    df = df.sort_values("run_id", kind="stable").reset_index(drop=True)
+    if columns is not None and "run_id" not in columns:
+        df = df.drop(columns="run_id")
+    return df
+
+
+def now_iso() -> str:
+    return time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
