@@ -233,6 +233,72 @@ def cmd_query(args) -> int:
     return 0
 
 
+def _thresholds(args):
+    from .classify import Thresholds
+
+    try:
+        return Thresholds(args.max_amplitude_m, args.band_factor, args.contract_tol_m)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+
+
+def _where(items) -> dict[str, float]:
+    out = {}
+    for item in items or []:
+        if "=" not in item:
+            raise CliError(f"--where expects name=value, got {item!r}")
+        k, v = item.split("=", 1)
+        try:
+            out[k.strip()] = float(v)
+        except ValueError:
+            raise CliError(f"--where {k}: expected a number, got {v!r}") from None
+    return out
+
+
+def cmd_map(args) -> int:
+    from .maps import map_figure
+
+    try:
+        out = map_figure(args.dataset, x=args.x, y=args.y, out=args.out, facet=args.facet, metric=args.metric,
+                         agg=args.agg, where=_where(args.where), th=_thresholds(args), z_max_m=args.z_max_m)
+    except (ValueError, FileNotFoundError) as exc:
+        raise CliError(str(exc)) from None
+    print(out)
+    return 0
+
+
+def cmd_compare(args) -> int:
+    from .compare import report
+
+    try:
+        path = report(args.dataset, args.out_dir, _thresholds(args))
+    except FileNotFoundError as exc:
+        raise CliError(str(exc)) from None
+    print(path)
+    return 0
+
+
+def cmd_refine(args) -> int:
+    from . import use_cpu_devices
+    from .config import ConfigError, load
+    from .refine import refine_experiment
+
+    use_cpu_devices(args.devices)
+    try:
+        exp = load(args.experiment)
+        out = refine_experiment(exp, out=args.out, tol_v=args.tol_v, th=_thresholds(args), criterion=args.criterion)
+    except (ConfigError, ValueError) as exc:
+        raise CliError(str(exc)) from None
+    print(f"critical U_switch dataset: {out}")
+    return 0
+
+
+def _add_thresholds(p) -> None:
+    p.add_argument("--max-amplitude-m", type=float, default=5.0, help="bounded: cycle amplitude at most this [m]")
+    p.add_argument("--band-factor", type=float, default=2.0, help="contracting is checked while |E(alpha)| > this * a")
+    p.add_argument("--contract-tol-m", type=float, default=0.01, help="allowed growth between alpha points [m]")
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="vbmsweep", description=__doc__)
     sub = ap.add_subparsers(dest="command", required=True)
@@ -299,6 +365,35 @@ def build_parser() -> argparse.ArgumentParser:
     fmt.add_argument("--json", action="store_true")
     q.add_argument("--max-rows", type=int, default=200)
     q.set_defaults(func=cmd_query)
+
+    mp = sub.add_parser("map", help="heatmap of a metric over two inputs, with the analytic bounds")
+    mp.add_argument("dataset")
+    mp.add_argument("--x", required=True)
+    mp.add_argument("--y", required=True)
+    mp.add_argument("--facet")
+    mp.add_argument("--metric", default="stable", help="stable, bounded, contracting, diverged or any metric column")
+    mp.add_argument("--agg", choices=("mean", "max", "min", "median", "any", "all"),
+                    help="how runs sharing an (x, y) cell combine (default mean: the stable fraction)")
+    mp.add_argument("--where", action="append", metavar="NAME=VALUE", help="keep rows with this input value")
+    mp.add_argument("--z-max-m", type=float, help="Z_max for the bound overlay (default: deepest Z_ref + a)")
+    mp.add_argument("--out", required=True)
+    _add_thresholds(mp)
+    mp.set_defaults(func=cmd_map)
+
+    cp = sub.add_parser("compare", help="Markdown report: analytic verdicts against simulation")
+    cp.add_argument("dataset")
+    cp.add_argument("--out-dir", help="default: DATASET/compare")
+    _add_thresholds(cp)
+    cp.set_defaults(func=cmd_compare)
+
+    rf = sub.add_parser("refine", help="locate the critical U_switch by vectorised bisection")
+    rf.add_argument("experiment", help="experiment TOML; its design over everything but u_switch_v")
+    rf.add_argument("--out", help="dataset folder (default results/<name>-critical)")
+    rf.add_argument("--tol-v", type=float, default=0.01)
+    rf.add_argument("--criterion", choices=("stable", "bounded"), default="stable")
+    rf.add_argument("--devices", type=int, default=None)
+    _add_thresholds(rf)
+    rf.set_defaults(func=cmd_refine)
     return ap
 
 

@@ -71,3 +71,80 @@ def _edges(c: np.ndarray) -> np.ndarray:
         return np.array([c[0] - 0.5, c[0] + 0.5])
     mid = 0.5 * (c[1:] + c[:-1])
     return np.concatenate([[c[0] - (mid[0] - c[0])], mid, [c[-1] + (c[-1] - mid[-1])]])
+
+
+AGGREGATES = ("mean", "max", "min", "median", "any", "all")
+
+
+def map_figure(dataset, x: str, y: str, out, facet: str | None = None, metric: str = "stable",
+               agg: str | None = None, where: dict[str, float] | None = None, df=None, th=None,
+               z_max_m: float | None = None):
+    """Heatmap of ``metric`` over inputs ``x`` and ``y`` (one panel per ``facet`` value), other
+    inputs reduced by ``agg`` (default: mean; for ``stable`` the fraction of stable runs) after
+    keeping rows equal to ``where``.  Overlays, where ``x`` is ``u_switch_v``: the analytic lowest
+    admissible U_switch (both variants; E_alpha = |y| when ``y`` is ``e0_m``, else 1 m), the battery
+    line, and the empirical stable/unstable boundary (the 0.5 contour of the stable fraction)."""
+    from .classify import Thresholds, classify
+    from .store import load
+
+    if agg is not None and agg not in AGGREGATES:
+        raise ValueError(f"agg must be one of {', '.join(AGGREGATES)}")
+    if df is None:
+        df = load(dataset)
+    for k in [x, y] + ([facet] if facet else []) + list(where or {}):
+        if k not in df:
+            raise ValueError(f"'{k}' is not a column of the dataset")
+    for k, v in (where or {}).items():
+        df = df[np.isclose(df[k].astype(float), float(v))]
+    if len(df) == 0:
+        raise ValueError("no rows left after the filters")
+    cl = classify(df, th or Thresholds())
+    if metric not in cl:
+        raise ValueError(f"metric '{metric}' is not a column (try stable, bounded, contracting, diverged, "
+                         "cycle_amplitude_m, on_time_s, ...)")
+    agg = agg or "mean"
+    plt = _pyplot()
+    facets = np.sort(cl[facet].unique()) if facet else [None]
+    fig, axes = plt.subplots(1, len(facets), figsize=(5.2 * len(facets) + 1, 4.6), squeeze=False,
+                             constrained_layout=True)
+    xs, ys = np.sort(cl[x].unique()), np.sort(cl[y].unique())
+    vals = cl[metric].astype(float)
+    vmin, vmax = float(vals.min()), float(vals.max())
+    if vmin == vmax:
+        vmax = vmin + 1.0
+    im = None
+    for ax, fv in zip(axes[0], facets):
+        sub = cl if fv is None else cl[cl[facet] == fv]
+        grid = sub.assign(_m=sub[metric].astype(float)).groupby([y, x])["_m"].agg(
+            {"any": "max", "all": "min"}.get(agg, agg)).unstack().reindex(index=ys, columns=xs)
+        im = ax.pcolormesh(_edges(xs), _edges(ys), grid.to_numpy(), cmap="viridis", vmin=vmin, vmax=vmax,
+                           shading="flat")
+        if metric == "stable" and grid.shape[0] > 1 and grid.shape[1] > 1:
+            ax.contour(xs, ys, np.nan_to_num(grid.to_numpy(), nan=0.0), levels=[0.5], colors="r", linewidths=1.5)
+        if x == "u_switch_v":
+            b = float(fv) if facet == "b_n" else float(sub["b_n"].median())
+            a = float(sub["a_m"].median())
+            zmax = z_max_m if z_max_m is not None else float(sub["z_ref_m"].max() + a)
+            e = np.abs(ys) if y == "e0_m" else np.ones_like(ys, dtype=float)
+            keep = e > a if y == "e0_m" else np.ones_like(e, bool)
+            for v, ls in (("paper", "--"), ("consistent", ":")):
+                u = bounds.min_admissible_u_switch_v(np.where(keep, e, 1.0), b, a, zmax, variant=v)
+                ax.plot(np.where(keep & np.isfinite(u), u, np.nan), ys, color="w", ls=ls, lw=1.6,
+                        label=f"lowest admissible ({v})")
+            ax.axvline(BATTERY_V, color="m", lw=1.2, label="battery")
+        ax.set_xlim(_edges(xs)[0], max(_edges(xs)[-1], BATTERY_V + 0.2) if x == "u_switch_v" else _edges(xs)[-1])
+        ax.set_ylim(_edges(ys)[0], _edges(ys)[-1])
+        ax.set_xlabel(x)
+        ax.set_ylabel(y)
+        ax.set_title(f"{facet} = {fv:g}" if facet else f"{metric} ({agg})", fontsize=9)
+    if x == "u_switch_v":
+        axes[0][0].legend(fontsize=7, loc="lower left")
+    fig.colorbar(im, ax=axes, label=f"{metric} ({agg} over other inputs)")
+    filt = ", ".join(f"{k} = {v:g}" for k, v in (where or {}).items())
+    fig.suptitle(f"{metric} over ({x}, {y})" + (f", {filt}" if filt else "") +
+                 ("; red: empirical stable/unstable boundary" if metric == "stable" else ""), fontsize=10)
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=100)
+    plt.close(fig)
+    return out

@@ -1,0 +1,146 @@
+"""Classification, confusion tables, maps, the compare report and boundary refinement."""
+
+import re
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+import vbmsweep
+from vbmsweep.classify import Thresholds, classify, contracting
+from vbmsweep.cli import main
+from vbmsweep.compare import confusion, evaluate, report
+from vbmsweep.config import parse
+from vbmsweep.refine import critical_u_switch
+from vbmsweep.runner import run_experiment
+
+REPO = Path(__file__).resolve().parents[1]
+NAN = np.nan
+
+
+def synthetic():
+    """Six runs with known classes (a = 0.5 m, band 1 m, tol 0.01 m, max amplitude 5 m)."""
+    alpha = [
+        [3.0, 2.0, 1.2, 0.6, 0.62, 0.6, NAN, NAN],   # contracting, then fluctuates inside the band
+        [3.0, 3.5, 2.0, NAN, NAN, NAN, NAN, NAN],    # grows outside the band: not contracting
+        [3.0, 3.005, 2.0, NAN, NAN, NAN, NAN, NAN],  # grows by less than tol: contracting
+        [NAN] * 8,                                  # no alpha point: vacuously contracting
+        [2.0, 1.0, NAN, NAN, NAN, NAN, NAN, NAN],    # contracting but amplitude too large
+        [2.0, 1.0, NAN, NAN, NAN, NAN, NAN, NAN],    # diverged
+    ]
+    return pd.DataFrame({
+        "run_id": range(6), "a_m": 0.5, "diverged": [False, False, False, False, False, True],
+        "cycle_amplitude_m": [0.9, 3.0, 1.0, 0.0, 6.0, 40.0], "alpha_errors_m": alpha,
+        "u_switch_v": [14.0, 14.0, 12.0, 12.0, 6.0, 2.0], "e0_m": [3.0, 3.0, 3.0, 0.2, 2.0, 2.0],
+        "b_n": 0.035, "z_ref_m": 50.0,
+    })
+
+
+def test_classification_of_synthetic_runs():
+    c = classify(synthetic(), Thresholds(max_amplitude_m=5.0, band_factor=2.0, contract_tol_m=0.01))
+    assert list(c["bounded"]) == [True, True, True, True, False, False]
+    assert list(c["contracting"]) == [True, False, True, True, True, True]
+    assert list(c["stable"]) == [True, False, True, True, False, False]
+    assert list(classify(synthetic(), Thresholds(contract_tol_m=0.0))["contracting"]) == [True, False, False, True, True, True]
+
+
+def test_contracting_band_is_relative_to_a():
+    al = np.array([[1.2, 1.3, NAN]])
+    assert not contracting(al, np.array([0.5]), band_factor=2.0)[0]   # 1.2 > 1.0: checked
+    assert contracting(al, np.array([0.7]), band_factor=2.0)[0]       # 1.2 < 1.4: inside the band
+
+
+def test_confusion_counts_and_rates():
+    an = np.array([1, 1, 1, 0, 0, 0, 0], bool)
+    em = np.array([1, 1, 0, 1, 1, 1, 0], bool)
+    c = confusion(an, em)
+    assert (c["admissible & stable"], c["admissible & not stable"], c["not admissible & stable"],
+            c["not admissible & not stable"]) == (2, 1, 3, 1)
+    assert c["soundness violation rate"] == pytest.approx(1 / 3)
+    assert c["certified fraction of stable"] == pytest.approx(2 / 5)
+
+
+def test_evaluate_uses_each_runs_own_point():
+    ev = evaluate(synthetic())
+    assert list(ev["run_id"]) == [0, 1, 2, 4, 5]  # run 3 has |E0| <= a: no alpha cycle to compare
+    # Z_max = max(Z_ref, Z(0)) + a = 50.5 m, so (kz/ku) Z_max = 1.67 V; by hand (slopes from
+    # test_bounds, E_alpha = 2 m: lower ~ 29.8 eta + 1.67, upper_107 ~ 56.2 eta - 1.67) the lowest
+    # admissible U_switch is ~ 1.67 + 29.8 * 3.34 / 26.4 = 5.4 V: 14, 12 and 6 V admissible, 2 V not
+    assert list(ev["admissible_paper"]) == [1.0, 1.0, 1.0, 1.0, 0.0]
+    from vbmsweep import bounds
+
+    assert 5.2 < float(bounds.min_admissible_u_switch_v(2.0, 0.035, 0.5, 50.5)) < 5.6
+
+
+QUICK_FIG9 = None
+
+
+def reduced(name: str, horizon: float = 600.0) -> str:
+    text = (REPO / "experiments" / f"{name}.toml").read_text()
+    text = re.sub(r"u_switch_v = \{ linspace = \[0.5, 14.8, 144\] \}", "u_switch_v = { linspace = [1.0, 14.0, 6] }", text)
+    text = re.sub(r"e0_m = \{ linspace = \[-5.0, 5.0, 41\] \}", "e0_m = [-3.0, 2.0]", text)
+    text = re.sub(r"z_ref_m = \{ linspace = \[10.0, 100.0, 10\] \}", "z_ref_m = [20.0, 95.0]", text)
+    text = text.replace("horizon_s = 3600.0", f"horizon_s = {horizon}")
+    assert "144" not in text.split("\n", 3)[-1]
+    return text
+
+
+@pytest.mark.parametrize("name", ["paper-fig8", "paper-fig9", "paper-fig10"])
+def test_paper_fig_experiments_end_to_end_reduced(tmp_path, name, capsys):
+    exp = parse(reduced(name), output=tmp_path / name)
+    assert len(exp) == 6 * 2 * 2
+    out = run_experiment(exp, progress=False)
+    assert main(["compare", str(out)]) == 0
+    md = (out / "compare" / "compare.md").read_text()
+    assert "## Variant `paper`" in md and "## Variant `consistent`" in md and "## Conservatism" in md
+    assert (out / "compare" / "return_map.png").stat().st_size > 10_000
+    png = tmp_path / "map.png"
+    assert main(["map", str(out), "--x", "u_switch_v", "--y", "e0_m", "--facet", "z_ref_m", "--out", str(png)]) == 0
+    assert png.stat().st_size > 10_000
+    df = evaluate(vbmsweep.load(out))
+    # the 1 V runs at 95 m cannot beat the pressure load (3.1 V): diverged, and not admissible
+    low = df[(df["u_switch_v"] == 1.0) & (df["z_ref_m"] == 95.0)]
+    assert low["diverged"].all() and (low["admissible_paper"] == 0).all()
+
+
+def test_map_cli_errors(tmp_path, capsys):
+    exp = parse(reduced("paper-fig9"), output=tmp_path / "d")
+    out = run_experiment(exp, progress=False)
+    assert main(["map", str(out), "--x", "nope", "--y", "e0_m", "--out", str(tmp_path / "m.png")]) == 2
+    assert "'nope' is not a column" in capsys.readouterr().err
+    assert main(["map", str(out), "--x", "u_switch_v", "--y", "e0_m", "--where", "z_ref_m=7",
+                 "--out", str(tmp_path / "m.png")]) == 2
+    assert "no rows left" in capsys.readouterr().err
+
+
+def _scan(settings, i, grid, criterion):
+    from vbmsweep.integrate import simulate
+    from vbmsweep.params import make_params
+
+    p, _ = make_params(u_switch_v=grid, z_ref_m=settings["z_ref_m"][i], e0_m=settings["e0_m"][i], b_n=0.035,
+                       horizon_s=600.0)
+    m = simulate(p, n_periods=6000, chunk_size=1024)
+    ok = ~m["diverged"] & (m["cycle_amplitude_m"] <= 5.0)
+    if criterion == "stable":
+        ok &= contracting(m["alpha_errors_m"], np.full(len(grid), 0.5))
+    return ok
+
+
+@pytest.mark.parametrize("criterion, z_ref, e0", [("bounded", 50.0, 3.0), ("bounded", 95.0, -3.0),
+                                                  ("stable", 95.0, -3.0)])
+def test_refinement_matches_a_brute_force_scan(criterion, z_ref, e0):
+    exp = parse('name = "r"\nhorizon_s = 600.0\nts_s = 0.1\nchunk_size = 1024\n')
+    settings = {"z_ref_m": np.array([z_ref]), "e0_m": np.array([e0]), "b_n": np.array([0.035]),
+                "horizon_s": np.array([600.0])}
+    res = critical_u_switch(settings, exp, lo_v=0.5, hi_v=14.8, tol_v=0.01, criterion=criterion)
+    assert list(res["status"]) == ["bracketed"]
+    grid = np.round(np.arange(0.5, 6.0 + 1e-9, 0.01), 2)
+    ok = _scan(settings, 0, grid, criterion)
+    above = np.flip(np.cumprod(np.flip(ok))).astype(bool)
+    assert np.array_equal(ok, above), "the scanned verdict must be monotone for this comparison"
+    brute = grid[above][0]  # lowest scanned U_switch from which every higher one passes
+    assert abs(res["critical_u_switch_v"][0] - brute) <= 0.01 + 1e-9  # same boundary within 0.01 V
+    # the divergence boundary sits just above the pressure load (kz/ku) * Z at the deepest point
+    if criterion == "bounded":
+        assert 0.0331 * z_ref < brute < 0.0331 * (z_ref + 6.0)
