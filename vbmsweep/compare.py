@@ -71,7 +71,7 @@ def return_map_figure(ev: pd.DataFrame, path: Path) -> Path:
     fig, ax = plt.subplots(figsize=(6, 5.5), constrained_layout=True)
     ax.hexbin(x[ok], y[ok], gridsize=60, bins="log", cmap="viridis", mincnt=1)
     hi = float(np.nanmax(np.r_[x[ok], y[ok], 1.0]))
-    ax.plot([0, hi], [0, hi], "w--", lw=1, label="identity |E(α_k+1)| = |E(α_k)|")
+    ax.plot([0, hi], [0, hi], "k--", lw=1, label="identity |E(α_k+1)| = |E(α_k)|")
     ax.set_xlabel("|E(α_k)| [m]")
     ax.set_ylabel("|E(α_k+1)| [m]")
     ax.set_title("Empirical return map of the α points (log count)", fontsize=10)
@@ -134,8 +134,9 @@ def report(dataset: str | Path, out_dir: str | Path | None = None, th: Threshold
     rm = return_map_figure(ev, out_dir / "return_map.png")
     lines += ["## Return map", "", f"![return map]({rm.name})", ""]
     try:
-        mp = map_figure(dataset, x="u_switch_v", y="e0_m", facet="b_n" if df["b_n"].nunique() > 1 else None,
-                        metric="stable", out=out_dir / "stable_map.png", df=df, th=th)
+        facet = next((f for f in ("z_ref_m", "b_n") if df[f].nunique() > 1), None)
+        mp = map_figure(dataset, x="u_switch_v", y="e0_m", facet=facet, metric="stable",
+                        out=out_dir / "stable_map.png", df=df, th=th)
         lines += ["## Stability map", "", f"![stable map]({mp.name})", ""]
     except ValueError:
         pass

@@ -105,15 +105,19 @@ def map_figure(dataset, x: str, y: str, out, facet: str | None = None, metric: s
     agg = agg or "mean"
     plt = _pyplot()
     facets = np.sort(cl[facet].unique()) if facet else [None]
-    fig, axes = plt.subplots(1, len(facets), figsize=(5.2 * len(facets) + 1, 4.6), squeeze=False,
+    ncol = min(5, len(facets))
+    nrow = -(-len(facets) // ncol)
+    fig, axes = plt.subplots(nrow, ncol, figsize=(4.4 * ncol + 1, 3.8 * nrow + 0.6), squeeze=False,
                              constrained_layout=True)
+    for ax in axes.ravel()[len(facets):]:
+        ax.set_visible(False)
     xs, ys = np.sort(cl[x].unique()), np.sort(cl[y].unique())
     vals = cl[metric].astype(float)
     vmin, vmax = float(vals.min()), float(vals.max())
     if vmin == vmax:
         vmax = vmin + 1.0
     im = None
-    for ax, fv in zip(axes[0], facets):
+    for ax, fv in zip(axes.ravel(), facets):
         sub = cl if fv is None else cl[cl[facet] == fv]
         grid = sub.assign(_m=sub[metric].astype(float)).groupby([y, x])["_m"].agg(
             {"any": "max", "all": "min"}.get(agg, agg)).unstack().reindex(index=ys, columns=xs)
@@ -124,7 +128,9 @@ def map_figure(dataset, x: str, y: str, out, facet: str | None = None, metric: s
         if x == "u_switch_v":
             b = float(fv) if facet == "b_n" else float(sub["b_n"].median())
             a = float(sub["a_m"].median())
-            zmax = z_max_m if z_max_m is not None else float(sub["z_ref_m"].max() + a)
+            # Z_max as in the report: the deepest of the reference and the start, plus a
+            zmax = z_max_m if z_max_m is not None else float(sub["z_ref_m"].max()) + a + (
+                np.maximum(0.0, -ys) if y == "e0_m" else 0.0)
             e = np.abs(ys) if y == "e0_m" else np.ones_like(ys, dtype=float)
             keep = e > a if y == "e0_m" else np.ones_like(e, bool)
             for v, ls in (("paper", "--"), ("consistent", ":")):
