@@ -149,6 +149,11 @@ def main() -> None:
         lines.append(f"| {r['n']:,} | {f64:.3g} | {r['float32']['steps_per_s']:.3g} | "
                      f"{r['rk4_float64']['steps_per_s']:.3g} | {r['numpy']:.3g} | {f64 / r['numpy']:.1f}x | "
                      f"{r['float64']['compile_s']:.2f} |")
+    lines += ["", "Reading: the issue-2 target is >= 1e8 simulated steps/s in float64 at N = 1e4 on this 2-core machine "
+              "(exact per-period step, the default method). The engine shards the batch over one JAX CPU device per "
+              "core; the NumPy loop uses one core, so part of the ratio is the second core. Issue 7 measured "
+              "Numba/C prototypes of the same model several times faster: the engine is not at the machine's limit yet "
+              "(the 8-slot alpha-point recorder alone costs ~30 % of the loop)."]
     Path(args.out).write_text("\n".join(lines) + "\n")
     print(f"written {args.out}")
 

@@ -39,6 +39,16 @@ def _jsonable(x):
     return v
 
 
+def _emit(out: dict, as_json: bool) -> None:
+    """Print ``out`` as one JSON object, or as aligned ``name value`` lines."""
+    if as_json:
+        print(json.dumps(out))
+        return
+    width = max(len(k) for k in out) + 2
+    for k, v in out.items():
+        print(f"{k:{width}s}{v}")
+
+
 def cmd_simulate(args) -> int:
     from . import use_cpu_devices
 
@@ -59,14 +69,9 @@ def cmd_simulate(args) -> int:
         from .plots import plot_run
 
         plot_run(traj, merged, metrics, args.plot)
-    out = {k: _jsonable(v) for k, v in metrics.items()}
-    if args.json:
-        print(json.dumps(out))
-    else:
-        for k, v in out.items():
-            print(f"{k:18s} {v}")
-        if args.plot:
-            print(f"plot written to {args.plot}")
+    _emit({k: _jsonable(v) for k, v in metrics.items()}, args.json)
+    if args.plot and not args.json:
+        print(f"plot written to {args.plot}")
     return 0
 
 
@@ -92,23 +97,29 @@ def cmd_bench(args) -> int:
     )
     steps = n_periods(args.horizon_s, args.ts_s)
     kw = dict(n_periods=steps, method=args.method, dtype=args.dtype, chunk_size=args.chunk_size)
+    # compile time: first call minus second call on one chunk-shaped batch (the program the run reuses)
+    from .integrate import varying_leaves
+    from .params import RunParams
+
+    size = min(args.chunk_size, n)
+    one_chunk = RunParams(*(np.asarray(x)[:size] for x in params))
+    varying = varying_leaves(params)
     t0 = time.perf_counter()
-    simulate(params, **kw)  # compiles, then runs once
+    simulate(one_chunk, varying=varying, **kw)
     first = time.perf_counter() - t0
     t0 = time.perf_counter()
-    out = simulate(params, **kw)
+    simulate(one_chunk, varying=varying, **kw)
+    compile_s = max(0.0, first - (time.perf_counter() - t0))
+    t0 = time.perf_counter()
+    out = simulate(params, varying=varying, **kw)
     seconds = time.perf_counter() - t0
     result = {
         "runs": n, "steps": n * steps, "seconds": seconds, "steps_per_s": n * steps / seconds,
-        "compile_s": max(0.0, first - seconds), "dtype": args.dtype, "method": args.method,
+        "compile_s": compile_s, "dtype": args.dtype, "method": args.method,
         "devices": n_dev, "backend": jax.default_backend(),
         "diverged_fraction": float(np.mean(out["diverged"])),
     }
-    if args.json:
-        print(json.dumps(result))
-    else:
-        for k, v in result.items():
-            print(f"{k:18s} {v}")
+    _emit(result, args.json)
     return 0
 
 
@@ -149,11 +160,7 @@ def cmd_bounds(args) -> int:
         adm = bounds.admissible(u, ea, b, a, zmax, variant=args.variant)
         out = {"admissible": bool(adm.admissible), "eta_min": _jsonable(adm.eta_min),
                "eta_max": _jsonable(adm.eta_max)}
-    if args.json:
-        print(json.dumps(out))
-    else:
-        for k, v in out.items():
-            print(f"{k:12s} {v}")
+    _emit(out, args.json)
     return 0
 
 
@@ -193,14 +200,9 @@ def cmd_run(args) -> int:
     except ConfigError as exc:
         raise CliError(str(exc)) from None
     use_cpu_devices(args.devices)
-    executor = None
-    if args.scheduler or args.workers:
-        from .distributed import dask_executor
-
-        executor = dask_executor(scheduler=args.scheduler, n_workers=args.workers)
     t0 = time.perf_counter()
     try:
-        out = run_experiment(exp, force=args.force, progress=not args.no_progress, executor=executor)
+        out = run_experiment(exp, force=args.force, progress=not args.no_progress)
     except RunError as exc:
         raise CliError(str(exc)) from None
     dt = time.perf_counter() - t0
@@ -353,8 +355,6 @@ def build_parser() -> argparse.ArgumentParser:
     rn.add_argument("--no-progress", action="store_true")
     rn.add_argument("--no-figure", action="store_true")
     rn.add_argument("--devices", type=int, default=None, help="CPU devices to shard over (default: all cores)")
-    rn.add_argument("--scheduler", help="Dask scheduler address tcp://HOST:PORT (chunks become tasks)")
-    rn.add_argument("--workers", type=int, help="start a local Dask cluster with N worker processes")
     rn.set_defaults(func=cmd_run)
 
     q = sub.add_parser("query", help="SQL over a dataset (DuckDB; the table is named runs)")
