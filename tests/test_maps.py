@@ -73,9 +73,6 @@ def test_evaluate_uses_each_runs_own_point():
     assert 5.2 < float(bounds.min_admissible_u_switch_v(2.0, 0.035, 0.5, 50.5)) < 5.6
 
 
-QUICK_FIG9 = None
-
-
 def reduced(name: str, horizon: float = 600.0) -> str:
     text = (REPO / "experiments" / f"{name}.toml").read_text()
     text = re.sub(r"u_switch_v = \{ linspace = \[0.5, 14.8, 144\] \}", "u_switch_v = { linspace = [1.0, 14.0, 6] }", text)

@@ -7,7 +7,6 @@ validation runs over the whole design before any simulation starts.
 from __future__ import annotations
 
 import hashlib
-import math
 import re
 import tomllib
 from dataclasses import dataclass
@@ -301,6 +300,3 @@ def load(path: str | Path, output: str | Path | None = None) -> Experiment:
         raise ConfigError(f"cannot read experiment file {str(p)!r}: {exc.strerror}") from None
     return parse(text, str(p), output)
 
-
-def _finite(x: float) -> bool:
-    return math.isfinite(x)
