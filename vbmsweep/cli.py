@@ -59,8 +59,11 @@ def cmd_simulate(args) -> int:
     params, static = make_params(values)
     merged = {**{k: s.default for k, s in PARAMETERS.items()}, **values}
     n = n_periods(merged["horizon_s"], merged["ts_s"])
+    from .controllers import for_batch
+
     metrics, traj = simulate_trajectory(params, n_periods=n, substeps=static["substeps"],
-                                        method=args.method, dtype=args.dtype)
+                                        method=args.method, dtype=args.dtype,
+                                        controller=for_batch([merged["controller_id"]]))
     if args.csv:
         import pandas as pd
 

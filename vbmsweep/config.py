@@ -22,7 +22,7 @@ TOP_KEYS = {"name", "description", "seed", "horizon_s", "ts_s", "method", "dtype
             "chunk_size", "output", "controller", "base", "design", "monte_carlo", "scenarios"}
 METHODS = ("exact", "rk4")
 DTYPES = ("float64", "float32")
-CONTROLLER_NAMES = ("vsc",)
+CONTROLLER_NAMES = ("vsc", "pid")
 MAX_RUNS = 100_000_000
 BYTES_PER_RUN_IN_FLIGHT = 4096  # parameters, carry and outputs of one run, measured with margin
 MAX_MAX_PERIODS = 1 << 31
@@ -238,6 +238,12 @@ def parse(text: str, source: str = "<string>", output: str | Path | None = None)
     if overlap:
         raise ConfigError(f"design.axes.{sorted(overlap)[0]}: also set by a scenario or monte_carlo; set it in one place")
 
+    from .controllers import CONTROLLER_IDS
+
+    if "controller" in doc:
+        if "controller_id" in base and base["controller_id"] != CONTROLLER_IDS[controller]:
+            raise ConfigError("controller and base.controller_id disagree; set one of them")
+        base["controller_id"] = float(CONTROLLER_IDS[controller])
     full_base = {**defaults(), **base}
     full_base.pop("substeps")
     design = Design(base=full_base, kind=kind, axes=axes, n_points_requested=n_req, scenarios=tuple(scenarios),

@@ -68,4 +68,55 @@ def _vsc_step(obs: Observation, state, p: RunParams):
 VSC = Controller("vsc", _vsc_init, _vsc_step)
 """The variable-structure controller of the paper (§3, Table 1); memoryless."""
 
-CONTROLLERS = {VSC.name: VSC}
+
+def pid_voltage(obs: Observation, integral_m_s, p: RunParams):
+    """PID-based baseline: ``(U, integral')``.
+
+    ``U_raw = -(kp E + ki int E dt + kd dE/dt + kf F_net)`` with dE/dt = -V (derivative on the
+    measurement, no kick on reference steps) and the sign of Table 1 (E > 0 needs U < 0 to sink;
+    kf > 0 is the F_net-feedback variant).  U is saturated at the battery voltage; the integrator
+    is frozen while saturated in the direction of the error (conditional-integration anti-windup)
+    and inside the dead band.  The brake is engaged (U = 0) while |U| < pid_u_min_v or |E| < a."""
+    e = obs.e_m
+    raw = -(p.pid_kp * e + p.pid_ki * integral_m_s + p.pid_kd * (-obs.v_mps) + p.pid_kf * obs.f_net_n)
+    u_sat = jnp.clip(raw, -p.battery_v, p.battery_v)
+    saturated_same_way = (raw != u_sat) & (jnp.sign(raw) == -jnp.sign(e))
+    in_band = jnp.abs(e) < p.a_m
+    integral_next = jnp.where(saturated_same_way | in_band, integral_m_s, integral_m_s + e * p.ts_s)
+    brake = (jnp.abs(u_sat) < p.pid_u_min_v) | in_band
+    return jnp.where(brake, jnp.zeros_like(u_sat), u_sat), integral_next
+
+
+def _pid_init(p: RunParams):
+    return jnp.zeros_like(p.K2)
+
+
+def _pid_step(obs: Observation, integral, p: RunParams):
+    return pid_voltage(obs, integral, p)
+
+
+PID = Controller("pid", _pid_init, _pid_step)
+"""PID-based baseline (with optional F_net feedback through ``pid_kf``)."""
+
+
+def _switch_step(obs: Observation, integral, p: RunParams):
+    u_pid, integral_next = pid_voltage(obs, integral, p)
+    use_pid = p.controller_id > 0.5
+    return jnp.where(use_pid, u_pid, vsc_voltage(obs, p)), jnp.where(use_pid, integral_next, integral)
+
+
+SWITCH = Controller("switch", _pid_init, _switch_step)
+"""Both laws, chosen per run by the traced ``controller_id`` (0 VSC, 1 PID): a sweep axis."""
+
+CONTROLLERS = {VSC.name: VSC, PID.name: PID, SWITCH.name: SWITCH}
+CONTROLLER_IDS = {"vsc": 0, "pid": 1}
+
+
+def for_batch(controller_id) -> Controller:
+    """The cheapest controller that serves a batch's ``controller_id`` values."""
+    import numpy as np
+
+    ids = np.unique(np.asarray(controller_id))
+    if ids.size == 1:
+        return VSC if ids[0] == 0 else PID
+    return SWITCH

@@ -153,10 +153,14 @@ def simulate_one(p: RunParams, cfg: SimConfig):
         live = (k < n_run) & ~mx.diverged(m)
         diverged_now = ((xn.z_m < 0) & (p.div_surface > 0.5)) | (xn.z_m > p.div_depth_m) | (
             jnp.abs(e_next) > p.div_error_m) | ~jnp.isfinite(xn.z_m)
+        # mean depth over the period (Z is smooth on the 0.1 s scale): power and hydraulic work
+        z_mid = 0.5 * (x.z_m + xn.z_m)
+        power = jnp.where(u != 0, mx.motor_power_w(u, z_mid, released, p), 0.0)
+        hydraulic = rho_g(p) * z_mid * jnp.abs(xn.f_vbm_n - x.f_vbm_n) / rho_g(p)  # p |dV|, dV = dF/(rho g)
         m_next = mx.update(
             m, live=live, ts_s=p.ts_s, u_prev_v=u_prev, u_v=u, e_sample_m=e, a_m=p.a_m,
             e_next_m=e_next, t_next_s=t_next, in_cycle_window=t_next >= cycle_from_s - 1e-9 * horizon,
-            diverged_now=diverged_now,
+            diverged_now=diverged_now, power_w=power, hydraulic_w=hydraulic,
         )
         x_keep = PlantState(*(jnp.where(live, a, b) for a, b in zip(xn, x)))
         cstate_keep = jax.tree.map(lambda a, b: jnp.where(live, a, b), cstate_next, cstate)

@@ -8,7 +8,17 @@ instants up to the end or divergence), ``cycle_amplitude_m`` (max |E| over the l
 horizon; for a run diverged before that window, |E| at divergence), ``alpha_errors_m`` (|E| at the
 first ``N_ALPHA`` instants where U returns to 0 from region 2 while |E| > a; NaN-padded),
 ``on_time_s``, ``brake_releases`` (changes of U from 0 to non-zero), ``switch_count`` (changes of
-U), ``volt_seconds`` (integral of |U| dt).
+U), ``volt_seconds`` (integral of |U| dt), ``energy_j`` (electrical energy drawn from the battery),
+``regen_j`` (energy the pressure pushes back into the driver, not counted in ``energy_j``),
+``hydraulic_work_j`` (integral of p |dV| = rho g Z |dV|).
+
+Energy model (an assumption, see RELATED.md): a DC motor consistent with the reduced model.  The
+piston speed K1 (U - (kz/ku) Z) means (kz/ku) Z is the voltage dropped across the winding by the
+pressure-load current, so while the piston moves the current is ``i = i0 sign(U) + (kz/ku) Z / R``
+and the power ``P = U i``.  A motor held against a volume stop is stalled: ``P = U^2 / R``.  With
+the brake on no power is drawn.  When sinking (U < 0) the pressure drives the motor and ``P`` can
+be negative (regeneration): the driver does not recover it, so ``energy_j`` integrates ``max(P, 0)``
+and ``regen_j`` reports ``max(-P, 0)``.
 """
 
 from __future__ import annotations
@@ -22,7 +32,7 @@ N_ALPHA = 8
 METRIC_NAMES = (
     "diverged", "diverged_at_s", "final_error_m", "max_abs_error_m", "rms_error_m",
     "cycle_amplitude_m", "alpha_errors_m", "on_time_s", "brake_releases", "switch_count",
-    "volt_seconds",
+    "volt_seconds", "energy_j", "regen_j", "hydraulic_work_j",
 )
 
 
@@ -37,6 +47,9 @@ class MetricsCarry(NamedTuple):
     brake_releases: Any
     switch_count: Any
     volt_seconds: Any
+    energy_j: Any
+    regen_j: Any
+    hydraulic_work_j: Any
 
 
 def init(e0_m) -> MetricsCarry:
@@ -47,12 +60,19 @@ def init(e0_m) -> MetricsCarry:
         diverged_at_s=z - 1.0,
         sum_e2=z, max_abs_e=jnp.abs(e0_m), cycle_max_abs_e=z,
         alpha=jnp.full(jnp.shape(e0_m) + (N_ALPHA,), jnp.nan, dtype=z.dtype), n_alpha=i,
-        on_time_s=z, brake_releases=i, switch_count=i, volt_seconds=z,
+        on_time_s=z, brake_releases=i, switch_count=i, volt_seconds=z, energy_j=z, regen_j=z,
+        hydraulic_work_j=z,
     )
 
 
+def motor_power_w(u_v, z_m, moving, p):
+    """Electrical power P = U i of the motor model [W] (module docstring); 0 with U = 0."""
+    i_moving = p.motor_i0_a * jnp.sign(u_v) + p.kz_ku * z_m / p.motor_r_ohm
+    return jnp.where(moving, u_v * i_moving, u_v * u_v / p.motor_r_ohm)
+
+
 def update(m: MetricsCarry, *, live, ts_s, u_prev_v, u_v, e_sample_m, a_m, e_next_m, t_next_s,
-           in_cycle_window, diverged_now) -> MetricsCarry:
+           in_cycle_window, diverged_now, power_w, hydraulic_w) -> MetricsCarry:
     """Fold one control period into the accumulator (nothing changes where ``live`` is False).
 
     ``e_sample_m`` is E at the period's sample instant (when U was decided), ``e_next_m`` E at its
@@ -74,6 +94,9 @@ def update(m: MetricsCarry, *, live, ts_s, u_prev_v, u_v, e_sample_m, a_m, e_nex
         brake_releases=m.brake_releases + (live & (u_prev_v == 0) & on).astype(jnp.int32),
         switch_count=m.switch_count + (live & (u_prev_v != u_v)).astype(jnp.int32),
         volt_seconds=m.volt_seconds + jnp.where(live, jnp.abs(u_v) * ts_s, 0.0),
+        energy_j=m.energy_j + jnp.where(live, jnp.maximum(power_w, 0.0) * ts_s, 0.0),
+        regen_j=m.regen_j + jnp.where(live, jnp.maximum(-power_w, 0.0) * ts_s, 0.0),
+        hydraulic_work_j=m.hydraulic_work_j + jnp.where(live, hydraulic_w, 0.0),
     )
 
 
@@ -100,4 +123,7 @@ def finalize(m: MetricsCarry, final_e_m, horizon_s, ts_s) -> dict[str, Any]:
         "brake_releases": m.brake_releases,
         "switch_count": m.switch_count,
         "volt_seconds": m.volt_seconds,
+        "energy_j": m.energy_j,
+        "regen_j": m.regen_j,
+        "hydraulic_work_j": m.hydraulic_work_j,
     }

@@ -95,6 +95,16 @@ _SPECS = [
     ParamSpec("vbm_volume_m3", 350e-6, 0.0, 1.0, "m^3",
               "VBM volume stroke each way about neutral (force limit rho*g*vbm_volume_m3)", lo_open=True),
     ParamSpec("battery_v", BATTERY_V, 0.0, 1000.0, "V", "battery voltage: |U| limit", lo_open=True),
+    # DC-motor energy model (assumption, RELATED.md): i = i0*sign(U) + (kz/ku)*Z/R while moving
+    ParamSpec("motor_r_ohm", 2.0, 0.0, 100.0, "ohm", "motor winding resistance R (energy model)", lo_open=True),
+    ParamSpec("motor_i0_a", 0.5, 0.0, 10.0, "A", "motor no-load current i0 (energy model)"),
+    # controller selection and PID-based baselines (sign: U = -(kp E + ki int E + kd dE/dt + kf F_net))
+    ParamSpec("controller_id", 0.0, 0.0, 1.0, "", "0: VSC (Table 1); 1: PID-based baseline", integer=True),
+    ParamSpec("pid_kp", 5.0, 0.0, 1000.0, "V/m", "PID proportional gain on E"),
+    ParamSpec("pid_ki", 0.0, 0.0, 1000.0, "V/(m s)", "PID integral gain on E (conditional-integration anti-windup)"),
+    ParamSpec("pid_kd", 50.0, 0.0, 1.0e5, "V s/m", "PID derivative gain on dE/dt = -V (derivative on measurement)"),
+    ParamSpec("pid_kf", 0.0, 0.0, 1.0e4, "V/N", "F_net feedback gain (0: plain PID; > 0: the F_net-feedback variant)"),
+    ParamSpec("pid_u_min_v", 1.0, 0.0, 14.8, "V", "PID brake threshold: brake on while |U| < this (or |E| < a)"),
     # divergence criteria (metrics 'diverged', 'diverged_at_s')
     ParamSpec("div_depth_m", 150.0, 0.0, 1.0e4, "m", "diverged when Z exceeds this depth", lo_open=True),
     ParamSpec("div_error_m", 50.0, 0.0, 1.0e4, "m", "diverged when |E| exceeds this", lo_open=True),
@@ -144,6 +154,14 @@ class RunParams(NamedTuple):
     g: Any
     vbm_volume_m3: Any
     battery_v: Any
+    motor_r_ohm: Any
+    motor_i0_a: Any
+    controller_id: Any
+    pid_kp: Any
+    pid_ki: Any
+    pid_kd: Any
+    pid_kf: Any
+    pid_u_min_v: Any
     div_depth_m: Any
     div_error_m: Any
     div_surface: Any

@@ -67,8 +67,13 @@ def plot_run(traj, values: dict[str, Any], metrics: dict[str, Any], path: str) -
     ax_p.set_title("phase plane (regions of Table 1)", fontsize=10)
     ax_p.legend(loc="lower right", fontsize=8)
     verdict = "DIVERGED at %.0f s" % metrics["diverged_at_s"] if metrics["diverged"] else "not diverged"
+    if float(values.get("controller_id", 0)) > 0.5:
+        law = (f"PID run (kp {float(values['pid_kp']):g}, ki {float(values['pid_ki']):g}, kd {float(values['pid_kd']):g}, "
+               f"kf {float(values['pid_kf']):g}, brake below {float(values['pid_u_min_v']):g} V)")
+    else:
+        law = f"VSC run: U_switch = {float(values['u_switch_v']):g} V"
     fig.suptitle(
-        f"VSC run: U_switch = {float(values['u_switch_v']):g} V, a = {a:g} m, b = {b:g} N, Z_ref = {zr:g} m, "
+        f"{law}, a = {a:g} m, b = {b:g} N, Z_ref = {zr:g} m, "
         f"E0 = {float(values['e0_m']):g} m — {verdict}, cycle amplitude {float(metrics['cycle_amplitude_m']):.3f} m",
         fontsize=10,
     )

@@ -10,7 +10,7 @@ import numpy as np
 
 from . import store
 from .config import Experiment
-from .controllers import CONTROLLERS
+from .controllers import CONTROLLER_IDS, SWITCH, for_batch
 from .disturbances import DisturbanceTerms
 from .metrics import METRIC_NAMES
 from .params import N_STEPS_MAX, RunParams, make_params, n_periods, params_to_columns
@@ -47,6 +47,13 @@ def _terms(exp: Experiment) -> DisturbanceTerms:
     )
 
 
+def _controller(exp: Experiment):
+    """One controller for the whole design (the same compiled program for every chunk)."""
+    if "controller_id" in exp.design.varying_names():
+        return SWITCH
+    return for_batch([exp.design.base.get("controller_id", CONTROLLER_IDS[exp.controller])])
+
+
 def n_chunks(exp: Experiment) -> int:
     return -(-len(exp) // exp.chunk_size)
 
@@ -67,7 +74,7 @@ def simulate_chunk(exp: Experiment, index: int, varying: RunParams | None = None
     params, _ = make_params({k: np.broadcast_to(np.asarray(v, float), (n,)) for k, v in values.items()})
     steps = int(np.max(np.round(np.asarray(params.horizon_s) / np.asarray(params.ts_s))))
     out = simulate(params, n_periods=max(1, steps), substeps=exp.substeps, method=exp.method,
-                   controller=CONTROLLERS[exp.controller], dtype=exp.dtype, chunk_size=exp.chunk_size,
+                   controller=_controller(exp), dtype=exp.dtype, chunk_size=exp.chunk_size,
                    terms=terms or _terms(exp), varying=varying or _varying_mask(exp))
     cols: dict[str, np.ndarray] = {k: rows[k] for k in ("run_id", "point", "scenario", "replicate")}
     cols.update(params_to_columns(params))
