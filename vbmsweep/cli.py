@@ -113,14 +113,18 @@ def cmd_bench(args) -> int:
     t0 = time.perf_counter()
     simulate(one_chunk, varying=varying, **kw)
     compile_s = max(0.0, first - (time.perf_counter() - t0))
-    t0 = time.perf_counter()
-    out = simulate(params, varying=varying, **kw)
-    seconds = time.perf_counter() - t0
+    times = []
+    for _ in range(max(1, args.repeat)):
+        t0 = time.perf_counter()
+        out = simulate(params, varying=varying, **kw)
+        times.append(time.perf_counter() - t0)
+    seconds = float(np.median(times))
     result = {
         "runs": n, "steps": n * steps, "seconds": seconds, "steps_per_s": n * steps / seconds,
         "compile_s": compile_s, "dtype": args.dtype, "method": args.method,
         "devices": n_dev, "backend": jax.default_backend(),
         "diverged_fraction": float(np.mean(out["diverged"])),
+        "repeats": len(times), "steps_per_s_min": n * steps / max(times), "steps_per_s_max": n * steps / min(times),
     }
     _emit(result, args.json)
     return 0
@@ -330,6 +334,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--chunk-size", dest="chunk_size", type=int, default=16384)
     b.add_argument("--devices", type=int, default=None, help="CPU devices to shard over (default: all cores)")
     b.add_argument("--seed", type=int, default=0)
+    b.add_argument("--repeat", type=int, default=3, help="timed repeats; seconds is their median")
     b.add_argument("--json", action="store_true")
     b.set_defaults(func=cmd_bench)
 

@@ -8,7 +8,8 @@ direction it would move is held for the period, and F is projected onto the stop
 step.  A run that leaves the envelope is frozen there (state and metrics stop changing), so a
 diverged run is a row of finite numbers, never an exception or a NaN.
 
-``simulate_one`` is one run; ``simulate_batch`` is ``jit(vmap(simulate_one))``; ``simulate``
+``_period`` is one control period of one run; ``simulate_local`` scans it, vmapped over a batch;
+``simulate_batch`` jits that (and splits the batch over devices with ``shard_map``); ``simulate``
 chunks any number of runs through it with one compilation per chunk shape.
 """
 
@@ -33,7 +34,7 @@ METHODS = ("rk4", "exact")
 DTYPES = ("float64", "float32")
 
 TRACE_COUNT = 0
-"""Number of times ``simulate_one`` has been traced (a test checks one trace per batch shape)."""
+"""Number of times the batched kernel has been traced (a test checks one trace per batch shape)."""
 
 
 @dataclass(frozen=True)
@@ -119,64 +120,107 @@ def _exact_period(x: PlantState, u, released, fd, mats) -> PlantState:
     return PlantState(*rows)
 
 
-def simulate_one(p: RunParams, cfg: SimConfig):
-    """Simulate one run (scalar leaves).  Returns ``(metrics_dict, trajectory_or_None)``."""
-    global TRACE_COUNT
-    TRACE_COUNT += 1
-    dtype = p.K2.dtype
-    n_run = jnp.round(p.horizon_s / p.ts_s).astype(jnp.int32)
-    horizon = n_run.astype(dtype) * p.ts_s
-    cycle_from_s = 0.75 * horizon
-    mats = None
-    if cfg.method == "exact":
-        mats = (exact_step_matrices(p, True, p.ts_s), exact_step_matrices(p, False, p.ts_s))
+def _step_matrices(p: RunParams, cfg: SimConfig):
+    """Exact per-period matrices of both modes (one run), or None for RK4."""
+    if cfg.method != "exact":
+        return None
+    return (exact_step_matrices(p, True, p.ts_s), exact_step_matrices(p, False, p.ts_s))
+
+
+def _init(p: RunParams, cfg: SimConfig):
+    """Carry at t = 0 for one run: (plant state, controller state, held U, metrics)."""
     x0 = initial_state(p, cfg.terms)
-    carry0 = (x0, cfg.controller.init(p), jnp.zeros_like(p.K2), mx.init(p.e0_m))
+    return (x0, cfg.controller.init(p), jnp.zeros_like(p.K2), mx.init(p.e0_m))
 
-    def period(carry, k):
-        x, cstate, u_prev, m = carry
-        t = k.astype(dtype) * p.ts_s
-        fd = f_dist_n(t, p, cfg.terms)
-        f_net = net_force_n(x, fd, p)
-        e = p.z_ref_m - x.z_m
-        obs = Observation(t, x.z_m, x.v_mps, x.f_vbm_n, f_net, e)
-        u, cstate_next = cfg.controller.step(obs, cstate, p)
-        u = jnp.clip(u, -p.battery_v, p.battery_v).astype(dtype)
-        released = actuator_released(x, u, p)
-        if cfg.method == "rk4":
-            xn = _rk4_period(x, u, released, t, p, cfg)
-        else:
-            fd_mid = f_dist_n(t + 0.5 * p.ts_s, p, cfg.terms) if any(cfg.terms) else fd
-            xn = clip_to_stops(_exact_period(x, u, released, fd_mid, mats), p)
-        e_next = p.z_ref_m - xn.z_m
-        t_next = t + p.ts_s
-        live = (k < n_run) & ~mx.diverged(m)
-        diverged_now = ((xn.z_m < 0) & (p.div_surface > 0.5)) | (xn.z_m > p.div_depth_m) | (
-            jnp.abs(e_next) > p.div_error_m) | ~jnp.isfinite(xn.z_m)
-        # mean depth over the period (Z is smooth on the 0.1 s scale): power and hydraulic work
-        z_mid = 0.5 * (x.z_m + xn.z_m)
-        power = jnp.where(u != 0, mx.motor_power_w(u, z_mid, released, p), 0.0)
-        hydraulic = rho_g(p) * z_mid * jnp.abs(xn.f_vbm_n - x.f_vbm_n) / rho_g(p)  # p |dV|, dV = dF/(rho g)
-        m_next = mx.update(
-            m, live=live, ts_s=p.ts_s, u_prev_v=u_prev, u_v=u, e_sample_m=e, a_m=p.a_m,
-            e_next_m=e_next, t_next_s=t_next, in_cycle_window=t_next >= cycle_from_s - 1e-9 * horizon,
-            diverged_now=diverged_now, power_w=power, hydraulic_w=hydraulic,
-        )
-        x_keep = PlantState(*(jnp.where(live, a, b) for a, b in zip(xn, x)))
-        cstate_keep = jax.tree.map(lambda a, b: jnp.where(live, a, b), cstate_next, cstate)
-        u_keep = jnp.where(live, u, u_prev)
-        out = Trajectory(t, x.z_m, x.v_mps, x.f_vbm_n, fd, f_net, u, e) if cfg.record else None
-        return (x_keep, cstate_keep, u_keep, m_next), out
 
-    ks = jnp.arange(cfg.n_periods, dtype=jnp.int32)
-    (xf, _, uf, mf), traj = lax.scan(period, carry0, ks)
+def _n_run(p: RunParams):
+    n_run = jnp.round(p.horizon_s / p.ts_s).astype(jnp.int32)
+    return n_run, n_run.astype(p.K2.dtype) * p.ts_s
+
+
+def _period(carry, k, p: RunParams, mats, cfg: SimConfig):
+    """One control period of one run: ``(carry', alpha_event, |E| at the sample, record)``."""
+    x, cstate, u_prev, m = carry
+    dtype = p.K2.dtype
+    n_run, horizon = _n_run(p)
+    t = k.astype(dtype) * p.ts_s
+    fd = f_dist_n(t, p, cfg.terms)
+    f_net = net_force_n(x, fd, p)
+    e = p.z_ref_m - x.z_m
+    obs = Observation(t, x.z_m, x.v_mps, x.f_vbm_n, f_net, e)
+    u, cstate_next = cfg.controller.step(obs, cstate, p)
+    u = jnp.clip(u, -p.battery_v, p.battery_v).astype(dtype)
+    released = actuator_released(x, u, p)
+    if cfg.method == "rk4":
+        xn = _rk4_period(x, u, released, t, p, cfg)
+    else:
+        fd_mid = f_dist_n(t + 0.5 * p.ts_s, p, cfg.terms) if any(cfg.terms) else fd
+        xn = clip_to_stops(_exact_period(x, u, released, fd_mid, mats), p)
+    e_next = p.z_ref_m - xn.z_m
+    t_next = t + p.ts_s
+    live = (k < n_run) & ~mx.diverged(m)
+    diverged_now = ((xn.z_m < 0) & (p.div_surface > 0.5)) | (xn.z_m > p.div_depth_m) | (
+        jnp.abs(e_next) > p.div_error_m) | ~jnp.isfinite(xn.z_m)
+    # mean depth over the period (Z is smooth on the 0.1 s scale): power and hydraulic work
+    z_mid = 0.5 * (x.z_m + xn.z_m)
+    power = jnp.where(u != 0, mx.motor_power_w(u, z_mid, released, p), 0.0)
+    hydraulic = z_mid * jnp.abs(xn.f_vbm_n - x.f_vbm_n)  # p |dV| = rho g Z |dF| / (rho g)
+    m_next, alpha_event = mx.update(
+        m, live=live, ts_s=p.ts_s, u_prev_v=u_prev, u_v=u, e_sample_m=e, a_m=p.a_m,
+        e_next_m=e_next, t_next_s=t_next, in_cycle_window=t_next >= 0.75 * horizon - 1e-9 * horizon,
+        diverged_now=diverged_now, power_w=power, hydraulic_w=hydraulic,
+    )
+    x_keep = PlantState(*(jnp.where(live, a, b) for a, b in zip(xn, x)))
+    cstate_keep = jax.tree.map(lambda a, b: jnp.where(live, a, b), cstate_next, cstate)
+    u_keep = jnp.where(live, u, u_prev)
+    out = Trajectory(t, x.z_m, x.v_mps, x.f_vbm_n, fd, f_net, u, e) if cfg.record else None
+    return (x_keep, cstate_keep, u_keep, m_next), alpha_event, jnp.abs(e), out
+
+
+def _finalize(carry, p: RunParams, cfg: SimConfig):
+    xf, _, uf, mf = carry
+    n_run, horizon = _n_run(p)
     final_e = p.z_ref_m - xf.z_m
     metrics = mx.finalize(mf, final_e, horizon, p.ts_s)
+    last = None
     if cfg.record:
-        tf = jnp.minimum(n_run, cfg.n_periods).astype(dtype) * p.ts_s
+        tf = jnp.minimum(n_run, cfg.n_periods).astype(p.K2.dtype) * p.ts_s
         fdf = f_dist_n(tf, p, cfg.terms)
         last = Trajectory(tf, xf.z_m, xf.v_mps, xf.f_vbm_n, fdf, net_force_n(xf, fdf, p), uf, final_e)
-        traj = Trajectory(*(jnp.concatenate([a, jnp.reshape(b, (1,))]) for a, b in zip(traj, last)))
+    return metrics, last
+
+
+_PLANT_FIELDS = ("ts_s", "A_m2", "K1", "K2", "kz_ku", "T2_s", "psi", "rho", "g")
+
+
+def simulate_local(p: RunParams, cfg: SimConfig, axes: RunParams, n: int):
+    """A batch of ``n`` runs on one device: ``lax.scan`` over periods of a ``vmap`` over runs.
+
+    Leaves whose ``axes`` entry is 0 vary per run, the others are shared constants.  The time loop
+    runs at batch level so that the alpha buffer is written (``lax.cond``) only on steps where some
+    run of this batch has an alpha event.  Returns ``(metrics, trajectory_or_None)``."""
+    global TRACE_COUNT
+    TRACE_COUNT += 1
+    mats_axes = 0 if any(getattr(axes, f) == 0 for f in _PLANT_FIELDS) else None
+    mats = None
+    if cfg.method == "exact":
+        mats = jax.vmap(_step_matrices, in_axes=(axes, None), out_axes=mats_axes, axis_size=n)(p, cfg)
+    carry0 = jax.vmap(_init, in_axes=(axes, None), axis_size=n)(p, cfg)
+    period = jax.vmap(_period, in_axes=(0, None, axes, mats_axes, None), axis_size=n)
+
+    def body(carry, k):
+        carry, event, abs_e, out = period(carry, k, p, mats, cfg)
+        m = carry[3]
+        event = event & (m.n_alpha < mx.N_ALPHA)
+        alpha, n_alpha = lax.cond(jnp.any(event), lambda a: mx.record_alpha(*a, event, abs_e), lambda a: a,
+                                  (m.alpha, m.n_alpha))
+        return (*carry[:3], m._replace(alpha=alpha, n_alpha=n_alpha)), out
+
+    ks = jnp.arange(cfg.n_periods, dtype=jnp.int32)
+    carry_f, traj = lax.scan(body, carry0, ks)
+    metrics, last = jax.vmap(_finalize, in_axes=(0, axes, None), axis_size=n)(carry_f, p, cfg)
+    if cfg.record:  # scan stacks time first: (T, N) -> (N, T + 1) with the final state appended
+        traj = Trajectory(*(jnp.concatenate([a.T, b[:, None]], axis=1) for a, b in zip(traj, last)))
     return metrics, traj
 
 
@@ -188,23 +232,34 @@ _RUN_RANK = tuple(1 if f in ("step_times_s", "step_n") else 0 for f in RunParams
 
 
 @functools.lru_cache(maxsize=None)
-def _batched(in_axes: RunParams, axis_size: int):
+def _batched(in_axes: RunParams, axis_size: int, cfg: SimConfig, mesh):
     opts = _CPU_COMPILER_OPTIONS if jax.default_backend() == "cpu" else None
-    return jax.jit(jax.vmap(simulate_one, in_axes=(in_axes, None), axis_size=axis_size), static_argnums=1,
-                   compiler_options=opts)
+    if mesh is None:
+        fn = functools.partial(simulate_local, cfg=cfg, axes=in_axes, n=axis_size)
+    else:
+        from jax.sharding import PartitionSpec
+
+        n_dev = mesh.devices.size
+        specs = RunParams(*(PartitionSpec("runs") if a == 0 else PartitionSpec() for a in in_axes))
+        fn = jax.shard_map(functools.partial(simulate_local, cfg=cfg, axes=in_axes, n=axis_size // n_dev),
+                           mesh=mesh, in_specs=(specs,), out_specs=PartitionSpec("runs"), check_vma=False)
+    return jax.jit(fn, compiler_options=opts)
 
 
-def simulate_batch(p: RunParams, cfg: SimConfig, n_runs: int | None = None):
-    """``jit(vmap(simulate_one))`` over a batch: leaves with a leading axis N vary per run, 0-d
-    leaves are shared by the whole batch (they enter the loop as constants, which is faster).
-    One compilation per (shapes, which leaves vary, ``cfg``)."""
+def simulate_batch(p: RunParams, cfg: SimConfig, n_runs: int | None = None, mesh=None):
+    """The batched engine: leaves with a leading axis N vary per run, the others (0-d, or the
+    per-run rank) are shared by the whole batch and enter the loop as constants.  With a ``mesh``
+    (see :func:`batch_sharding`) the batch is split over its devices with ``shard_map``, one local
+    batch per device.  One compilation per (shapes, which leaves vary, ``cfg``, mesh)."""
     axes = RunParams(*(0 if jnp.ndim(x) > _RUN_RANK[i] else None for i, x in enumerate(p)))
     sizes = {int(jnp.shape(x)[0]) for x, a in zip(p, axes) if a == 0}
     if n_runs is None:
         if len(sizes) != 1:
             raise ValueError("simulate_batch: pass n_runs when no leaf is batched")
         n_runs = sizes.pop()
-    return _batched(axes, int(n_runs))(p, cfg)
+    if mesh is not None and not any(a == 0 for a in axes):
+        mesh = None  # nothing to split
+    return _batched(axes, int(n_runs), cfg, mesh)(p)
 
 
 def varying_leaves(p: RunParams) -> RunParams:
@@ -275,7 +330,8 @@ def simulate(p: RunParams, *, n_periods: int, substeps: int = 1, method: str = "
         stop = min(n, start + size)
         idx = np.arange(start, start + size).clip(max=n - 1)  # pad by repeating the last run
         chunk = RunParams(*(np.asarray(x)[idx] for x in p))
-        out, _ = simulate_batch(as_device_params(chunk, dtype, varying, sharding), cfg, size)
+        mesh = None if sharding is None else sharding.mesh
+        out, _ = simulate_batch(as_device_params(chunk, dtype, varying, sharding), cfg, size, mesh)
         parts.append({k: np.asarray(out[k])[: stop - start] for k in mx.METRIC_NAMES})
     return {k: np.concatenate([q[k] for q in parts]) for k in mx.METRIC_NAMES}
 

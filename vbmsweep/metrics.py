@@ -76,11 +76,11 @@ def update(m: MetricsCarry, *, live, ts_s, u_prev_v, u_v, e_sample_m, a_m, e_nex
     """Fold one control period into the accumulator (nothing changes where ``live`` is False).
 
     ``e_sample_m`` is E at the period's sample instant (when U was decided), ``e_next_m`` E at its
-    end; ``diverged_now`` says the end state left the envelope."""
+    end; ``diverged_now`` says the end state left the envelope.  Returns ``(m, alpha_event)``: the
+    alpha buffer is left to :func:`record_alpha`, which the integrator calls only on steps where
+    some run of the batch has an alpha event (writing it every step costs ~30 % of the loop)."""
     abs_next = jnp.abs(e_next_m)
     alpha_event = live & (u_prev_v != 0) & (u_v == 0) & (jnp.abs(e_sample_m) > a_m)
-    slot = jnp.arange(N_ALPHA, dtype=jnp.int32)
-    write = alpha_event[..., None] & (slot == m.n_alpha[..., None])
     on = (u_v != 0)
     return MetricsCarry(
         diverged_at_s=jnp.where(live & diverged_now, t_next_s, m.diverged_at_s),
@@ -88,8 +88,8 @@ def update(m: MetricsCarry, *, live, ts_s, u_prev_v, u_v, e_sample_m, a_m, e_nex
         max_abs_e=jnp.where(live, jnp.maximum(m.max_abs_e, abs_next), m.max_abs_e),
         cycle_max_abs_e=jnp.where(live & in_cycle_window, jnp.maximum(m.cycle_max_abs_e, abs_next),
                                   m.cycle_max_abs_e),
-        alpha=jnp.where(write, jnp.abs(e_sample_m)[..., None], m.alpha),
-        n_alpha=m.n_alpha + alpha_event.astype(jnp.int32),
+        alpha=m.alpha,
+        n_alpha=m.n_alpha,
         on_time_s=m.on_time_s + jnp.where(live & on, ts_s, 0.0),
         brake_releases=m.brake_releases + (live & (u_prev_v == 0) & on).astype(jnp.int32),
         switch_count=m.switch_count + (live & (u_prev_v != u_v)).astype(jnp.int32),
@@ -97,7 +97,17 @@ def update(m: MetricsCarry, *, live, ts_s, u_prev_v, u_v, e_sample_m, a_m, e_nex
         energy_j=m.energy_j + jnp.where(live, jnp.maximum(power_w, 0.0) * ts_s, 0.0),
         regen_j=m.regen_j + jnp.where(live, jnp.maximum(-power_w, 0.0) * ts_s, 0.0),
         hydraulic_work_j=m.hydraulic_work_j + jnp.where(live, hydraulic_w, 0.0),
-    )
+    ), alpha_event
+
+
+def record_alpha(alpha, n_alpha, event, abs_e_m):
+    """Write |E| into the next free alpha slot of each run with an event (batch arrays:
+    ``alpha`` (N, N_ALPHA), the others (N,)); returns ``(alpha, n_alpha)``."""
+    n = alpha.shape[0]
+    # one scattered value per run (dropped where there is no event) instead of a select over all slots
+    idx = jnp.where(event, jnp.arange(n, dtype=jnp.int32) * N_ALPHA + n_alpha, n * N_ALPHA)
+    flat = alpha.reshape(-1).at[idx].set(abs_e_m.astype(alpha.dtype), mode="drop")
+    return flat.reshape(n, N_ALPHA), n_alpha + event.astype(jnp.int32)
 
 
 def diverged(m: MetricsCarry):
