@@ -98,3 +98,42 @@ def test_controller_is_a_sweep_axis():
                              controller=PID if cid else None)
         assert both["energy_j"][i] == pytest.approx(single["energy_j"], rel=1e-12)
         assert both["switch_count"][i] == single["switch_count"]
+
+
+def test_pareto_front():
+    from vbmsweep.energy import pareto_front
+
+    rms = np.array([1.0, 0.5, 0.8, 2.0, 0.5, 3.0])
+    en = np.array([10.0, 50.0, 20.0, 5.0, 60.0, 6.0])
+    assert list(pareto_front(rms, en)) == [1, 2, 0, 3]
+
+
+def test_energy_report_tunes_the_pid_per_condition(tmp_path):
+    import pandas as pd
+
+    from vbmsweep import store
+    from vbmsweep.energy import compare_conditions, report
+
+    def row(cond, cid, rms, energy, kf=0.0, u=14.0, div=False):
+        return dict(scenario=cond, controller_id=float(cid), u_switch_v=u, a_m=0.5, b_n=0.035, pid_kp=1.0,
+                    pid_ki=0.0, pid_kd=50.0, pid_kf=kf, pid_u_min_v=1.0, diverged=div, rms_error_m=rms,
+                    energy_j=energy, on_time_s=1.0, volt_seconds=1.0, brake_releases=1)
+
+    rows = [row("A", 0, 0.8, 100.0), row("A", 0, 0.7, 300.0, u=10.0),
+            row("A", 1, 0.9, 10.0),             # tracks worse than the VSC: infeasible
+            row("A", 1, 0.7, 125.0),            # feasible plain PID
+            row("A", 1, 0.8, 80.0, kf=30.0),    # feasible, lowest: the tuned PID
+            row("A", 1, 0.1, 1.0, div=True),    # diverged: excluded
+            row("B", 0, 0.5, 50.0), row("B", 1, 0.4, 200.0)]
+    df = pd.DataFrame(rows)
+    t = compare_conditions(df).set_index("condition")
+    assert t.loc["A", "pid_energy_j"] == 80.0 and t.loc["A", "pid_feasible"] == 2
+    assert t.loc["A", "ratio_vsc_over_pid"] == pytest.approx(100.0 / 80.0)
+    assert t.loc["A", "plain_pid_energy_j"] == 125.0
+    assert t.loc["B", "ratio_vsc_over_pid"] == pytest.approx(0.25)
+    cols = {k: np.array([r[k] for r in rows]) for k in rows[0]}
+    cols["run_id"] = np.arange(len(rows))
+    store.write_chunk(tmp_path, 0, cols, {})
+    md = report(tmp_path).read_text()
+    assert "mean VSC/PID energy ratio over the 2 conditions with a feasible PID: 0.75" in md  # (1.25 + 0.25)/2
+    assert "saves at least 22 % against the tuned PID: B" in md

@@ -302,6 +302,21 @@ def cmd_refine(args) -> int:
     return 0
 
 
+def cmd_energy_report(args) -> int:
+    from .energy import REFERENCE, report
+
+    ref = dict(REFERENCE)
+    for k, v in _where(args.reference).items():
+        if k not in ref:
+            raise CliError(f"--reference {k}: one of {', '.join(ref)}")
+        ref[k] = v
+    try:
+        print(report(args.dataset, args.out_dir, ref))
+    except (ValueError, FileNotFoundError) as exc:
+        raise CliError(str(exc)) from None
+    return 0
+
+
 def _add_thresholds(p) -> None:
     p.add_argument("--max-amplitude-m", type=float, default=5.0, help="bounded: cycle amplitude at most this [m]")
     p.add_argument("--band-factor", type=float, default=2.0, help="contracting is checked while |E(alpha)| > this * a")
@@ -402,6 +417,13 @@ def build_parser() -> argparse.ArgumentParser:
     rf.add_argument("--devices", type=int, default=None)
     _add_thresholds(rf)
     rf.set_defaults(func=cmd_refine)
+
+    er = sub.add_parser("energy-report", help="VSC against tuned PID baselines (needs both in one dataset)")
+    er.add_argument("dataset")
+    er.add_argument("--out-dir", help="default: DATASET/energy")
+    er.add_argument("--reference", action="append", metavar="NAME=VALUE",
+                    help="reference VSC setting (u_switch_v, a_m, b_n; default 14, 0.5, 0.035)")
+    er.set_defaults(func=cmd_energy_report)
     return ap
 
 

@@ -184,10 +184,27 @@ def parse(text: str, source: str = "<string>", output: str | Path | None = None)
         base[k] = _param_value(f"base.{k}", k, v)
 
     dsg = _table("design", doc.get("design", {}))
-    _unknown("design", dsg, {"kind", "n", "axes"})
+    _unknown("design", dsg, {"kind", "n", "axes", "blocks"})
     kind = _choice("design.kind", dsg.get("kind", "grid"), DESIGN_KINDS)
     axes_t = _table("design.axes", dsg.get("axes", {}))
     axes = tuple(_axis(k, v, kind) for k, v in axes_t.items())
+    blocks = ()
+    if "blocks" in dsg:
+        if kind != "grid" or axes:
+            raise ConfigError("design.blocks: a union of grids; use it with kind = \"grid\" and no design.axes")
+        bl = dsg["blocks"]
+        if not isinstance(bl, list) or not bl:
+            raise ConfigError("design.blocks: expected a non-empty array of tables [[design.blocks]]")
+        parsed = []
+        for i, b in enumerate(bl):
+            t = _table(f"design.blocks[{i}]", b)
+            _unknown(f"design.blocks[{i}]", t, {"name", "axes"})
+            at = _table(f"design.blocks[{i}].axes", t.get("axes", {}))
+            if not at:
+                raise ConfigError(f"design.blocks[{i}].axes: at least one axis (the design would be empty)")
+            parsed.append(tuple(_axis(k, v, "grid") for k, v in at.items()))
+        blocks = tuple(parsed)
+        axes = tuple({a.name: a for blk in blocks for a in blk}.values())
     n_req = 1
     if kind != "grid":
         if "n" not in dsg:
@@ -247,7 +264,7 @@ def parse(text: str, source: str = "<string>", output: str | Path | None = None)
     full_base = {**defaults(), **base}
     full_base.pop("substeps")
     design = Design(base=full_base, kind=kind, axes=axes, n_points_requested=n_req, scenarios=tuple(scenarios),
-                    replicates=replicates, mc_relative_std=rel, seed=seed)
+                    replicates=replicates, mc_relative_std=rel, seed=seed, blocks=blocks)
     n_runs = len(design)
     if n_runs > MAX_RUNS:
         raise ConfigError(f"the design has {n_runs} runs; at most {MAX_RUNS} per experiment")

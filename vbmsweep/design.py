@@ -50,6 +50,7 @@ class Design:
     replicates: int
     mc_relative_std: dict[str, float]
     seed: int
+    blocks: tuple[tuple[Axis, ...], ...] = ()  # a union of grids (each block's product, stacked)
 
     def __post_init__(self):
         object.__setattr__(self, "_points", _points(self))
@@ -68,6 +69,7 @@ class Design:
     def varying_names(self) -> set[str]:
         """Parameters that take more than one value over the whole design."""
         names = {a.name for a in self.axes} | set(self.mc_relative_std)
+        names |= {k for k, v in self.points.items() if np.unique(v).size > 1}
         keys = set().union(*(s.values for s in self.scenarios))
         for k in keys:
             vals = {s.values.get(k, self.base.get(k)) for s in self.scenarios}
@@ -127,13 +129,25 @@ def run_normal(seed: int, run_ids, stream: str) -> np.ndarray:
     return np.sqrt(-2.0 * np.log(u1)) * np.cos(2.0 * np.pi * u2)
 
 
+def _grid(axes: tuple[Axis, ...]) -> dict[str, np.ndarray]:
+    grid = list(itertools.product(*(a.values for a in axes)))
+    arr = np.array(grid, dtype=float).reshape(len(grid), len(axes))
+    return {a.name: arr[:, j].copy() for j, a in enumerate(axes)}
+
+
 def _points(d: Design) -> dict[str, np.ndarray]:
+    if d.blocks:
+        parts = [_grid(b) for b in d.blocks]
+        names = sorted({k for part in parts for k in part})
+        out = {}
+        for k in names:
+            out[k] = np.concatenate([part[k] if k in part else np.full(len(next(iter(part.values()))),
+                                                                        float(d.base[k])) for part in parts])
+        return out
     if not d.axes:
         return {}
     if d.kind == "grid":
-        grid = list(itertools.product(*(a.values for a in d.axes)))
-        arr = np.array(grid, dtype=float).reshape(len(grid), len(d.axes))
-        return {a.name: arr[:, j].copy() for j, a in enumerate(d.axes)}
+        return _grid(d.axes)
     n = d.n_points_requested
     dim = len(d.axes)
     rng = np.random.default_rng(np.random.SeedSequence([d.seed, 0]))

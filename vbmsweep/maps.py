@@ -116,13 +116,20 @@ def map_figure(dataset, x: str, y: str, out, facet: str | None = None, metric: s
     vmin, vmax = float(vals.min()), float(vals.max())
     if vmin == vmax:
         vmax = vmin + 1.0
+    norm = None
+    pos = vals[vals > 0]
+    if metric not in ("stable", "bounded", "contracting", "diverged") and len(pos) and vmin >= 0 and \
+            vmax / float(pos.min()) > 20:
+        from matplotlib.colors import LogNorm
+
+        norm = LogNorm(vmin=max(float(pos.min()), vmax * 1e-4), vmax=vmax)  # wide positive range: log scale
     im = None
     for ax, fv in zip(axes.ravel(), facets):
         sub = cl if fv is None else cl[cl[facet] == fv]
         grid = sub.assign(_m=sub[metric].astype(float)).groupby([y, x])["_m"].agg(
             {"any": "max", "all": "min"}.get(agg, agg)).unstack().reindex(index=ys, columns=xs)
-        im = ax.pcolormesh(_edges(xs), _edges(ys), grid.to_numpy(), cmap="viridis", vmin=vmin, vmax=vmax,
-                           shading="flat")
+        kw = {"norm": norm} if norm is not None else {"vmin": vmin, "vmax": vmax}
+        im = ax.pcolormesh(_edges(xs), _edges(ys), grid.to_numpy(), cmap="viridis", shading="flat", **kw)
         if metric == "stable" and grid.shape[0] > 1 and grid.shape[1] > 1:
             ax.contour(xs, ys, np.nan_to_num(grid.to_numpy(), nan=0.0), levels=[0.5], colors="r", linewidths=1.5)
         if x == "u_switch_v":
@@ -131,8 +138,11 @@ def map_figure(dataset, x: str, y: str, out, facet: str | None = None, metric: s
             # Z_max as in the report: the deepest of the reference and the start, plus a
             zmax = z_max_m if z_max_m is not None else float(sub["z_ref_m"].max()) + a + (
                 np.maximum(0.0, -ys) if y == "e0_m" else 0.0)
-            e = np.abs(ys) if y == "e0_m" else np.ones_like(ys, dtype=float)
+            e0_fixed = float(abs(sub["e0_m"].iloc[0])) if "e0_m" in sub and sub["e0_m"].nunique() == 1 else 1.0
+            e = np.abs(ys) if y == "e0_m" else np.full(len(ys), e0_fixed)
             keep = e > a if y == "e0_m" else np.ones_like(e, bool)
+            if y == "a_m":  # the bound depends on a itself
+                a = ys
             for v, ls in (("paper", "--"), ("consistent", ":")):
                 u = bounds.min_admissible_u_switch_v(np.where(keep, e, 1.0), b, a, zmax, variant=v)
                 ax.plot(np.where(keep & np.isfinite(u), u, np.nan), ys, color="w", ls=ls, lw=1.6,
