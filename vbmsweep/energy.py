@@ -45,6 +45,8 @@ def compare_conditions(df: pd.DataFrame, reference: dict[str, float] = REFERENCE
         ok = pid[pid["rms_error_m"] <= ref["rms_error_m"]]
         rec = {"condition": cond, "vsc_energy_j": ref["energy_j"], "vsc_rms_error_m": ref["rms_error_m"],
                "vsc_on_time_s": ref["on_time_s"], "pid_feasible": len(ok), "pid_total": len(pid)}
+        vsc_ok = vsc[~vsc["diverged"] & (vsc["rms_error_m"] <= ref["rms_error_m"])]
+        rec["vsc_best_energy_j"] = float(vsc_ok["energy_j"].min())
         plain = ok[ok["pid_kf"] == 0]
         rec["plain_pid_energy_j"] = float(plain["energy_j"].min()) if len(plain) else np.nan
         rec["ratio_vsc_over_plain_pid"] = (ref["energy_j"] / rec["plain_pid_energy_j"]
@@ -133,6 +135,9 @@ def report(dataset: str | Path, out_dir: str | Path | None = None, reference: di
               f"- against the tuned plain PID (no F_net feedback): mean ratio "
               f"{float(np.nanmean(table['ratio_vsc_over_plain_pid'])):.2f}; VSC saves at least 22 % in "
               f"{int(np.sum(table['ratio_vsc_over_plain_pid'] <= 1 - CLAIMED_SAVING))} of {len(table)} conditions",
+              f"- the VSC family's own best setting at the same tolerance: mean ratio (best VSC)/(tuned PID) "
+              f"{float(np.nanmean(table['vsc_best_energy_j'] / table['pid_energy_j'])):.2f}, "
+              f"(best VSC)/(tuned plain PID) {float(np.nanmean(table['vsc_best_energy_j'] / table['plain_pid_energy_j'])):.2f}",
               f"- tracking: the tightest PID of each condition reaches a median RMS error of "
               f"{np.nanmedian(table['pid_best_rms_error_m']):.3f} m against the reference VSC's "
               f"{np.nanmedian(table['vsc_rms_error_m']):.3f} m, at a median {np.nanmedian(table['pid_best_rms_energy_j']):.0f} J",
