@@ -17,7 +17,7 @@ def test_simulate_json_has_exactly_the_metric_names(capsys, tmp_path):
     assert len(out["alpha_errors_m"]) == 8
     assert png.stat().st_size > 10_000
     header = csv.read_text().splitlines()[0]
-    assert header == "t_s,z_m,v_mps,f_vbm_n,f_dist_n,f_net_n,u_v,e_m"
+    assert header == "t_s,z_m,v_mps,f_vbm_n,f_dist_n,f_net_n,u_v,e_m,z_meas_m,f_dist_hat_n,f_net_hat_n"
     assert len(csv.read_text().splitlines()) == 3002
 
 

@@ -63,7 +63,8 @@ def cmd_simulate(args) -> int:
 
     metrics, traj = simulate_trajectory(params, n_periods=n, substeps=static["substeps"],
                                         method=args.method, dtype=args.dtype,
-                                        controller=for_batch([merged["controller_id"]]))
+                                        controller=for_batch([merged["controller_id"]]),
+                                        observer=bool(static["use_observer"]))
     if args.csv:
         import pandas as pd
 

@@ -18,7 +18,7 @@ import numpy as np
 from .design import DESIGN_KINDS, Axis, Design, Scenario
 from .params import PARAMETERS, STATIC_NAMES, ParameterError, check_consistency, defaults
 
-TOP_KEYS = {"name", "description", "seed", "horizon_s", "ts_s", "method", "dtype", "substeps",
+TOP_KEYS = {"name", "description", "seed", "horizon_s", "ts_s", "method", "dtype", "substeps", "use_observer",
             "chunk_size", "output", "controller", "base", "design", "monte_carlo", "scenarios"}
 METHODS = ("exact", "rk4")
 DTYPES = ("float64", "float32")
@@ -42,6 +42,7 @@ class Experiment:
     method: str
     dtype: str
     substeps: int
+    use_observer: bool
     chunk_size: int
     output: Path
     controller: str
@@ -171,6 +172,9 @@ def parse(text: str, source: str = "<string>", output: str | Path | None = None)
     method = _choice("method", doc.get("method", "exact"), METHODS)
     dtype = _choice("dtype", doc.get("dtype", "float64"), DTYPES)
     substeps = _int("substeps", doc.get("substeps", 1), 1, 1000)
+    uo = doc.get("use_observer", False)
+    if not isinstance(uo, bool):
+        raise ConfigError(f"use_observer: expected true or false, got {uo!r}")
     chunk_size = _int("chunk_size", doc.get("chunk_size", 4096), 1, 4_000_000)
     controller = _choice("controller", doc.get("controller", "vsc"), CONTROLLER_NAMES)
 
@@ -263,6 +267,7 @@ def parse(text: str, source: str = "<string>", output: str | Path | None = None)
         base["controller_id"] = float(CONTROLLER_IDS[controller])
     full_base = {**defaults(), **base}
     full_base.pop("substeps")
+    full_base.pop("use_observer")
     design = Design(base=full_base, kind=kind, axes=axes, n_points_requested=n_req, scenarios=tuple(scenarios),
                     replicates=replicates, mc_relative_std=rel, seed=seed, blocks=blocks)
     n_runs = len(design)
@@ -274,7 +279,8 @@ def parse(text: str, source: str = "<string>", output: str | Path | None = None)
     if "output" in doc and not isinstance(doc["output"], str):
         raise ConfigError("output: expected a path string")
     return Experiment(name=name, description=description, text=text, sha256=hashlib.sha256(text.encode()).hexdigest(),
-                      seed=seed, method=method, dtype=dtype, substeps=substeps, chunk_size=chunk_size, output=out,
+                      seed=seed, method=method, dtype=dtype, substeps=substeps, use_observer=uo,
+                      chunk_size=chunk_size, output=out,
                       controller=controller, design=design)
 
 

@@ -25,6 +25,7 @@ import numpy as np
 from jax import lax
 
 from . import metrics as mx
+from . import observer as obsv
 from .controllers import VSC, Controller, Observation
 from .disturbances import DisturbanceTerms, f_dist_n
 from .model import (actuator_released, clip_to_stops, exact_step_matrices, net_force_n, rhs)
@@ -47,6 +48,9 @@ class SimConfig:
     controller: Controller = VSC
     terms: DisturbanceTerms = DisturbanceTerms()
     record: bool = False  # keep the trajectory (single runs and plots; not for sweeps)
+    observer: bool = False  # controller uses the disturbance observer's estimates
+    noise: bool = False  # depth-sensor noise present in the batch
+    quant: bool = False  # depth-sensor quantisation present in the batch
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -59,7 +63,8 @@ class SimConfig:
 
 class Trajectory(NamedTuple):
     """Per-sample record, each field shape ``(n_periods + 1,)`` (last row: the final state; its
-    ``u_v`` repeats the last held voltage)."""
+    ``u_v`` repeats the last held voltage).  ``z_meas_m`` is the depth sensor's reading and
+    ``f_dist_hat_n``/``f_net_hat_n`` what the controller used (the truth without an observer)."""
 
     t_s: Any
     z_m: Any
@@ -69,6 +74,9 @@ class Trajectory(NamedTuple):
     f_net_n: Any
     u_v: Any
     e_m: Any
+    z_meas_m: Any
+    f_dist_hat_n: Any
+    f_net_hat_n: Any
 
 
 def initial_state(p: RunParams, terms: DisturbanceTerms) -> PlantState:
@@ -121,16 +129,20 @@ def _exact_period(x: PlantState, u, released, fd, mats) -> PlantState:
 
 
 def _step_matrices(p: RunParams, cfg: SimConfig):
-    """Exact per-period matrices of both modes (one run), or None for RK4."""
-    if cfg.method != "exact":
-        return None
-    return (exact_step_matrices(p, True, p.ts_s), exact_step_matrices(p, False, p.ts_s))
+    """Loop invariants of one run: the exact per-period matrices of both modes (None for RK4), and
+    the observer's matrices and gain (None without observer)."""
+    mats = (exact_step_matrices(p, True, p.ts_s), exact_step_matrices(p, False, p.ts_s)) \
+        if cfg.method == "exact" else None
+    obs = (obsv.observer_mats(p), obsv.gain(p)) if cfg.observer else None
+    return mats, obs
 
 
 def _init(p: RunParams, cfg: SimConfig):
-    """Carry at t = 0 for one run: (plant state, controller state, held U, metrics)."""
+    """Carry at t = 0 for one run: (plant state, controller state, held U, metrics, observer's
+    prediction: at the start depth, at rest, F_dist unknown = 0)."""
     x0 = initial_state(p, cfg.terms)
-    return (x0, cfg.controller.init(p), jnp.zeros_like(p.K2), mx.init(p.e0_m))
+    pred = obsv.ObserverState(x0.z_m, jnp.zeros_like(x0.z_m), jnp.zeros_like(x0.z_m)) if cfg.observer else None
+    return (x0, cfg.controller.init(p), jnp.zeros_like(p.K2), mx.init(p.e0_m), pred)
 
 
 def _n_run(p: RunParams):
@@ -138,19 +150,28 @@ def _n_run(p: RunParams):
     return n_run, n_run.astype(p.K2.dtype) * p.ts_s
 
 
-def _period(carry, k, p: RunParams, mats, cfg: SimConfig):
+def _period(carry, k, p: RunParams, setup, cfg: SimConfig):
     """One control period of one run: ``(carry', alpha_event, |E| at the sample, record)``."""
-    x, cstate, u_prev, m = carry
+    x, cstate, u_prev, m, pred = carry
+    mats, obs_setup = setup
     dtype = p.K2.dtype
     n_run, horizon = _n_run(p)
     t = k.astype(dtype) * p.ts_s
     fd = f_dist_n(t, p, cfg.terms)
     f_net = net_force_n(x, fd, p)
+    y = obsv.measure_depth_m(x.z_m, k, p, cfg.noise, cfg.quant) if (cfg.noise or cfg.quant) else x.z_m
     e = p.z_ref_m - x.z_m
-    obs = Observation(t, x.z_m, x.v_mps, x.f_vbm_n, f_net, e)
+    e_seen = p.z_ref_m - y  # the controller's E comes from the depth sensor
+    if cfg.observer:
+        est = obsv.correct(pred, y, obs_setup[1])
+        f_net_seen, v_seen, fd_seen = obsv.net_force_hat_n(est, x.f_vbm_n, p), est.v_mps, est.f_dist_n
+    else:
+        est, f_net_seen, v_seen, fd_seen = None, f_net, x.v_mps, fd
+    obs = Observation(t, y, v_seen, x.f_vbm_n, f_net_seen, e_seen)
     u, cstate_next = cfg.controller.step(obs, cstate, p)
     u = jnp.clip(u, -p.battery_v, p.battery_v).astype(dtype)
     released = actuator_released(x, u, p)
+    pred_next = obsv.predict(est, x.f_vbm_n, u, released, p, obs_setup[0]) if cfg.observer else None
     if cfg.method == "rk4":
         xn = _rk4_period(x, u, released, t, p, cfg)
     else:
@@ -172,13 +193,14 @@ def _period(carry, k, p: RunParams, mats, cfg: SimConfig):
     )
     x_keep = PlantState(*(jnp.where(live, a, b) for a, b in zip(xn, x)))
     cstate_keep = jax.tree.map(lambda a, b: jnp.where(live, a, b), cstate_next, cstate)
+    pred_keep = jax.tree.map(lambda a, b: jnp.where(live, a, b), pred_next, pred)
     u_keep = jnp.where(live, u, u_prev)
-    out = Trajectory(t, x.z_m, x.v_mps, x.f_vbm_n, fd, f_net, u, e) if cfg.record else None
-    return (x_keep, cstate_keep, u_keep, m_next), alpha_event, jnp.abs(e), out
+    out = Trajectory(t, x.z_m, x.v_mps, x.f_vbm_n, fd, f_net, u, e, y, fd_seen, f_net_seen) if cfg.record else None
+    return (x_keep, cstate_keep, u_keep, m_next, pred_keep), alpha_event, jnp.abs(e), out
 
 
 def _finalize(carry, p: RunParams, cfg: SimConfig):
-    xf, _, uf, mf = carry
+    xf, _, uf, mf, _ = carry
     n_run, horizon = _n_run(p)
     final_e = p.z_ref_m - xf.z_m
     metrics = mx.finalize(mf, final_e, horizon, p.ts_s)
@@ -186,11 +208,13 @@ def _finalize(carry, p: RunParams, cfg: SimConfig):
     if cfg.record:
         tf = jnp.minimum(n_run, cfg.n_periods).astype(p.K2.dtype) * p.ts_s
         fdf = f_dist_n(tf, p, cfg.terms)
-        last = Trajectory(tf, xf.z_m, xf.v_mps, xf.f_vbm_n, fdf, net_force_n(xf, fdf, p), uf, final_e)
+        fnf = net_force_n(xf, fdf, p)
+        last = Trajectory(tf, xf.z_m, xf.v_mps, xf.f_vbm_n, fdf, fnf, uf, final_e, xf.z_m, fdf, fnf)
     return metrics, last
 
 
-_PLANT_FIELDS = ("ts_s", "A_m2", "K1", "K2", "kz_ku", "T2_s", "psi", "rho", "g")
+_PLANT_FIELDS = ("ts_s", "A_m2", "K1", "K2", "kz_ku", "T2_s", "psi", "rho", "g", "obs_p1_rad_s", "obs_p2_rad_s",
+                 "obs_p3_rad_s", "obs_psi_scale")
 
 
 def simulate_local(p: RunParams, cfg: SimConfig, axes: RunParams, n: int):
@@ -202,9 +226,7 @@ def simulate_local(p: RunParams, cfg: SimConfig, axes: RunParams, n: int):
     global TRACE_COUNT
     TRACE_COUNT += 1
     mats_axes = 0 if any(getattr(axes, f) == 0 for f in _PLANT_FIELDS) else None
-    mats = None
-    if cfg.method == "exact":
-        mats = jax.vmap(_step_matrices, in_axes=(axes, None), out_axes=mats_axes, axis_size=n)(p, cfg)
+    mats = jax.vmap(_step_matrices, in_axes=(axes, None), out_axes=mats_axes, axis_size=n)(p, cfg)
     carry0 = jax.vmap(_init, in_axes=(axes, None), axis_size=n)(p, cfg)
     period = jax.vmap(_period, in_axes=(0, None, axes, mats_axes, None), axis_size=n)
 
@@ -214,7 +236,7 @@ def simulate_local(p: RunParams, cfg: SimConfig, axes: RunParams, n: int):
         event = event & (m.n_alpha < mx.N_ALPHA)
         alpha, n_alpha = lax.cond(jnp.any(event), lambda a: mx.record_alpha(*a, event, abs_e), lambda a: a,
                                   (m.alpha, m.n_alpha))
-        return (*carry[:3], m._replace(alpha=alpha, n_alpha=n_alpha)), out
+        return (*carry[:3], m._replace(alpha=alpha, n_alpha=n_alpha), carry[4]), out
 
     ks = jnp.arange(cfg.n_periods, dtype=jnp.int32)
     carry_f, traj = lax.scan(body, carry0, ks)
@@ -307,10 +329,16 @@ def batch_sharding(n_devices: int | None = None):
     return NamedSharding(Mesh(np.array(devices), ("runs",)), PartitionSpec("runs"))
 
 
+def sensor_flags(p: RunParams) -> tuple[bool, bool]:
+    """(noise, quantisation) present anywhere in a numpy batch."""
+    return bool(np.any(np.asarray(p.depth_noise_m) > 0)), bool(np.any(np.asarray(p.depth_quant_m) > 0))
+
+
 def simulate(p: RunParams, *, n_periods: int, substeps: int = 1, method: str = "exact",
              controller: Controller = VSC, dtype: str = "float64", chunk_size: int = 16384,
              terms: DisturbanceTerms | None = None, varying: RunParams | None = None,
-             n_devices: int | None = None) -> dict[str, np.ndarray]:
+             n_devices: int | None = None, observer: bool = False,
+             sensor: tuple[bool, bool] | None = None) -> dict[str, np.ndarray]:
     """Metrics of every run of a (numpy) batch, computed ``chunk_size`` runs at a time.
 
     Memory is bounded by the chunk whatever the horizon (no trajectory is kept).  Every chunk is
@@ -323,8 +351,9 @@ def simulate(p: RunParams, *, n_periods: int, substeps: int = 1, method: str = "
     n_dev = 1 if sharding is None else len(sharding.device_set)
     size = max(1, min(int(chunk_size), n))
     size = -(-size // n_dev) * n_dev
+    noise, quant = sensor_flags(p) if sensor is None else sensor
     cfg = SimConfig(n_periods=int(n_periods), substeps=int(substeps), method=method,
-                    controller=controller, terms=terms)
+                    controller=controller, terms=terms, observer=bool(observer), noise=noise, quant=quant)
     parts: list[dict[str, np.ndarray]] = []
     for start in range(0, n, size):
         stop = min(n, start + size)
@@ -337,11 +366,13 @@ def simulate(p: RunParams, *, n_periods: int, substeps: int = 1, method: str = "
 
 
 def simulate_trajectory(p: RunParams, *, n_periods: int, substeps: int = 1, method: str = "exact",
-                        controller: Controller = VSC, dtype: str = "float64"):
+                        controller: Controller = VSC, dtype: str = "float64", observer: bool = False):
     """One run (scalar leaves) with its trajectory: ``(metrics, Trajectory)`` as numpy."""
     terms = DisturbanceTerms.of(p)
+    noise, quant = sensor_flags(p)
     cfg = SimConfig(n_periods=int(n_periods), substeps=int(substeps), method=method,
-                    controller=controller, terms=terms, record=True)
+                    controller=controller, terms=terms, record=True, observer=bool(observer), noise=noise,
+                    quant=quant)
     batch = RunParams(*(np.asarray(x)[None] for x in p))
     ones = RunParams(*(True for _ in p))
     out, traj = simulate_batch(as_device_params(batch, dtype, ones), cfg, 1)

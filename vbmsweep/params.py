@@ -82,6 +82,9 @@ _SPECS = [
     ParamSpec("ts_s", 0.1, 0.0, 60.0, "s", "controller sample period (zero-order hold)", lo_open=True),
     ParamSpec("substeps", 1, 1, 1000, "", "RK4 steps per control period", integer=True, static=True),
     ParamSpec("horizon_s", 3600.0, 0.0, 1.0e7, "s", "simulated time", lo_open=True),
+    ParamSpec("use_observer", 0, 0, 1, "",
+              "1: the controller uses the disturbance observer's F_net, V and a filtered depth; 0: exact state",
+              integer=True, static=True),
     # plant, Table 2
     ParamSpec("A_m2", 7.7e-3, 0.0, 1.0, "m^2", "piston area A", lo_open=True),
     ParamSpec("K1", 4.44e-4, 0.0, 1.0, "m s^-1 V^-1", "actuator velocity gain K1", lo_open=True),
@@ -105,6 +108,14 @@ _SPECS = [
     ParamSpec("pid_kd", 50.0, 0.0, 1.0e5, "V s/m", "PID derivative gain on dE/dt = -V (derivative on measurement)"),
     ParamSpec("pid_kf", 0.0, 0.0, 1.0e4, "V/N", "F_net feedback gain (0: plain PID; > 0: the F_net-feedback variant)"),
     ParamSpec("pid_u_min_v", 1.0, 0.0, 14.8, "V", "PID brake threshold: brake on while |U| < this (or |E| < a)"),
+    # disturbance observer (Luenberger on Z, V, F_dist; discrete poles exp(-p ts)) and depth sensor
+    ParamSpec("obs_p1_rad_s", 0.10, 0.0, 100.0, "rad/s", "observer pole 1 at s = -obs_p1_rad_s", lo_open=True),
+    ParamSpec("obs_p2_rad_s", 0.12, 0.0, 100.0, "rad/s", "observer pole 2 at s = -obs_p2_rad_s", lo_open=True),
+    ParamSpec("obs_p3_rad_s", 0.14, 0.0, 100.0, "rad/s", "observer pole 3 at s = -obs_p3_rad_s", lo_open=True),
+    ParamSpec("obs_psi_scale", 1.0, 0.0, 10.0, "", "observer's model psi / true psi (1: no mismatch)"),
+    ParamSpec("depth_quant_m", 0.0, 0.0, 1.0, "m", "depth sensor resolution (0: none; Bar30-class ~0.002 m)"),
+    ParamSpec("depth_noise_m", 0.0, 0.0, 1.0, "m", "depth sensor noise, 1 sigma (0: none)"),
+    ParamSpec("noise_seed", 0.0, 0.0, 2.0 ** 24, "", "sensor noise seed (sweeps derive one per run)", integer=True),
     # divergence criteria (metrics 'diverged', 'diverged_at_s')
     ParamSpec("div_depth_m", 150.0, 0.0, 1.0e4, "m", "diverged when Z exceeds this depth", lo_open=True),
     ParamSpec("div_error_m", 50.0, 0.0, 1.0e4, "m", "diverged when |E| exceeds this", lo_open=True),
@@ -162,6 +173,13 @@ class RunParams(NamedTuple):
     pid_kd: Any
     pid_kf: Any
     pid_u_min_v: Any
+    obs_p1_rad_s: Any
+    obs_p2_rad_s: Any
+    obs_p3_rad_s: Any
+    obs_psi_scale: Any
+    depth_quant_m: Any
+    depth_noise_m: Any
+    noise_seed: Any
     div_depth_m: Any
     div_error_m: Any
     div_surface: Any

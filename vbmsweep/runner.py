@@ -21,7 +21,7 @@ class RunError(RuntimeError):
 
 
 def _varying_mask(exp: Experiment) -> RunParams:
-    names = exp.design.varying_names()
+    names = exp.design.varying_names() | ({"noise_seed"} if _sensor(exp)[0] else set())
     fields = []
     for f in RunParams._fields:
         if f == "step_times_s":
@@ -54,6 +54,15 @@ def _controller(exp: Experiment):
     return for_batch([exp.design.base.get("controller_id", CONTROLLER_IDS[exp.controller])])
 
 
+def _sensor(exp: Experiment) -> tuple[bool, bool]:
+    d = exp.design
+    out = []
+    for k in ("depth_noise_m", "depth_quant_m"):
+        vals = [d.base.get(k, 0.0)] + [s.values.get(k, 0.0) for s in d.scenarios] + list(d.points.get(k, []))
+        out.append(any(float(v) > 0 for v in vals))
+    return out[0], out[1]
+
+
 def n_chunks(exp: Experiment) -> int:
     return -(-len(exp) // exp.chunk_size)
 
@@ -71,11 +80,18 @@ def simulate_chunk(exp: Experiment, index: int, varying: RunParams | None = None
     rows = chunk_rows(exp, index)
     n = len(rows["run_id"])
     values = {k: rows.get(k, v) for k, v in exp.design.base.items()}
+    noise, quant = _sensor(exp)
+    if noise:  # one noise stream per run, from (seed, run_id) alone
+        from .design import run_key
+
+        base_seed = np.asarray(values["noise_seed"], dtype=np.uint64)
+        values["noise_seed"] = ((run_key(exp.seed, rows["run_id"], "noise") + base_seed) % np.uint64(1 << 24)).astype(float)
     params, _ = make_params({k: np.broadcast_to(np.asarray(v, float), (n,)) for k, v in values.items()})
     steps = int(np.max(np.round(np.asarray(params.horizon_s) / np.asarray(params.ts_s))))
     out = simulate(params, n_periods=max(1, steps), substeps=exp.substeps, method=exp.method,
                    controller=_controller(exp), dtype=exp.dtype, chunk_size=exp.chunk_size,
-                   terms=terms or _terms(exp), varying=varying or _varying_mask(exp))
+                   terms=terms or _terms(exp), varying=varying or _varying_mask(exp),
+                   observer=exp.use_observer, sensor=(noise, quant))
     cols: dict[str, np.ndarray] = {k: rows[k] for k in ("run_id", "point", "scenario", "replicate")}
     cols.update(params_to_columns(params))
     cols["substeps"] = np.full(n, exp.substeps, dtype=np.int32)
