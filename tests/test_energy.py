@@ -137,3 +137,25 @@ def test_energy_report_tunes_the_pid_per_condition(tmp_path):
     md = report(tmp_path).read_text()
     assert "mean VSC/PID energy ratio over the 2 conditions with a feasible PID: 0.75" in md  # (1.25 + 0.25)/2
     assert "saves at least 22 % against the tuned PID: B" in md
+
+
+def test_energy_vs_pid_experiment_end_to_end_reduced(tmp_path):
+    import re
+    from pathlib import Path
+
+    from vbmsweep.cli import main
+    from vbmsweep.config import parse
+    from vbmsweep.runner import run_experiment
+
+    text = (Path(__file__).resolve().parents[1] / "experiments" / "energy-vs-pid.toml").read_text()
+    text = text.replace("horizon_s = 3600.0", "horizon_s = 300.0")
+    for name, value in (("pid_kp", "[1.0, 4.0]"), ("pid_kd", "[50.0]"), ("pid_kf", "[0.0, 300.0]"),
+                        ("pid_u_min_v", "[2.0]"), ("pid_ki", "[0.0]"), ("a_m", "[0.5]"), ("b_n", "[0.035]"),
+                        ("u_switch_v", "[14.0]")):
+        text = re.sub(rf"^{name} = \[.*\]$", f"{name} = {value}", text, flags=re.M)
+    exp = parse(text, output=tmp_path / "e")
+    assert len(exp) == (1 + 4) * 8
+    out = run_experiment(exp, progress=False)
+    assert main(["energy-report", str(out)]) == 0
+    md = (out / "energy" / "energy.md").read_text()
+    assert "mean VSC/PID energy ratio" in md and (out / "energy" / "pareto.png").stat().st_size > 10_000
