@@ -260,3 +260,34 @@ def test_shipped_experiments_validate():
         assert text.lstrip().startswith("#"), f"{f.name} needs a comment saying what it answers"
         exp = parse(text, str(f))
         assert len(exp) > 0
+
+
+def test_dask_local_cluster_gives_identical_rows_and_resumes(tmp_path):
+    pytest.importorskip("dask.distributed")
+    from vbmsweep.distributed import dask_executor
+
+    clean, _ = _run(SMALL, tmp_path / "local")
+    exp = parse(SMALL, output=tmp_path / "dask")
+    out = run_experiment(exp, progress=False, executor=dask_executor(n_workers=2))
+    a, b = vbmsweep.load(clean), vbmsweep.load(out)
+    pd.testing.assert_frame_equal(a.drop(columns="alpha_errors_m"), b.drop(columns="alpha_errors_m"), check_exact=True)
+    assert all(np.array_equal(x, y, equal_nan=True) for x, y in zip(a["alpha_errors_m"], b["alpha_errors_m"]))
+    assert store.read_manifest(out)["complete"]
+    # resume through Dask: only the missing chunk is recomputed
+    stamps = {p.name: p.stat().st_mtime_ns for p in store.chunk_files(out)}
+    (out / store.chunk_name(1)).unlink()
+    run_experiment(exp, progress=False, executor=dask_executor(n_workers=2))
+    after = {p.name: p.stat().st_mtime_ns for p in store.chunk_files(out)}
+    assert set(after) == set(stamps)
+    assert all(after[k] == stamps[k] for k in stamps if k != store.chunk_name(1))
+    pd.testing.assert_frame_equal(vbmsweep.load(out).drop(columns="alpha_errors_m"), a.drop(columns="alpha_errors_m"),
+                                  check_exact=True)
+
+
+def test_run_cli_rejects_bad_dask_arguments(tmp_path, capsys):
+    f = tmp_path / "s.toml"
+    f.write_text(SMALL)
+    assert main(["run", str(f), "--out", str(tmp_path / "o"), "--workers", "0"]) == 2
+    assert "--workers must be an integer >= 1" in capsys.readouterr().err
+    assert main(["run", str(f), "--out", str(tmp_path / "o"), "--scheduler", "localhost:8786"]) == 2
+    assert "tcp://HOST:PORT" in capsys.readouterr().err

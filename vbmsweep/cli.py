@@ -207,10 +207,20 @@ def cmd_run(args) -> int:
         exp = load(path, output=args.out)
     except ConfigError as exc:
         raise CliError(str(exc)) from None
-    use_cpu_devices(args.devices)
+    executor = None
+    if args.scheduler is not None or args.workers is not None:
+        if args.workers is not None and args.workers < 1:
+            raise CliError(f"--workers must be an integer >= 1, got {args.workers}")
+        if args.scheduler and not args.scheduler.startswith(("tcp://", "tls://", "inproc://", "ucx://")):
+            raise CliError(f"--scheduler expects an address like tcp://HOST:PORT, got {args.scheduler!r}")
+        from .distributed import dask_executor
+
+        executor = dask_executor(scheduler=args.scheduler, n_workers=args.workers)
+    else:
+        use_cpu_devices(args.devices)
     t0 = time.perf_counter()
     try:
-        out = run_experiment(exp, force=args.force, progress=not args.no_progress)
+        out = run_experiment(exp, force=args.force, progress=not args.no_progress, executor=executor)
     except RunError as exc:
         raise CliError(str(exc)) from None
     dt = time.perf_counter() - t0
@@ -379,6 +389,8 @@ def build_parser() -> argparse.ArgumentParser:
     rn.add_argument("--no-progress", action="store_true")
     rn.add_argument("--no-figure", action="store_true")
     rn.add_argument("--devices", type=int, default=None, help="CPU devices to shard over (default: all cores)")
+    rn.add_argument("--scheduler", help="Dask scheduler address tcp://HOST:PORT: chunks become tasks")
+    rn.add_argument("--workers", type=int, help="run chunks on a local Dask cluster of N worker processes")
     rn.set_defaults(func=cmd_run)
 
     q = sub.add_parser("query", help="SQL over a dataset (DuckDB; the table is named runs)")
