@@ -137,12 +137,28 @@ def _step_matrices(p: RunParams, cfg: SimConfig):
     return mats, obs
 
 
+class _Carry(NamedTuple):
+    """Loop carry of one run.  Period k-1 is accounted at iteration k from these materialised
+    values (x_prev -> x under u_prev), so no metric recomputes the controller or the step."""
+
+    x: Any  # state at the current sample t_k
+    x_prev: Any  # state at t_{k-1}
+    cstate: Any
+    u_prev: Any  # U held over period k-1
+    u_prev2: Any  # U held over period k-2
+    released_prev: Any  # piston moved during period k-1
+    live_prev: Any  # period k-1 was simulated (inside the horizon, not diverged)
+    m: Any
+    pred: Any  # observer's prediction for t_k (None without observer)
+
+
 def _init(p: RunParams, cfg: SimConfig):
-    """Carry at t = 0 for one run: (plant state, controller state, held U, metrics, observer's
-    prediction: at the start depth, at rest, F_dist unknown = 0)."""
+    """Carry at t = 0 for one run (observer: at the start depth, at rest, F_dist unknown = 0)."""
     x0 = initial_state(p, cfg.terms)
+    zero = jnp.zeros_like(p.K2)
     pred = obsv.ObserverState(x0.z_m, jnp.zeros_like(x0.z_m), jnp.zeros_like(x0.z_m)) if cfg.observer else None
-    return (x0, cfg.controller.init(p), jnp.zeros_like(p.K2), mx.init(p.e0_m), pred)
+    return _Carry(x0, x0, cfg.controller.init(p), zero, zero, jnp.zeros_like(p.K2, dtype=bool),
+                  jnp.zeros_like(p.K2, dtype=bool), mx.init(p.e0_m), pred)
 
 
 def _n_run(p: RunParams):
@@ -150,12 +166,35 @@ def _n_run(p: RunParams):
     return n_run, n_run.astype(p.K2.dtype) * p.ts_s
 
 
-def _period(carry, k, p: RunParams, setup, cfg: SimConfig):
-    """One control period of one run: ``(carry', alpha_event, |E| at the sample, record)``."""
-    x, cstate, u_prev, m, pred = carry
+def _account(c: _Carry, k, p: RunParams):
+    """Fold period k-1 (from x_prev to x under u_prev) into the metrics: ``(m, alpha_event, |E|)``
+    where the alpha event is the one at sample k-1."""
+    _, horizon = _n_run(p)
+    t_next = k.astype(p.K2.dtype) * p.ts_s
+    e_sample = p.z_ref_m - c.x_prev.z_m
+    e_next = p.z_ref_m - c.x.z_m
+    diverged_now = ((c.x.z_m < 0) & (p.div_surface > 0.5)) | (c.x.z_m > p.div_depth_m) | (
+        jnp.abs(e_next) > p.div_error_m) | ~jnp.isfinite(c.x.z_m)
+    # mean depth over the period (Z is smooth on the 0.1 s scale): power and hydraulic work
+    z_mid = 0.5 * (c.x_prev.z_m + c.x.z_m)
+    power = jnp.where(c.u_prev != 0, mx.motor_power_w(c.u_prev, z_mid, c.released_prev, p), 0.0)
+    hydraulic = z_mid * jnp.abs(c.x.f_vbm_n - c.x_prev.f_vbm_n)  # p |dV| = rho g Z |dF| / (rho g)
+    m, event = mx.update(
+        c.m, live=c.live_prev, ts_s=p.ts_s, u_prev_v=c.u_prev2, u_v=c.u_prev, e_sample_m=e_sample, a_m=p.a_m,
+        e_next_m=e_next, t_next_s=t_next, in_cycle_window=t_next >= 0.75 * horizon - 1e-9 * horizon,
+        diverged_now=diverged_now, power_w=power, hydraulic_w=hydraulic,
+    )
+    return m, event, jnp.abs(e_sample)
+
+
+def _period(c: _Carry, k, p: RunParams, setup, cfg: SimConfig):
+    """Iteration k of one run: account period k-1, then decide U at t_k and advance to t_{k+1}.
+    Returns ``(carry', alpha_event at sample k-1, its |E|, record of sample k)``."""
     mats, obs_setup = setup
     dtype = p.K2.dtype
-    n_run, horizon = _n_run(p)
+    n_run, _ = _n_run(p)
+    m, event, abs_e = _account(c, k, p)
+    x = c.x
     t = k.astype(dtype) * p.ts_s
     fd = f_dist_n(t, p, cfg.terms)
     f_net = net_force_n(x, fd, p)
@@ -163,12 +202,12 @@ def _period(carry, k, p: RunParams, setup, cfg: SimConfig):
     e = p.z_ref_m - x.z_m
     e_seen = p.z_ref_m - y  # the controller's E comes from the depth sensor
     if cfg.observer:
-        est = obsv.correct(pred, y, obs_setup[1])
+        est = obsv.correct(c.pred, y, obs_setup[1])
         f_net_seen, v_seen, fd_seen = obsv.net_force_hat_n(est, x.f_vbm_n, p), est.v_mps, est.f_dist_n
     else:
         est, f_net_seen, v_seen, fd_seen = None, f_net, x.v_mps, fd
     obs = Observation(t, y, v_seen, x.f_vbm_n, f_net_seen, e_seen)
-    u, cstate_next = cfg.controller.step(obs, cstate, p)
+    u, cstate_next = cfg.controller.step(obs, c.cstate, p)
     u = jnp.clip(u, -p.battery_v, p.battery_v).astype(dtype)
     released = actuator_released(x, u, p)
     pred_next = obsv.predict(est, x.f_vbm_n, u, released, p, obs_setup[0]) if cfg.observer else None
@@ -177,40 +216,34 @@ def _period(carry, k, p: RunParams, setup, cfg: SimConfig):
     else:
         fd_mid = f_dist_n(t + 0.5 * p.ts_s, p, cfg.terms) if any(cfg.terms) else fd
         xn = clip_to_stops(_exact_period(x, u, released, fd_mid, mats), p)
-    e_next = p.z_ref_m - xn.z_m
-    t_next = t + p.ts_s
     live = (k < n_run) & ~mx.diverged(m)
-    diverged_now = ((xn.z_m < 0) & (p.div_surface > 0.5)) | (xn.z_m > p.div_depth_m) | (
-        jnp.abs(e_next) > p.div_error_m) | ~jnp.isfinite(xn.z_m)
-    # mean depth over the period (Z is smooth on the 0.1 s scale): power and hydraulic work
-    z_mid = 0.5 * (x.z_m + xn.z_m)
-    power = jnp.where(u != 0, mx.motor_power_w(u, z_mid, released, p), 0.0)
-    hydraulic = z_mid * jnp.abs(xn.f_vbm_n - x.f_vbm_n)  # p |dV| = rho g Z |dF| / (rho g)
-    m_next, alpha_event = mx.update(
-        m, live=live, ts_s=p.ts_s, u_prev_v=u_prev, u_v=u, e_sample_m=e, a_m=p.a_m,
-        e_next_m=e_next, t_next_s=t_next, in_cycle_window=t_next >= 0.75 * horizon - 1e-9 * horizon,
-        diverged_now=diverged_now, power_w=power, hydraulic_w=hydraulic,
+
+    def keep(a, b):
+        return jnp.where(live, a, b)
+
+    nxt = _Carry(
+        x=PlantState(*(keep(a, b) for a, b in zip(xn, x))), x_prev=x,
+        cstate=jax.tree.map(keep, cstate_next, c.cstate), u_prev=keep(u, c.u_prev), u_prev2=c.u_prev,
+        released_prev=released, live_prev=live, m=m, pred=jax.tree.map(keep, pred_next, c.pred),
     )
-    x_keep = PlantState(*(jnp.where(live, a, b) for a, b in zip(xn, x)))
-    cstate_keep = jax.tree.map(lambda a, b: jnp.where(live, a, b), cstate_next, cstate)
-    pred_keep = jax.tree.map(lambda a, b: jnp.where(live, a, b), pred_next, pred)
-    u_keep = jnp.where(live, u, u_prev)
     out = Trajectory(t, x.z_m, x.v_mps, x.f_vbm_n, fd, f_net, u, e, y, fd_seen, f_net_seen) if cfg.record else None
-    return (x_keep, cstate_keep, u_keep, m_next, pred_keep), alpha_event, jnp.abs(e), out
+    return nxt, event, abs_e, out
 
 
-def _finalize(carry, p: RunParams, cfg: SimConfig):
-    xf, _, uf, mf, _ = carry
+def _finalize(c: _Carry, p: RunParams, cfg: SimConfig):
+    """Account the last period (alpha event excluded: it is recorded by the caller), then name
+    the metrics."""
     n_run, horizon = _n_run(p)
-    final_e = p.z_ref_m - xf.z_m
-    metrics = mx.finalize(mf, final_e, horizon, p.ts_s)
+    k_end = jnp.asarray(cfg.n_periods, dtype=jnp.int32)
+    m, event, abs_e = _account(c, k_end, p)
+    final_e = p.z_ref_m - c.x.z_m
     last = None
     if cfg.record:
         tf = jnp.minimum(n_run, cfg.n_periods).astype(p.K2.dtype) * p.ts_s
         fdf = f_dist_n(tf, p, cfg.terms)
-        fnf = net_force_n(xf, fdf, p)
-        last = Trajectory(tf, xf.z_m, xf.v_mps, xf.f_vbm_n, fdf, fnf, uf, final_e, xf.z_m, fdf, fnf)
-    return metrics, last
+        fnf = net_force_n(c.x, fdf, p)
+        last = Trajectory(tf, c.x.z_m, c.x.v_mps, c.x.f_vbm_n, fdf, fnf, c.u_prev, final_e, c.x.z_m, fdf, fnf)
+    return m, event, abs_e, final_e, horizon, last
 
 
 _PLANT_FIELDS = ("ts_s", "A_m2", "K1", "K2", "kz_ku", "T2_s", "psi", "rho", "g", "obs_p1_rad_s", "obs_p2_rad_s",
@@ -230,17 +263,22 @@ def simulate_local(p: RunParams, cfg: SimConfig, axes: RunParams, n: int):
     carry0 = jax.vmap(_init, in_axes=(axes, None), axis_size=n)(p, cfg)
     period = jax.vmap(_period, in_axes=(0, None, axes, mats_axes, None), axis_size=n)
 
-    def body(carry, k):
-        carry, event, abs_e, out = period(carry, k, p, mats, cfg)
-        m = carry[3]
+    def with_alpha(m, event, abs_e):
         event = event & (m.n_alpha < mx.N_ALPHA)
         alpha, n_alpha = lax.cond(jnp.any(event), lambda a: mx.record_alpha(*a, event, abs_e), lambda a: a,
                                   (m.alpha, m.n_alpha))
-        return (*carry[:3], m._replace(alpha=alpha, n_alpha=n_alpha), carry[4]), out
+        return m._replace(alpha=alpha, n_alpha=n_alpha)
+
+    def body(carry, k):
+        carry, event, abs_e, out = period(carry, k, p, mats, cfg)
+        return carry._replace(m=with_alpha(carry.m, event, abs_e)), out
 
     ks = jnp.arange(cfg.n_periods, dtype=jnp.int32)
     carry_f, traj = lax.scan(body, carry0, ks)
-    metrics, last = jax.vmap(_finalize, in_axes=(0, axes, None), axis_size=n)(carry_f, p, cfg)
+    m, event, abs_e, final_e, horizon, last = jax.vmap(_finalize, in_axes=(0, axes, None), axis_size=n)(
+        carry_f, p, cfg)
+    m = with_alpha(m, event, abs_e)
+    metrics = jax.vmap(mx.finalize, axis_size=n)(m, final_e, horizon, jnp.broadcast_to(p.ts_s, (n,)))
     if cfg.record:  # scan stacks time first: (T, N) -> (N, T + 1) with the final state appended
         traj = Trajectory(*(jnp.concatenate([a.T, b[:, None]], axis=1) for a, b in zip(traj, last)))
     return metrics, traj
