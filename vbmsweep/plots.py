@@ -36,6 +36,9 @@ def plot_run(traj, values: dict[str, Any], metrics: dict[str, Any], path: str) -
     ax_z.set_ylabel("depth Z [m] (down)")
     ax_z.legend(loc="best", fontsize=8)
     ax_f.plot(t, traj.f_net_n, lw=1.0, color="C1", label="F_net")
+    if np.any(np.asarray(traj.f_net_hat_n) != np.asarray(traj.f_net_n)):
+        ax_f.plot(t, traj.f_net_hat_n, lw=0.8, color="C4", ls="--", label="F_net estimated (observer)")
+        ax_f.legend(loc="best", fontsize=8)
     for s in (-b, b):
         ax_f.axhline(s, color="k", ls="--", lw=0.8)
     ax_f.set_ylabel("F_net [N] (± b dashed)")
