@@ -162,7 +162,7 @@ def test_dataset_rows_metadata_and_reproducibility(tmp_path):
     # same experiment and seed => identical rows, whatever the chunk size
     out2, _ = _run(SMALL.replace("chunk_size = 8", "chunk_size = 5"), tmp_path / "b")
     df2 = vbmsweep.load(out2)
-    pd.testing.assert_frame_equal(df.drop(columns="alpha_errors_m"), df2.drop(columns="alpha_errors_m"))
+    pd.testing.assert_frame_equal(df.drop(columns="alpha_errors_m"), df2.drop(columns="alpha_errors_m"), check_exact=True)
     assert all(np.array_equal(a, b, equal_nan=True) for a, b in zip(df["alpha_errors_m"], df2["alpha_errors_m"]))
 
 
@@ -218,7 +218,9 @@ def test_sigkill_then_resume_gives_the_uninterrupted_rows(tmp_path):
     ref_out, _ = _run(KILL, tmp_path / "clean")
     clean = vbmsweep.load(ref_out)
     assert list(resumed["run_id"]) == list(range(192))
-    pd.testing.assert_frame_equal(resumed.drop(columns="alpha_errors_m"), clean.drop(columns="alpha_errors_m"))
+    # sharded (CLI: one device per core) and unsharded (in-process) runs agree to the last bit
+    pd.testing.assert_frame_equal(resumed.drop(columns="alpha_errors_m"), clean.drop(columns="alpha_errors_m"),
+                                  check_exact=True)
     assert store.read_manifest(out)["complete"]
     assert not list(out.glob(".chunk-*"))
 
