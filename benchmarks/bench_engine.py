@@ -53,20 +53,8 @@ def numpy_loop(n: int, steps: int, seed: int = 0) -> float:
     b = rng.uniform(0.01, 0.07, n)
     zr = rng.uniform(5.0, 95.0, n)
     e0 = rng.uniform(-3.0, 3.0, n)
-    K1, A, K2, kz, T2, psi, rg, ts = 4.44e-4, 7.7e-3, 7.9355e3, 3.31e-2, 36.3, 3.4e-7, 9810.0, 0.1
-    k = K2 / (T2 * rg)
-    kf = rg * K1 * A
-
-    def disc(released):
-        m = np.zeros((4, 4))
-        m[0, 1] = 1.0
-        m[1, 0], m[1, 1], m[1, 2] = k * psi * rg, -1 / T2, -k
-        if released:
-            m[2, 0], m[2, 3] = -kf * kz, kf
-        e = scipy.linalg.expm(m * ts)
-        return e[:3, :3], e[:3, 3]
-
-    (p1, g1), (p0, _) = disc(True), disc(False)
+    psi, rg, ts = 3.4e-7, 9810.0, 0.1
+    (p1, g1), (p0, _) = _disc(True), _disc(False)
     z = zr - e0
     v = np.zeros(n)
     f = psi * rg * z
