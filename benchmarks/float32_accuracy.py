@@ -23,7 +23,6 @@ def main() -> None:
 
     vbmsweep.use_cpu_devices()
     from vbmsweep.classify import classify
-    from vbmsweep.config import load
     from vbmsweep.runner import run_experiment
 
     path = sys.argv[1] if len(sys.argv) > 1 else str(HERE.parent / "experiments" / "quickstart.toml")

@@ -9,7 +9,7 @@ from reference import TABLE2, reference_run
 from test_engine import CONST_U, _released_closed_form, run_traj
 from vbmsweep import integrate
 from vbmsweep.controllers import PID, SWITCH
-from vbmsweep.params import make_params, n_periods
+from vbmsweep.params import make_params
 
 
 def test_zero_energy_when_the_brake_never_releases():

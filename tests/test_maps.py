@@ -10,7 +10,7 @@ import pytest
 import vbmsweep
 from vbmsweep.classify import Thresholds, classify, contracting
 from vbmsweep.cli import main
-from vbmsweep.compare import confusion, evaluate, report
+from vbmsweep.compare import confusion, evaluate
 from vbmsweep.config import parse
 from vbmsweep.refine import critical_u_switch
 from vbmsweep.runner import run_experiment

@@ -9,11 +9,10 @@ import numpy as np
 import pandas as pd
 
 from . import bounds
-from .classify import Thresholds, analytic_verdicts, classify, mission_depth_m, plant_of
+from .classify import PLANT_NAMES, Thresholds, analytic_verdicts, classify, mission_depth_m, plant_of
 
 COLUMNS = ["run_id", "u_switch_v", "a_m", "b_n", "z_ref_m", "e0_m", "diverged", "diverged_at_s",
-           "cycle_amplitude_m", "alpha_errors_m", "on_time_s", "A_m2", "K1", "K2", "kz_ku", "T2_s", "psi",
-           "rho", "g"]
+           "cycle_amplitude_m", "alpha_errors_m", "on_time_s", *PLANT_NAMES]
 
 
 def confusion(analytic: np.ndarray, empirical: np.ndarray) -> dict[str, float]:

@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from .controllers import CONTROLLER_IDS
 from .design import DESIGN_KINDS, Axis, Design, Scenario
 from .params import PARAMETERS, STATIC_NAMES, ParameterError, check_consistency, defaults
 
@@ -22,7 +23,6 @@ TOP_KEYS = {"name", "description", "seed", "horizon_s", "ts_s", "method", "dtype
             "chunk_size", "output", "controller", "base", "design", "monte_carlo", "scenarios"}
 METHODS = ("exact", "rk4")
 DTYPES = ("float64", "float32")
-CONTROLLER_NAMES = ("vsc", "pid")
 MAX_RUNS = 100_000_000
 BYTES_PER_RUN_IN_FLIGHT = 4096  # parameters, carry and outputs of one run, measured with margin
 MAX_MAX_PERIODS = 1 << 31
@@ -176,7 +176,7 @@ def parse(text: str, source: str = "<string>", output: str | Path | None = None)
     if not isinstance(uo, bool):
         raise ConfigError(f"use_observer: expected true or false, got {uo!r}")
     chunk_size = _int("chunk_size", doc.get("chunk_size", 4096), 1, 4_000_000)
-    controller = _choice("controller", doc.get("controller", "vsc"), CONTROLLER_NAMES)
+    controller = _choice("controller", doc.get("controller", "vsc"), tuple(CONTROLLER_IDS))
 
     base: dict[str, float] = {}
     for k in ("horizon_s", "ts_s"):
@@ -258,8 +258,6 @@ def parse(text: str, source: str = "<string>", output: str | Path | None = None)
     overlap = {a.name for a in axes} & (set().union(*(s.values for s in scenarios)) | set(rel))
     if overlap:
         raise ConfigError(f"design.axes.{sorted(overlap)[0]}: also set by a scenario or monte_carlo; set it in one place")
-
-    from .controllers import CONTROLLER_IDS
 
     if "controller" in doc:
         if "controller_id" in base and base["controller_id"] != CONTROLLER_IDS[controller]:

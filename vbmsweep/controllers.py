@@ -108,7 +108,6 @@ def _switch_step(obs: Observation, integral, p: RunParams):
 SWITCH = Controller("switch", _pid_init, _switch_step)
 """Both laws, chosen per run by the traced ``controller_id`` (0 VSC, 1 PID): a sweep axis."""
 
-CONTROLLERS = {VSC.name: VSC, PID.name: PID, SWITCH.name: SWITCH}
 CONTROLLER_IDS = {"vsc": 0, "pid": 1}
 
 

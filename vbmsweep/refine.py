@@ -12,7 +12,7 @@ import pandas as pd
 from .classify import Thresholds, contracting
 from .config import Experiment
 from .integrate import simulate
-from .params import BATTERY_V, make_params, n_periods
+from .params import BATTERY_V, make_params
 
 
 CRITERIA = ("stable", "bounded")

@@ -10,10 +10,10 @@ import numpy as np
 
 from . import store
 from .config import Experiment
-from .controllers import CONTROLLER_IDS, SWITCH, for_batch
+from .controllers import SWITCH, for_batch
 from .disturbances import DisturbanceTerms
 from .metrics import METRIC_NAMES
-from .params import N_STEPS_MAX, RunParams, make_params, n_periods, params_to_columns
+from .params import N_STEPS_MAX, RunParams, make_params, params_to_columns
 
 
 class RunError(RuntimeError):
@@ -33,34 +33,32 @@ def _varying_mask(exp: Experiment) -> RunParams:
     return RunParams(*fields)
 
 
-def _terms(exp: Experiment) -> DisturbanceTerms:
+def _any_nonzero(exp: Experiment, *names: str) -> bool:
+    """Whether any of ``names`` is non-zero anywhere in the design (base, scenarios, points)."""
     d = exp.design
-    vals: dict[str, list[float]] = {}
-    for k in [f"step{i}_n" for i in range(N_STEPS_MAX)] + ["sine_amp_n", "ramp_delta_n"]:
-        vals[k] = [d.base.get(k, 0.0)] + [s.values.get(k, 0.0) for s in d.scenarios]
-        if k in d.points:
-            vals[k] += list(np.asarray(d.points[k]))
-    return DisturbanceTerms(
-        steps=any(v != 0 for i in range(N_STEPS_MAX) for v in vals[f"step{i}_n"]),
-        sine=any(v != 0 for v in vals["sine_amp_n"]),
-        ramp=any(v != 0 for v in vals["ramp_delta_n"]),
-    )
+    for k in names:
+        vals = [d.base.get(k, 0.0)] + [s.values.get(k, 0.0) for s in d.scenarios] + list(d.points.get(k, []))
+        if any(float(v) != 0 for v in vals):
+            return True
+    return False
+
+
+def _terms(exp: Experiment) -> DisturbanceTerms:
+    """The disturbance terms of the whole design (one compiled program for every chunk)."""
+    return DisturbanceTerms(steps=_any_nonzero(exp, *(f"step{i}_n" for i in range(N_STEPS_MAX))),
+                            sine=_any_nonzero(exp, "sine_amp_n"), ramp=_any_nonzero(exp, "ramp_delta_n"))
 
 
 def _controller(exp: Experiment):
     """One controller for the whole design (the same compiled program for every chunk)."""
     if "controller_id" in exp.design.varying_names():
         return SWITCH
-    return for_batch([exp.design.base.get("controller_id", CONTROLLER_IDS[exp.controller])])
+    return for_batch([exp.design.base["controller_id"]])  # config puts the named controller there
 
 
 def _sensor(exp: Experiment) -> tuple[bool, bool]:
-    d = exp.design
-    out = []
-    for k in ("depth_noise_m", "depth_quant_m"):
-        vals = [d.base.get(k, 0.0)] + [s.values.get(k, 0.0) for s in d.scenarios] + list(d.points.get(k, []))
-        out.append(any(float(v) > 0 for v in vals))
-    return out[0], out[1]
+    """(noise, quantisation) anywhere in the design (both are >= 0 by validation)."""
+    return _any_nonzero(exp, "depth_noise_m"), _any_nonzero(exp, "depth_quant_m")
 
 
 def n_chunks(exp: Experiment) -> int:
