@@ -128,9 +128,11 @@ def test_diverged_runs_are_frozen_and_finite():
     assert m["diverged"] and 0 < m["diverged_at_s"] < 3600
     k = int(round(m["diverged_at_s"] / 0.1))
     assert np.all(tr.z_m[k:] == tr.z_m[k])
+    from vbmsweep.metrics import NAN_WHEN_ABSENT
     for name, v in m.items():
-        if name != "alpha_errors_m":
+        if name not in NAN_WHEN_ABSENT:
             assert np.all(np.isfinite(v)), name
+    assert np.isfinite(m["diverged_at_s"]) and m["z_deepest_m"] > DIVERGING["div_depth_m"]
 
 
 def test_metrics_against_the_trajectory():

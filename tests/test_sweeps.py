@@ -16,7 +16,16 @@ import vbmsweep
 from vbmsweep import store
 from vbmsweep.cli import main
 from vbmsweep.config import ConfigError, parse
+from vbmsweep.metrics import LIST_METRICS
 from vbmsweep.runner import RunError, run_experiment
+
+
+def assert_same_rows(a, b):
+    """Two datasets hold the same rows to the last bit (list columns element by element)."""
+    lists = [c for c in LIST_METRICS if c in a]
+    pd.testing.assert_frame_equal(a.drop(columns=lists), b.drop(columns=lists), check_exact=True)
+    for c in lists:
+        assert all(np.array_equal(x, y, equal_nan=True) for x, y in zip(a[c], b[c])), c
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -141,7 +150,7 @@ def test_dataset_rows_metadata_and_reproducibility(tmp_path):
     assert len(store.chunk_files(out)) == 4
     for k in ("u_switch_v", "e0_m", "K2", "step0_n", "scenario", "diverged", "alpha_errors_m", "on_time_s"):
         assert k in df
-    assert len(df["alpha_errors_m"].iloc[0]) == 8
+    assert len(df["alpha_errors_m"].iloc[0]) == 8 and len(df["peak_errors_m"].iloc[0]) == 16
     # each row equals a single simulation with the same inputs
     from vbmsweep.integrate import simulate_trajectory
     from vbmsweep.params import make_params, n_periods
@@ -162,8 +171,7 @@ def test_dataset_rows_metadata_and_reproducibility(tmp_path):
     # same experiment and seed => identical rows, whatever the chunk size
     out2, _ = _run(SMALL.replace("chunk_size = 8", "chunk_size = 5"), tmp_path / "b")
     df2 = vbmsweep.load(out2)
-    pd.testing.assert_frame_equal(df.drop(columns="alpha_errors_m"), df2.drop(columns="alpha_errors_m"), check_exact=True)
-    assert all(np.array_equal(a, b, equal_nan=True) for a, b in zip(df["alpha_errors_m"], df2["alpha_errors_m"]))
+    assert_same_rows(df, df2)
 
 
 def test_changed_experiment_is_refused_unless_forced(tmp_path):
@@ -219,8 +227,7 @@ def test_sigkill_then_resume_gives_the_uninterrupted_rows(tmp_path):
     clean = vbmsweep.load(ref_out)
     assert list(resumed["run_id"]) == list(range(192))
     # sharded (CLI: one device per core) and unsharded (in-process) runs agree to the last bit
-    pd.testing.assert_frame_equal(resumed.drop(columns="alpha_errors_m"), clean.drop(columns="alpha_errors_m"),
-                                  check_exact=True)
+    assert_same_rows(resumed, clean)
     assert store.read_manifest(out)["complete"]
     assert not list(out.glob(".chunk-*"))
 
@@ -272,8 +279,7 @@ def test_dask_local_cluster_gives_identical_rows_and_resumes(tmp_path):
     exp = parse(SMALL, output=tmp_path / "dask")
     out = run_experiment(exp, progress=False, executor=dask_executor(n_workers=2))
     a, b = vbmsweep.load(clean), vbmsweep.load(out)
-    pd.testing.assert_frame_equal(a.drop(columns="alpha_errors_m"), b.drop(columns="alpha_errors_m"), check_exact=True)
-    assert all(np.array_equal(x, y, equal_nan=True) for x, y in zip(a["alpha_errors_m"], b["alpha_errors_m"]))
+    assert_same_rows(a, b)
     assert store.read_manifest(out)["complete"]
     # resume through Dask: only the missing chunk is recomputed
     stamps = {p.name: p.stat().st_mtime_ns for p in store.chunk_files(out)}
@@ -282,8 +288,7 @@ def test_dask_local_cluster_gives_identical_rows_and_resumes(tmp_path):
     after = {p.name: p.stat().st_mtime_ns for p in store.chunk_files(out)}
     assert set(after) == set(stamps)
     assert all(after[k] == stamps[k] for k in stamps if k != store.chunk_name(1))
-    pd.testing.assert_frame_equal(vbmsweep.load(out).drop(columns="alpha_errors_m"), a.drop(columns="alpha_errors_m"),
-                                  check_exact=True)
+    assert_same_rows(vbmsweep.load(out), a)
 
 
 def test_run_cli_rejects_bad_dask_arguments(tmp_path, capsys):

@@ -148,6 +148,7 @@ class _Carry(NamedTuple):
     u_prev2: Any  # U held over period k-2
     released_prev: Any  # piston moved during period k-1
     live_prev: Any  # period k-1 was simulated (inside the horizon, not diverged)
+    f_net_prev: Any  # true F_net at t_{k-1}
     m: Any
     pred: Any  # observer's prediction for t_k (None without observer)
 
@@ -157,8 +158,9 @@ def _init(p: RunParams, cfg: SimConfig):
     x0 = initial_state(p, cfg.terms)
     zero = jnp.zeros_like(p.K2)
     pred = obsv.ObserverState(x0.z_m, jnp.zeros_like(x0.z_m), jnp.zeros_like(x0.z_m)) if cfg.observer else None
+    f_net0 = net_force_n(x0, f_dist_n(jnp.zeros_like(x0.z_m), p, cfg.terms), p)
     return _Carry(x0, x0, cfg.controller.init(p), zero, zero, jnp.zeros_like(p.K2, dtype=bool),
-                  jnp.zeros_like(p.K2, dtype=bool), mx.init(p.e0_m), pred)
+                  jnp.zeros_like(p.K2, dtype=bool), f_net0, mx.init(p.e0_m, x0.z_m, p.a_m), pred)
 
 
 def _n_run(p: RunParams):
@@ -166,9 +168,10 @@ def _n_run(p: RunParams):
     return n_run, n_run.astype(p.K2.dtype) * p.ts_s
 
 
-def _account(c: _Carry, k, p: RunParams):
-    """Fold period k-1 (from x_prev to x under u_prev) into the metrics: ``(m, alpha_event, |E|)``
-    where the alpha event is the one at sample k-1."""
+def _account(c: _Carry, k, f_net_k, p: RunParams):
+    """Fold period k-1 (from x_prev to x under u_prev) and sample k-1 into the metrics:
+    ``(m, alpha_event, |E|, cycle_events)`` for the events at sample k-1.  ``f_net_k``: the true
+    F_net at t_k."""
     _, horizon = _n_run(p)
     t_next = k.astype(p.K2.dtype) * p.ts_s
     e_sample = p.z_ref_m - c.x_prev.z_m
@@ -184,20 +187,22 @@ def _account(c: _Carry, k, p: RunParams):
         e_next_m=e_next, t_next_s=t_next, in_cycle_window=t_next >= 0.75 * horizon - 1e-9 * horizon,
         diverged_now=diverged_now, power_w=power, hydraulic_w=hydraulic,
     )
-    return m, event, jnp.abs(e_sample)
+    cy, cev = mx.track_cycle(m.cy, live=c.live_prev, e_m=e_sample, f_net_n=c.f_net_prev, f_net_next_n=f_net_k,
+                             u_before_v=c.u_prev2, u_v=c.u_prev, a_m=p.a_m, ts_s=p.ts_s, z_next_m=c.x.z_m)
+    return m._replace(cy=cy), event, jnp.abs(e_sample), cev
 
 
 def _period(c: _Carry, k, p: RunParams, setup, cfg: SimConfig):
     """Iteration k of one run: account period k-1, then decide U at t_k and advance to t_{k+1}.
-    Returns ``(carry', alpha_event at sample k-1, its |E|, record of sample k)``."""
+    Returns ``(carry', (alpha_event, |E|, cycle events) at sample k-1, record of sample k)``."""
     mats, obs_setup = setup
     dtype = p.K2.dtype
     n_run, _ = _n_run(p)
-    m, event, abs_e = _account(c, k, p)
     x = c.x
     t = k.astype(dtype) * p.ts_s
     fd = f_dist_n(t, p, cfg.terms)
     f_net = net_force_n(x, fd, p)
+    m, event, abs_e, cev = _account(c, k, f_net, p)
     y = obsv.measure_depth_m(x.z_m, k, p, cfg.noise, cfg.quant) if (cfg.noise or cfg.quant) else x.z_m
     e = p.z_ref_m - x.z_m
     e_seen = p.z_ref_m - y  # the controller's E comes from the depth sensor
@@ -224,10 +229,10 @@ def _period(c: _Carry, k, p: RunParams, setup, cfg: SimConfig):
     nxt = _Carry(
         x=PlantState(*(keep(a, b) for a, b in zip(xn, x))), x_prev=x,
         cstate=jax.tree.map(keep, cstate_next, c.cstate), u_prev=keep(u, c.u_prev), u_prev2=c.u_prev,
-        released_prev=released, live_prev=live, m=m, pred=jax.tree.map(keep, pred_next, c.pred),
+        released_prev=released, live_prev=live, f_net_prev=f_net, m=m, pred=jax.tree.map(keep, pred_next, c.pred),
     )
     out = Trajectory(t, x.z_m, x.v_mps, x.f_vbm_n, fd, f_net, u, e, y, fd_seen, f_net_seen) if cfg.record else None
-    return nxt, event, abs_e, out
+    return nxt, (event, abs_e, cev), out
 
 
 def _finalize(c: _Carry, p: RunParams, cfg: SimConfig):
@@ -235,7 +240,8 @@ def _finalize(c: _Carry, p: RunParams, cfg: SimConfig):
     the metrics."""
     n_run, horizon = _n_run(p)
     k_end = jnp.asarray(cfg.n_periods, dtype=jnp.int32)
-    m, event, abs_e = _account(c, k_end, p)
+    t_end = k_end.astype(p.K2.dtype) * p.ts_s
+    m, event, abs_e, cev = _account(c, k_end, net_force_n(c.x, f_dist_n(t_end, p, cfg.terms), p), p)
     final_e = p.z_ref_m - c.x.z_m
     last = None
     if cfg.record:
@@ -243,7 +249,7 @@ def _finalize(c: _Carry, p: RunParams, cfg: SimConfig):
         fdf = f_dist_n(tf, p, cfg.terms)
         fnf = net_force_n(c.x, fdf, p)
         last = Trajectory(tf, c.x.z_m, c.x.v_mps, c.x.f_vbm_n, fdf, fnf, c.u_prev, final_e, c.x.z_m, fdf, fnf)
-    return m, event, abs_e, final_e, horizon, last
+    return m, (event, abs_e, cev), final_e, horizon, last
 
 
 _PLANT_FIELDS = ("ts_s", "A_m2", "K1", "K2", "kz_ku", "T2_s", "psi", "rho", "g", "obs_p1_rad_s", "obs_p2_rad_s",
@@ -263,21 +269,20 @@ def simulate_local(p: RunParams, cfg: SimConfig, axes: RunParams, n: int):
     carry0 = jax.vmap(_init, in_axes=(axes, None), axis_size=n)(p, cfg)
     period = jax.vmap(_period, in_axes=(0, None, axes, mats_axes, None), axis_size=n)
 
-    def with_alpha(m, event, abs_e):
-        event = event & (m.n_alpha < mx.N_ALPHA)
-        alpha, n_alpha = lax.cond(jnp.any(event), lambda a: mx.record_alpha(*a, event, abs_e), lambda a: a,
-                                  (m.alpha, m.n_alpha))
-        return m._replace(alpha=alpha, n_alpha=n_alpha)
+    def with_events(m, events):
+        event, abs_e, cev = events
+        return lax.cond(jnp.any(mx.any_event(event, cev)), lambda m: mx.record_events(m, event, abs_e, cev),
+                        lambda m: m, m)
 
     def body(carry, k):
-        carry, event, abs_e, out = period(carry, k, p, mats, cfg)
-        return carry._replace(m=with_alpha(carry.m, event, abs_e)), out
+        carry, events, out = period(carry, k, p, mats, cfg)
+        return carry._replace(m=with_events(carry.m, events)), out
 
     ks = jnp.arange(cfg.n_periods, dtype=jnp.int32)
     carry_f, traj = lax.scan(body, carry0, ks)
-    m, event, abs_e, final_e, horizon, last = jax.vmap(_finalize, in_axes=(0, axes, None), axis_size=n)(
+    m, events, final_e, horizon, last = jax.vmap(_finalize, in_axes=(0, axes, None), axis_size=n)(
         carry_f, p, cfg)
-    m = with_alpha(m, event, abs_e)
+    m = with_events(m, events)
     metrics = jax.vmap(mx.finalize, axis_size=n)(m, final_e, horizon, jnp.broadcast_to(p.ts_s, (n,)))
     if cfg.record:  # scan stacks time first: (T, N) -> (N, T + 1) with the final state appended
         traj = Trajectory(*(jnp.concatenate([a.T, b[:, None]], axis=1) for a, b in zip(traj, last)))

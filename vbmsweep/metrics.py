@@ -12,6 +12,34 @@ U), ``volt_seconds`` (integral of |U| dt), ``energy_j`` (electrical energy drawn
 ``regen_j`` (energy the pressure pushes back into the driver, not counted in ``energy_j``),
 ``hydraulic_work_j`` (integral of p |dV| = rho g Z |dV|).
 
+The paper's cycle on the sampled trajectory (MODEL.md, "Empirical notions"; paper §4.3-4.5).  A
+*sample* is an instant t_k = k ts at which the controller decides U_k; the true state (Z, V, F) and
+the true F_net are used, also when the controller sees an observer's estimate.  Samples from 0 up
+to the last one before the run left the envelope count.
+
+- ``alpha_e_m``, ``alpha_f_net_n``: signed E and F_net at **alpha**, the first sample where U
+  returns to 0 from region 2 (U_{k-1} != 0, U_k = 0) with |E_k| > a; NaN if there is none.
+- an *excursion* is a maximal stretch of samples with |E| > a and one sign of E; its *peak* is the
+  sample of largest |E| (the sampled turning point gamma2 or eps2, where V changes sign).
+  ``peak_errors_m``: the signed peaks of the first ``N_CYCLE`` completed excursions (NaN-padded).
+- ``growth_3a_m``: condition 3(a), |E(eps2)| <= |E(alpha)| (paper §4.5): the largest
+  |peak_j| - |previous| over the excursions on alpha's side that start after alpha, where
+  "previous" is |E(alpha)| for the first of them and the previous such peak after that.  The
+  excursion still in progress at the end (or at divergence) counts with its peak so far, a lower
+  bound of its turning point.  NaN where no excursion on alpha's side follows alpha.
+- ``exit_f_net_n``: |F_net| at the first ``N_CYCLE`` band exits after alpha (samples where an
+  excursion starts: E crosses -a or +a outwards; beta, delta, zeta, ...), NaN-padded.
+- ``growth_3b_n``: condition 3(b), |F_net(zeta)| <= |F_net(beta)|: the largest growth of |F_net|
+  between successive band exits on the same side (both sides), NaN where there is no such pair.
+- ``eta_measured_n_per_s``: condition 2 (eq. 12): the smallest rate of F_net in the commanded
+  direction over all region-2 periods, sign(U_k) (F_net_{k+1} - F_net_k) / ts (positive when F_net
+  moves the way U pushes it); NaN if U was never non-zero.
+- ``z_deepest_m``: the deepest sampled Z.
+- ``limit_cycle_m``: the mean |peak| of the last four completed excursions (NaN with fewer than 4).
+- ``alpha_errors_m`` is kept as what it is: |E| at every exit from region 2 with |E| > a (both
+  sides of the cycle alternate in it), the first ``N_ALPHA``.  It is *not* the alpha sequence of
+  condition 3(a); use ``peak_errors_m`` and ``growth_3a_m``.
+
 Energy model (an assumption, see RELATED.md): a DC motor consistent with the reduced model.  The
 piston speed K1 (U - (kz/ku) Z) means (kz/ku) Z is the voltage dropped across the winding by the
 pressure-load current, so while the piston moves the current is ``i = i0 sign(U) + (kz/ku) Z / R``
@@ -28,12 +56,23 @@ from typing import Any, NamedTuple
 import jax.numpy as jnp
 
 N_ALPHA = 8
+N_CYCLE = 16
+"""Slots of the per-cycle list columns ``peak_errors_m`` and ``exit_f_net_n``."""
 
 METRIC_NAMES = (
     "diverged", "diverged_at_s", "final_error_m", "max_abs_error_m", "rms_error_m",
     "cycle_amplitude_m", "alpha_errors_m", "on_time_s", "brake_releases", "switch_count",
     "volt_seconds", "energy_j", "regen_j", "hydraulic_work_j",
+    "alpha_e_m", "alpha_f_net_n", "peak_errors_m", "growth_3a_m", "exit_f_net_n", "growth_3b_n",
+    "eta_measured_n_per_s", "z_deepest_m", "limit_cycle_m",
 )
+
+LIST_METRICS = ("alpha_errors_m", "peak_errors_m", "exit_f_net_n")
+"""Metrics stored as NaN-padded list columns."""
+
+NAN_WHEN_ABSENT = ("diverged_at_s", "alpha_e_m", "alpha_f_net_n", "growth_3a_m", "growth_3b_n",
+                   "eta_measured_n_per_s", "limit_cycle_m", *LIST_METRICS)
+"""Metrics that are NaN where what they measure did not happen (every other metric is finite)."""
 
 
 class MetricsCarry(NamedTuple):
@@ -50,10 +89,46 @@ class MetricsCarry(NamedTuple):
     energy_j: Any
     regen_j: Any
     hydraulic_work_j: Any
+    cy: Any  # CycleCarry
 
 
-def init(e0_m) -> MetricsCarry:
-    """Accumulator at t = 0 (the start error counts towards max |E|)."""
+class CycleCarry(NamedTuple):
+    """The paper's cycle points tracked sample by sample (see the module docstring)."""
+
+    alpha_e: Any  # NaN until alpha
+    alpha_f: Any
+    exc_sign: Any  # sign of the excursion the last sample is in (0: inside the band)
+    exc_peak: Any  # its signed peak so far
+    exc_after_alpha: Any  # it started after alpha
+    ref_3a: Any  # |E(alpha)|, then the last completed same-side peak after alpha
+    growth_3a: Any  # -inf until a pair exists
+    peaks: Any  # (N_CYCLE,)
+    n_peaks: Any
+    last4: Any  # (4,) ring of |peak| of completed excursions
+    exits: Any  # (N_CYCLE,)
+    n_exits: Any
+    exit_prev_pos: Any  # |F_net| at the last band exit on the E > 0 side (NaN: none yet)
+    exit_prev_neg: Any
+    growth_3b: Any
+    eta_min: Any  # +inf until a region-2 period
+    z_deepest: Any
+
+
+class CycleEvents(NamedTuple):
+    """What one sample contributes to the rarely written parts of :class:`CycleCarry`."""
+
+    alpha: Any  # an exit from region 2 with |E| > a
+    e: Any  # E at the sample
+    f_net: Any
+    exc_end: Any  # the excursion the previous sample was in ended here
+    exc_end_peak: Any
+    exc_end_counts_3a: Any  # ... and it was on alpha's side, after alpha
+    exit: Any  # a band exit (an excursion starts) after alpha
+
+
+def init(e0_m, z0_m, a_m) -> MetricsCarry:
+    """Accumulator at t = 0 (the start error counts towards max |E|, the start depth towards the
+    deepest point, and a start outside the band opens the first excursion)."""
     z = jnp.zeros_like(e0_m)
     i = jnp.zeros(jnp.shape(e0_m), dtype=jnp.int32)
     return MetricsCarry(
@@ -61,7 +136,25 @@ def init(e0_m) -> MetricsCarry:
         sum_e2=z, max_abs_e=jnp.abs(e0_m), cycle_max_abs_e=z,
         alpha=jnp.full(jnp.shape(e0_m) + (N_ALPHA,), jnp.nan, dtype=z.dtype), n_alpha=i,
         on_time_s=z, brake_releases=i, switch_count=i, volt_seconds=z, energy_j=z, regen_j=z,
-        hydraulic_work_j=z,
+        hydraulic_work_j=z, cy=init_cycle(e0_m, z0_m, a_m),
+    )
+
+
+def init_cycle(e0_m, z0_m, a_m) -> CycleCarry:
+    """Cycle tracking at t = 0: a start outside the band opens the first excursion (peak E0)."""
+    z = jnp.zeros_like(e0_m)
+    nan = z + jnp.nan
+    i = jnp.zeros(jnp.shape(e0_m), dtype=jnp.int32)
+    inside = jnp.abs(e0_m) <= a_m
+    sign = jnp.where(inside, 0.0, jnp.sign(e0_m)).astype(z.dtype)
+    return CycleCarry(
+        alpha_e=nan, alpha_f=nan, exc_sign=sign, exc_peak=jnp.where(inside, z, e0_m),
+        exc_after_alpha=jnp.zeros(jnp.shape(e0_m), dtype=bool), ref_3a=nan, growth_3a=z - jnp.inf,
+        peaks=jnp.full(jnp.shape(e0_m) + (N_CYCLE,), jnp.nan, dtype=z.dtype), n_peaks=i,
+        last4=jnp.full(jnp.shape(e0_m) + (4,), jnp.nan, dtype=z.dtype),
+        exits=jnp.full(jnp.shape(e0_m) + (N_CYCLE,), jnp.nan, dtype=z.dtype), n_exits=i,
+        exit_prev_pos=nan, exit_prev_neg=nan, growth_3b=z - jnp.inf, eta_min=z + jnp.inf,
+        z_deepest=z0_m + z,
     )
 
 
@@ -69,6 +162,88 @@ def motor_power_w(u_v, z_m, moving, p):
     """Electrical power P = U i of the motor model [W] (module docstring); 0 with U = 0."""
     i_moving = p.motor_i0_a * jnp.sign(u_v) + p.kz_ku * z_m / p.motor_r_ohm
     return jnp.where(moving, u_v * i_moving, u_v * u_v / p.motor_r_ohm)
+
+
+def track_cycle(cy: CycleCarry, *, live, e_m, f_net_n, f_net_next_n, u_before_v, u_v, a_m, ts_s,
+                z_next_m) -> tuple[CycleCarry, CycleEvents]:
+    """Fold sample j into the cycle tracking: ``e_m``, ``f_net_n`` at t_j, U_{j-1} = ``u_before_v``
+    (what was held before), U_j = ``u_v`` (decided at t_j), F_net at t_{j+1} and Z at t_{j+1}
+    (``f_net_next_n``, ``z_next_m``: the end of period j).  Updates the per-sample fields and returns
+    the events that :func:`record_cycle` folds in (batch level, only when some run has one)."""
+    outside = live & (jnp.abs(e_m) > a_m)
+    sigma = jnp.where(outside, jnp.sign(e_m), 0.0).astype(cy.exc_sign.dtype)
+    changed = live & (sigma != cy.exc_sign)
+    exc_end = changed & (cy.exc_sign != 0)
+    exc_start = changed & (sigma != 0)
+    alpha_found = jnp.isfinite(cy.alpha_e)
+    ev = CycleEvents(
+        alpha=live & (u_before_v != 0) & (u_v == 0) & (jnp.abs(e_m) > a_m),
+        e=e_m, f_net=f_net_n, exc_end=exc_end, exc_end_peak=cy.exc_peak,
+        exc_end_counts_3a=exc_end & cy.exc_after_alpha & (cy.exc_sign == jnp.sign(cy.alpha_e)),
+        exit=exc_start & alpha_found,
+    )
+    grows = outside & (jnp.abs(e_m) > jnp.abs(cy.exc_peak))
+    rate = jnp.sign(u_v) * (f_net_next_n - f_net_n) / ts_s
+    cy = cy._replace(
+        exc_sign=jnp.where(live, sigma, cy.exc_sign),
+        exc_peak=jnp.where(exc_start | grows, e_m, cy.exc_peak),
+        exc_after_alpha=jnp.where(exc_start, alpha_found, cy.exc_after_alpha),
+        eta_min=jnp.where(live & (u_v != 0), jnp.minimum(cy.eta_min, rate), cy.eta_min),
+        z_deepest=jnp.where(live, jnp.maximum(cy.z_deepest, z_next_m), cy.z_deepest),
+    )
+    return cy, ev
+
+
+def _scatter(buf, n_written, event, value):
+    """Write ``value`` into slot ``n_written`` of each row of ``buf`` (N, S) that has an event (and a
+    free slot); one scattered value per row instead of a select over all slots."""
+    n, slots = buf.shape
+    idx = jnp.where(event & (n_written < slots), jnp.arange(n, dtype=jnp.int32) * slots + n_written, n * slots)
+    return buf.reshape(-1).at[idx].set(value.astype(buf.dtype), mode="drop").reshape(n, slots)
+
+
+def record_cycle(cy: CycleCarry, ev: CycleEvents) -> CycleCarry:
+    """Fold a batch's events of one sample into the cycle tracking (batch arrays)."""
+    first = ev.alpha & jnp.isnan(cy.alpha_e)
+    ref = jnp.where(first, jnp.abs(ev.e), cy.ref_3a)
+    peak_abs = jnp.abs(ev.exc_end_peak)
+    counts = ev.exc_end_counts_3a
+    growth_3a = jnp.where(counts, jnp.maximum(cy.growth_3a, peak_abs - ref), cy.growth_3a)
+    ref = jnp.where(counts, peak_abs, ref)
+    slot4 = (cy.n_peaks % 4)[:, None] == jnp.arange(4, dtype=jnp.int32)
+    f_abs = jnp.abs(ev.f_net)
+    pos = ev.e > 0
+    prev = jnp.where(pos, cy.exit_prev_pos, cy.exit_prev_neg)
+    growth_3b = jnp.where(ev.exit & jnp.isfinite(prev), jnp.maximum(cy.growth_3b, f_abs - prev), cy.growth_3b)
+    return cy._replace(
+        alpha_e=jnp.where(first, ev.e, cy.alpha_e), alpha_f=jnp.where(first, ev.f_net, cy.alpha_f),
+        ref_3a=ref, growth_3a=growth_3a,
+        peaks=_scatter(cy.peaks, cy.n_peaks, ev.exc_end, ev.exc_end_peak),
+        n_peaks=cy.n_peaks + ev.exc_end.astype(jnp.int32),
+        last4=jnp.where(ev.exc_end[:, None] & slot4, peak_abs[:, None], cy.last4),
+        exits=_scatter(cy.exits, cy.n_exits, ev.exit, f_abs), n_exits=cy.n_exits + ev.exit.astype(jnp.int32),
+        exit_prev_pos=jnp.where(ev.exit & pos, f_abs, cy.exit_prev_pos),
+        exit_prev_neg=jnp.where(ev.exit & ~pos, f_abs, cy.exit_prev_neg),
+        growth_3b=growth_3b,
+    )
+
+
+def finalize_cycle(cy: CycleCarry) -> dict[str, Any]:
+    """Named per-cycle metrics (one run): the excursion in progress counts towards 3(a)."""
+    open_counts = (cy.exc_sign != 0) & cy.exc_after_alpha & (cy.exc_sign == jnp.sign(cy.alpha_e))
+    g3a = jnp.where(open_counts, jnp.maximum(cy.growth_3a, jnp.abs(cy.exc_peak) - cy.ref_3a), cy.growth_3a)
+    nan = jnp.nan
+    return {
+        "alpha_e_m": cy.alpha_e,
+        "alpha_f_net_n": cy.alpha_f,
+        "peak_errors_m": cy.peaks,
+        "growth_3a_m": jnp.where(jnp.isfinite(g3a), g3a, nan),
+        "exit_f_net_n": cy.exits,
+        "growth_3b_n": jnp.where(jnp.isfinite(cy.growth_3b), cy.growth_3b, nan),
+        "eta_measured_n_per_s": jnp.where(jnp.isfinite(cy.eta_min), cy.eta_min, nan),
+        "z_deepest_m": cy.z_deepest,
+        "limit_cycle_m": jnp.where(cy.n_peaks >= 4, jnp.mean(cy.last4), nan),
+    }
 
 
 def update(m: MetricsCarry, *, live, ts_s, u_prev_v, u_v, e_sample_m, a_m, e_next_m, t_next_s,
@@ -97,17 +272,22 @@ def update(m: MetricsCarry, *, live, ts_s, u_prev_v, u_v, e_sample_m, a_m, e_nex
         energy_j=m.energy_j + jnp.where(live, jnp.maximum(power_w, 0.0) * ts_s, 0.0),
         regen_j=m.regen_j + jnp.where(live, jnp.maximum(-power_w, 0.0) * ts_s, 0.0),
         hydraulic_work_j=m.hydraulic_work_j + jnp.where(live, hydraulic_w, 0.0),
+        cy=m.cy,
     ), alpha_event
 
 
-def record_alpha(alpha, n_alpha, event, abs_e_m):
-    """Write |E| into the next free alpha slot of each run with an event (batch arrays:
-    ``alpha`` (N, N_ALPHA), the others (N,)); returns ``(alpha, n_alpha)``."""
-    n = alpha.shape[0]
-    # one scattered value per run (dropped where there is no event) instead of a select over all slots
-    idx = jnp.where(event, jnp.arange(n, dtype=jnp.int32) * N_ALPHA + n_alpha, n * N_ALPHA)
-    flat = alpha.reshape(-1).at[idx].set(abs_e_m.astype(alpha.dtype), mode="drop")
-    return flat.reshape(n, N_ALPHA), n_alpha + event.astype(jnp.int32)
+def record_events(m: MetricsCarry, alpha_event, abs_e_m, cycle_events: CycleEvents) -> MetricsCarry:
+    """Fold one sample's rare events of a batch (alpha buffer, cycle points) into ``m``; the
+    integrator calls this only on samples where some run of the batch has an event (writing the
+    buffers every step costs ~30 % of the loop)."""
+    return m._replace(alpha=_scatter(m.alpha, m.n_alpha, alpha_event, abs_e_m),
+                      n_alpha=m.n_alpha + alpha_event.astype(jnp.int32),
+                      cy=record_cycle(m.cy, cycle_events))
+
+
+def any_event(alpha_event, cycle_events: CycleEvents):
+    """True where a sample has something for :func:`record_events`."""
+    return alpha_event | cycle_events.alpha | cycle_events.exc_end | cycle_events.exit
 
 
 def diverged(m: MetricsCarry):
@@ -136,4 +316,5 @@ def finalize(m: MetricsCarry, final_e_m, horizon_s, ts_s) -> dict[str, Any]:
         "energy_j": m.energy_j,
         "regen_j": m.regen_j,
         "hydraulic_work_j": m.hydraulic_work_j,
+        **finalize_cycle(m.cy),
     }

@@ -1,0 +1,263 @@
+"""The paper's theorem (§4, conditions 2, 3(a), 3(b)) checked run by run, on the paper's own points.
+
+A run is **covered** by the theorem, per variant of the bounds (``bounds.VARIANTS``), when
+
+- it is a VSC run (``controller_id == 0``) with the proof's assumptions: constant F_dist (no step,
+  sine or ramp term), exact F_net (no observer, no depth-sensor noise or quantisation);
+- it has a point alpha (``alpha_e_m`` finite: |E(alpha)| > a by definition);
+- U_switch is admissible (eqs. 95, 107, 113) for E_alpha = |E(alpha)| with Z_max = ``z_deepest_m``;
+- and some admissible eta is at most ``eta_measured_n_per_s``: condition 2 holds with an
+  admissible eta (the admissible set is the open interval (eta_min, eta_max), so this is
+  ``eta_min < eta_measured``).
+
+Its conclusions are checked separately: **3(a)** ``growth_3a_m <= tol_3a_m`` (|E(eps2)| <= |E(alpha)|
+for each same-side pair of turning points), **3(b)** ``growth_3b_n <= tol_3b_n`` (|F_net(zeta)| <=
+|F_net(beta)|), and **bounded** (not diverged, ``cycle_amplitude_m <= max_amplitude_m``).  A
+**counter-example** is a covered run that breaks a conclusion.  The proof is continuous-time: a
+counter-example is **confirmed** when the same run, re-simulated with exact stepping at ts/10 and
+at ts/100, is still covered and still breaks the conclusion; otherwise it is *sampled-only*, a
+property of the sampled controller at the device's ts.
+
+VSC runs outside the assumptions are counted as ``out_of_scope``; PID rows are left out.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+
+from . import bounds
+from .classify import plant_of
+from .params import N_STEPS_MAX, PARAMETERS, make_params
+
+CONCLUSIONS = ("3a", "3b", "bounded")
+CONFIRM_FACTORS = (10, 100)
+"""ts is divided by each of these to confirm a counter-example (MODEL.md: re-simulate at ts/10, ts/100)."""
+
+INPUT_NAMES = tuple(n for n in PARAMETERS if not PARAMETERS[n].static) + tuple(
+    f"step{i}_{k}" for i in range(N_STEPS_MAX) for k in ("time_s", "n"))
+"""The traced inputs a dataset row carries (enough to re-simulate it)."""
+
+
+@dataclass(frozen=True)
+class Tolerances:
+    """What counts as breaking a conclusion (SI)."""
+
+    tol_3a_m: float = 0.01
+    tol_3b_n: float = 1e-3
+    max_amplitude_m: float = 5.0
+
+    def __post_init__(self):
+        for name in ("tol_3a_m", "tol_3b_n", "max_amplitude_m"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} = {v!r} must be a finite number >= 0")
+
+
+def _col(df: pd.DataFrame, name: str, default: float | None = None) -> np.ndarray:
+    if name in df:
+        return df[name].to_numpy(float)
+    return np.full(len(df), PARAMETERS[name].default if default is None else default, dtype=float)
+
+
+def vsc_rows(df: pd.DataFrame) -> np.ndarray:
+    """True for VSC rows (``controller_id == 0``; datasets without the column are all VSC)."""
+    return _col(df, "controller_id", 0.0) == 0
+
+
+def in_scope(df: pd.DataFrame) -> np.ndarray:
+    """VSC rows under the proof's assumptions: constant F_dist, exact F_net."""
+    steps = np.zeros(len(df), bool)
+    for i in range(N_STEPS_MAX):
+        steps |= _col(df, f"step{i}_n", 0.0) != 0
+    varying = steps | (_col(df, "sine_amp_n", 0.0) != 0) | (_col(df, "ramp_delta_n", 0.0) != 0)
+    sensed = (_col(df, "use_observer", 0.0) != 0) | (_col(df, "depth_noise_m", 0.0) > 0) | (
+        _col(df, "depth_quant_m", 0.0) > 0)
+    return vsc_rows(df) & ~varying & ~sensed
+
+
+def coverage(df: pd.DataFrame, variant: str) -> dict[str, np.ndarray]:
+    """Per row: ``has_alpha``, ``admissible`` (at |E(alpha)|, Z_max = z_deepest_m), ``eta_ok``
+    (an admissible eta <= eta_measured), ``covered``, and the admissible ``eta_min``/``eta_max`` [N/s]."""
+    ea = np.abs(_col(df, "alpha_e_m", np.nan))
+    has = np.isfinite(ea)
+    adm = bounds.admissible(_col(df, "u_switch_v"), np.where(has, ea, 1.0), _col(df, "b_n"), _col(df, "a_m"),
+                            _col(df, "z_deepest_m", np.nan), p=plant_of(df), variant=variant)
+    eta_meas = _col(df, "eta_measured_n_per_s", np.nan)
+    admissible = has & np.asarray(adm.admissible, bool)
+    with np.errstate(invalid="ignore"):
+        eta_ok = admissible & (adm.eta_min < eta_meas)
+    return {"has_alpha": has, "admissible": admissible, "eta_ok": eta_ok, "covered": in_scope(df) & eta_ok,
+            "eta_min": adm.eta_min, "eta_max": adm.eta_max}
+
+
+def broken(df: pd.DataFrame, tol: Tolerances = Tolerances()) -> dict[str, np.ndarray]:
+    """Per row and conclusion: True where the run breaks it (NaN growth: nothing to compare, holds)."""
+    with np.errstate(invalid="ignore"):
+        return {
+            "3a": _col(df, "growth_3a_m", np.nan) > tol.tol_3a_m,
+            "3b": _col(df, "growth_3b_n", np.nan) > tol.tol_3b_n,
+            "bounded": df["diverged"].to_numpy(bool) | ~(_col(df, "cycle_amplitude_m") <= tol.max_amplitude_m),
+        }
+
+
+def verdicts(df: pd.DataFrame, tol: Tolerances = Tolerances()) -> pd.DataFrame:
+    """Columns ``covered_<variant>``, ``broken_<conclusion>`` and ``counterexample_<conclusion>_<variant>``."""
+    out = pd.DataFrame(index=df.index)
+    br = broken(df, tol)
+    for c in CONCLUSIONS:
+        out[f"broken_{c}"] = br[c]
+    for v in bounds.VARIANTS:
+        cov = coverage(df, v)["covered"]
+        out[f"covered_{v}"] = cov
+        for c in CONCLUSIONS:
+            out[f"counterexample_{c}_{v}"] = cov & br[c]
+    return out
+
+
+def _resimulate(rows: pd.DataFrame, factor: int, chunk_size: int = 4096) -> pd.DataFrame:
+    """The rows' runs again with ts/``factor`` (exact stepping, float64): their metrics, same index."""
+    from .integrate import simulate
+    from .metrics import METRIC_NAMES
+
+    values = {k: rows[k].to_numpy(float) for k in INPUT_NAMES if k in rows}
+    values["ts_s"] = values["ts_s"] / factor
+    params, _ = make_params(values)
+    steps = int(np.max(np.round(np.asarray(params.horizon_s) / np.asarray(params.ts_s))))
+    m = simulate(params, n_periods=max(1, steps), method="exact", dtype="float64", chunk_size=chunk_size)
+    out = rows[[k for k in INPUT_NAMES if k in rows]].copy()
+    out["ts_s"] = values["ts_s"]
+    for k in METRIC_NAMES:
+        out[k] = list(m[k]) if np.ndim(m[k]) > 1 else m[k]
+    return out
+
+
+def confirm(df: pd.DataFrame, ver: pd.DataFrame, tol: Tolerances = Tolerances(),
+            factors=CONFIRM_FACTORS, max_runs: int | None = None) -> pd.DataFrame:
+    """Re-simulate the counter-examples at ts/factor for each factor in turn; a run goes on to the
+    next factor only while it still breaks something there.  Returns, per counter-example row
+    (index of ``df``), ``confirmed_<conclusion>_<variant>`` and, per factor, the growths seen
+    (``growth_3a_m_ts<f>``, ``growth_3b_n_ts<f>``, ``diverged_ts<f>``).  ``max_runs`` caps the
+    number re-simulated (the worst 3(a) growths first); the others get ``confirmed`` = NaN."""
+    cex_cols = [f"counterexample_{c}_{v}" for c in CONCLUSIONS for v in bounds.VARIANTS]
+    any_cex = ver[cex_cols].any(axis=1).to_numpy()
+    idx = df.index[any_cex]
+    if max_runs is not None and len(idx) > max_runs:
+        order = np.argsort(-np.nan_to_num(df.loc[idx, "growth_3a_m"].to_numpy(float), nan=-np.inf), kind="stable")
+        idx = idx[order[:max_runs]]
+    res = pd.DataFrame(index=df.index[any_cex])
+    alive = {(c, v): ver.loc[idx, f"counterexample_{c}_{v}"].to_numpy(bool) for c in CONCLUSIONS for v in bounds.VARIANTS}
+    todo = idx
+    for f in factors:
+        for k in ("growth_3a_m", "growth_3b_n", "diverged", "alpha_e_m", "z_deepest_m"):
+            res[f"{k}_ts{f}"] = np.nan
+        if len(todo) == 0:
+            continue
+        fine = _resimulate(df.loc[todo], f)
+        fine.index = todo
+        fv = verdicts(fine, tol)
+        for k in ("growth_3a_m", "growth_3b_n", "diverged", "alpha_e_m", "z_deepest_m"):
+            res.loc[todo, f"{k}_ts{f}"] = fine[k].to_numpy(float)
+        pos = idx.get_indexer(todo)
+        still = np.zeros(len(todo), bool)
+        for (c, v), a in alive.items():
+            a[pos] &= fv[f"counterexample_{c}_{v}"].to_numpy(bool)
+            still |= a[pos]
+        todo = todo[still]
+    for (c, v), a in alive.items():
+        col = np.full(len(res), np.nan)
+        col[res.index.get_indexer(idx)] = a.astype(float)
+        res[f"confirmed_{c}_{v}"] = col
+    return res
+
+
+def clopper_pearson(k: int, n: int, confidence: float = 0.95) -> dict[str, float]:
+    """Exact (Clopper-Pearson) binomial bounds on a rate from ``k`` of ``n``, via scipy.stats:
+    the two-sided ``confidence`` interval and the one-sided upper bound at ``confidence``."""
+    from scipy.stats import binomtest
+
+    if n == 0:
+        return {"rate": float("nan"), "ci_low": float("nan"), "ci_high": float("nan"), "upper": float("nan")}
+    two = binomtest(k, n).proportion_ci(confidence_level=confidence, method="exact")
+    one = binomtest(k, n).proportion_ci(confidence_level=2 * confidence - 1, method="exact")
+    return {"rate": k / n, "ci_low": float(two.low), "ci_high": float(two.high), "upper": float(one.high)}
+
+
+def reproduce_line(row: pd.Series, ts_factor: int = 1) -> str:
+    """A ``vbmsweep simulate`` command that re-runs a dataset row (inputs that differ from the
+    defaults only)."""
+    sets = []
+    for k in INPUT_NAMES:
+        if k not in row:
+            continue
+        v = float(row[k]) / (ts_factor if k == "ts_s" else 1)
+        default = PARAMETERS[k].default if k in PARAMETERS else 0.0
+        if v != default or k in ("u_switch_v", "a_m", "b_n", "z_ref_m", "e0_m", "ts_s", "horizon_s"):
+            sets.append(f"--set {k}={v:.12g}")
+    return "vbmsweep simulate " + " ".join(sets) + " --json"
+
+
+def summary(df: pd.DataFrame, tol: Tolerances = Tolerances(), confirm_runs: bool = True,
+            max_confirm: int | None = 5000) -> tuple[dict, pd.DataFrame]:
+    """The theorem against a dataset: ``(report, counterexamples)``.
+
+    ``report`` has, per variant, ``covered``, ``counterexamples_3a``, ``confirmed_3a``,
+    ``counterexamples_3b``, ``confirmed_3b``, ``unbounded``, ``confirmed_unbounded``,
+    ``counterexamples`` (any conclusion), ``rate``, ``rate_ci95`` and ``rate_upper95`` (exact
+    Clopper-Pearson; the upper bound one-sided), and the same for confirmed ones; plus the counts of
+    VSC rows and of rows out of the proof's scope.  ``counterexamples`` is one row per run that is a
+    counter-example in some variant, with every input, the verdicts, the confirmation and a
+    reproduce line."""
+    df = df[vsc_rows(df)]
+    ver = verdicts(df, tol)
+    conf = confirm(df, ver, tol, max_runs=max_confirm) if confirm_runs else None
+    scope = in_scope(df)
+    rep: dict = {"vsc_runs": int(len(df)), "out_of_scope": int((~scope).sum()),
+                 "with_alpha": int(np.isfinite(_col(df, "alpha_e_m", np.nan)).sum()),
+                 "tolerances": {"tol_3a_m": tol.tol_3a_m, "tol_3b_n": tol.tol_3b_n,
+                                "max_amplitude_m": tol.max_amplitude_m},
+                 "confirm_ts_factors": list(CONFIRM_FACTORS) if confirm_runs else []}
+    for v in bounds.VARIANTS:
+        cov = ver[f"covered_{v}"].to_numpy(bool)
+        n = int(cov.sum())
+        r = {"covered": n}
+        anyc = np.zeros(len(df), bool)
+        anyconf = np.zeros(len(df), bool)
+        for c in CONCLUSIONS:
+            cx = ver[f"counterexample_{c}_{v}"].to_numpy(bool)
+            anyc |= cx
+            key = "unbounded" if c == "bounded" else f"counterexamples_{c}"
+            r[key] = int(cx.sum())
+            if conf is not None:
+                col = pd.Series(np.nan, index=df.index)
+                col.loc[conf.index] = conf[f"confirmed_{c}_{v}"]
+                ok = (col == 1.0).to_numpy()
+                anyconf |= ok
+                r["confirmed_unbounded" if c == "bounded" else f"confirmed_{c}"] = int(ok.sum())
+                r[f"unchecked_{c}"] = int((cx & col.isna().to_numpy()).sum())
+        cp = clopper_pearson(int(anyc.sum()), n)
+        r.update(counterexamples=int(anyc.sum()), rate=cp["rate"], rate_ci95=[cp["ci_low"], cp["ci_high"]],
+                 rate_upper95=cp["upper"])
+        if conf is not None:
+            cpc = clopper_pearson(int(anyconf.sum()), n)
+            r.update(confirmed=int(anyconf.sum()), confirmed_rate=cpc["rate"],
+                     confirmed_rate_ci95=[cpc["ci_low"], cpc["ci_high"]], confirmed_rate_upper95=cpc["upper"])
+        rep[v] = r
+    cex_cols = [c for c in ver.columns if c.startswith("counterexample_")]
+    mask = ver[cex_cols].any(axis=1)
+    rows = df.loc[mask, ["run_id", *[k for k in INPUT_NAMES if k in df]]].copy()
+    rows["e_alpha_m"] = df.loc[mask, "alpha_e_m"].abs()
+    for k in ("alpha_e_m", "growth_3a_m", "growth_3b_n", "eta_measured_n_per_s", "z_deepest_m", "diverged",
+              "cycle_amplitude_m", "limit_cycle_m"):
+        rows[k] = df.loc[mask, k]
+    rows = rows.join(ver.loc[mask])
+    if conf is not None:
+        rows = rows.join(conf)
+        cc = [c for c in conf.columns if c.startswith("confirmed_")]
+        checked = ~conf[cc].isna().all(axis=1).reindex(rows.index).to_numpy()
+        hit = conf[cc].eq(1.0).any(axis=1).reindex(rows.index).to_numpy()
+        rows["confirmed"] = np.where(checked, hit.astype(float), np.nan)
+    rows["reproduce"] = [reproduce_line(r) for _, r in rows.iterrows()]
+    return rep, rows.reset_index(drop=True)
