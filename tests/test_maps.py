@@ -8,7 +8,7 @@ import pandas as pd
 import pytest
 
 import vbmsweep
-from vbmsweep.classify import Thresholds, classify, contracting
+from vbmsweep.classify import Thresholds, classify, contracting, contracting_band
 from vbmsweep.cli import main
 from vbmsweep.compare import confusion, evaluate
 from vbmsweep.config import parse
@@ -20,7 +20,8 @@ NAN = np.nan
 
 
 def synthetic():
-    """Six runs with known classes (a = 0.5 m, band 1 m, tol 0.01 m, max amplitude 5 m)."""
+    """Six runs with known classes (a = 0.5 m, band 1 m, tol 0.01 m, max amplitude 5 m); the
+    3(a) growth and the region-2 exits (``alpha_errors_m``) tell the same story here."""
     alpha = [
         [3.0, 2.0, 1.2, 0.6, 0.62, 0.6, NAN, NAN],   # contracting, then fluctuates inside the band
         [3.0, 3.5, 2.0, NAN, NAN, NAN, NAN, NAN],    # grows outside the band: not contracting
@@ -34,6 +35,8 @@ def synthetic():
         "cycle_amplitude_m": [0.9, 3.0, 1.0, 0.0, 6.0, 40.0], "alpha_errors_m": alpha,
         "u_switch_v": [14.0, 14.0, 12.0, 12.0, 6.0, 2.0], "e0_m": [3.0, 3.0, 3.0, 0.2, 2.0, 2.0],
         "b_n": 0.035, "z_ref_m": 50.0,
+        "growth_3a_m": [-0.1, 0.5, 0.005, NAN, -1.0, -1.0],
+        "alpha_e_m": [3.0, 3.0, 3.0, NAN, 2.0, 2.0], "z_deepest_m": [50.5, 50.5, 50.5, 49.8, 50.5, 120.0],
     })
 
 
@@ -41,33 +44,36 @@ def test_classification_of_synthetic_runs():
     c = classify(synthetic(), Thresholds(max_amplitude_m=5.0, band_factor=2.0, contract_tol_m=0.01))
     assert list(c["bounded"]) == [True, True, True, True, False, False]
     assert list(c["contracting"]) == [True, False, True, True, True, True]
+    assert list(c["contracting_band"]) == [True, False, True, True, True, True]
     assert list(c["stable"]) == [True, False, True, True, False, False]
     assert list(classify(synthetic(), Thresholds(contract_tol_m=0.0))["contracting"]) == [True, False, False, True, True, True]
+    assert list(contracting([0.02, 0.0, NAN], 0.01)) == [False, True, True]
 
 
 def test_contracting_band_is_relative_to_a():
     al = np.array([[1.2, 1.3, NAN]])
-    assert not contracting(al, np.array([0.5]), band_factor=2.0)[0]   # 1.2 > 1.0: checked
-    assert contracting(al, np.array([0.7]), band_factor=2.0)[0]       # 1.2 < 1.4: inside the band
+    assert not contracting_band(al, np.array([0.5]), band_factor=2.0)[0]   # 1.2 > 1.0: checked
+    assert contracting_band(al, np.array([0.7]), band_factor=2.0)[0]       # 1.2 < 1.4: inside the band
 
 
 def test_confusion_counts_and_rates():
     an = np.array([1, 1, 1, 0, 0, 0, 0], bool)
     em = np.array([1, 1, 0, 1, 1, 1, 0], bool)
     c = confusion(an, em)
-    assert (c["admissible & stable"], c["admissible & not stable"], c["not admissible & stable"],
-            c["not admissible & not stable"]) == (2, 1, 3, 1)
-    assert c["soundness violation rate"] == pytest.approx(1 / 3)
-    assert c["certified fraction of stable"] == pytest.approx(2 / 5)
+    assert (c["covered & holds"], c["covered & broken"], c["not covered & holds"],
+            c["not covered & broken"]) == (2, 1, 3, 1)
+    assert c["violation rate"] == pytest.approx(1 / 3)
+    assert c["covered fraction of holding"] == pytest.approx(2 / 5)
 
 
 def test_evaluate_uses_each_runs_own_point():
     ev = evaluate(synthetic())
-    assert list(ev["run_id"]) == [0, 1, 2, 4, 5]  # run 3 has |E0| <= a: no alpha cycle to compare
-    # Z_max = max(Z_ref, Z(0)) + a = 50.5 m, so (kz/ku) Z_max = 1.67 V; by hand (slopes from
+    assert not ev["has_alpha"].iloc[3]  # |E0| <= a: no alpha point, no verdict
+    # Z_max = the deepest point reached, 50.5 m, so (kz/ku) Z_max = 1.67 V; by hand (slopes from
     # test_bounds, E_alpha = 2 m: lower ~ 29.8 eta + 1.67, upper_107 ~ 56.2 eta - 1.67) the lowest
-    # admissible U_switch is ~ 1.67 + 29.8 * 3.34 / 26.4 = 5.4 V: 14, 12 and 6 V admissible, 2 V not
-    assert list(ev["admissible_paper"]) == [1.0, 1.0, 1.0, 1.0, 0.0]
+    # admissible U_switch is ~ 1.67 + 29.8 * 3.34 / 26.4 = 5.4 V: 14, 12 and 6 V admissible; 2 V
+    # is not, and its deepest point (120 m) puts the pressure load alone at 4 V
+    assert list(ev["admissible_paper"].iloc[[0, 1, 2, 4, 5]]) == [1.0, 1.0, 1.0, 1.0, 0.0]
     from vbmsweep import bounds
 
     assert 5.2 < float(bounds.min_admissible_u_switch_v(2.0, 0.035, 0.5, 50.5)) < 5.6
@@ -96,9 +102,10 @@ def test_paper_fig_experiments_end_to_end_reduced(tmp_path, name, capsys):
     assert main(["map", str(out), "--x", "u_switch_v", "--y", "e0_m", "--facet", "z_ref_m", "--out", str(png)]) == 0
     assert png.stat().st_size > 10_000
     df = evaluate(vbmsweep.load(out))
-    # the 1 V runs at 95 m cannot beat the pressure load (3.1 V): diverged, and not admissible
+    # the 1 V runs at 95 m cannot beat the pressure load (3.1 V): diverged, and neither admissible
+    # nor covered
     low = df[(df["u_switch_v"] == 1.0) & (df["z_ref_m"] == 95.0)]
-    assert low["diverged"].all() and (low["admissible_paper"] == 0).all()
+    assert low["diverged"].all() and (low["admissible_paper"] != 1).all() and not low["covered_paper"].any()
 
 
 def test_map_cli_errors(tmp_path, capsys):
@@ -120,12 +127,14 @@ def _scan(settings, i, grid, criterion):
     m = simulate(p, n_periods=6000, chunk_size=1024)
     ok = ~m["diverged"] & (m["cycle_amplitude_m"] <= 5.0)
     if criterion == "stable":
-        ok &= contracting(m["alpha_errors_m"], np.full(len(grid), 0.5))
+        ok &= contracting(m["growth_3a_m"], 0.01)
     return ok
 
 
+# (the "stable" criterion, 3(a) on the sampled turning points, is not monotone in U_switch at
+# ts = 0.1 s: the sampled limit cycle wanders by ~0.2 m; bisection is only meaningful for "bounded")
 @pytest.mark.parametrize("criterion, z_ref, e0", [("bounded", 50.0, 3.0), ("bounded", 95.0, -3.0),
-                                                  ("stable", 95.0, -3.0)])
+                                                  ("bounded", 20.0, -3.0)])
 def test_refinement_matches_a_brute_force_scan(criterion, z_ref, e0):
     exp = parse('name = "r"\nhorizon_s = 600.0\nts_s = 0.1\nchunk_size = 1024\n')
     settings = {"z_ref_m": np.array([z_ref]), "e0_m": np.array([e0]), "b_n": np.array([0.035]),

@@ -198,12 +198,45 @@ def eq38_f_net_beta_n(e_alpha_m, b_n, a_m, p=None):
     return -np.asarray(b_n) - p.psi * p.rho * p.g * (np.asarray(a_m) + np.abs(np.asarray(e_alpha_m)))
 
 
+def min_u_switch_v(e_alpha_m, b_n, a_m, z_ref_m, z_max_m, p=None, variant: str = "paper",
+                   keep_intz: bool = False, rate_2a: bool = False) -> float:
+    """Least U_switch [V] with some eta > 0 such that lower_113(eta) < min(upper_95, upper_107)
+    (inf if none); ``keep_intz=False, rate_2a=False`` is ``bounds.min_admissible_u_switch_v``.
+
+    What-if variants (E_alpha > 0 side; each replaces one of the paper's steps by a bound that
+    still holds in its own continuous-time setting):
+
+    - ``keep_intz``: assumption 2 (int Z dt = 0 over beta -> gamma1, eq. 95) replaced by
+      int Z dt >= (Z_ref + a) t: region 2b lies below the band, so eq. 82 gives
+      U < eta*slope + (kz/ku)(Z_ref + a);
+    - ``rate_2a``: the delta -> eps1 crossing (assumption 6, eqs. 103-107) at the plant's region-2a
+      rate.  Eq. 12 on each side: the 2a rate exceeds the 2b rate by rho g K1 A (kz/ku)(Z_2a + Z_2b)
+      >= 2 rho g K1 A (kz/ku)(Z_ref - a), so eq. 107 uses eta + that instead of eta.
+
+    All bounds are affine in eta, so each inequality lower < upper_i is a half-line in eta."""
+    p = bounds._p(p)
+    r = float(p.rho * p.g * p.K1 * p.A_m2)
+    kz = float(p.kz_ku)
+    slope = float(bounds._upper_slope(e_alpha_m, b_n, a_m, p, variant))
+    low0 = float(bounds.lower_113_v(0.0, e_alpha_m, b_n, a_m, z_max_m, p))
+    c95 = kz * (float(z_ref_m) + float(a_m)) if keep_intz else 0.0
+    c107 = (2.0 * r * kz * (float(z_ref_m) - float(a_m)) * slope if rate_2a else 0.0) - kz * float(z_max_m)
+    lo, hi = 0.0, np.inf  # feasible eta: low0 + eta/r < eta*slope + c  <=>  eta*(slope - 1/r) > low0 - c
+    d = slope - 1.0 / r
+    for c in (c95, c107):
+        if d > 0:
+            lo = max(lo, (low0 - c) / d)
+        elif d < 0:
+            hi = min(hi, (low0 - c) / d)
+        elif low0 >= c:
+            return np.inf
+    if lo >= hi:
+        return np.inf
+    return low0 + lo / r
+
+
 def _trapz(y: np.ndarray, t: np.ndarray) -> float:
     return float(np.sum(0.5 * (y[1:] + y[:-1]) * np.diff(t))) if y.size > 1 else 0.0
-
-
-def _nan_row(names):
-    return {k: np.nan for k in names}
 
 
 def _phase(t, z, fn, u, ts, k_in, k_out):
@@ -241,7 +274,8 @@ def audit_trajectory(traj: Any, p: Any) -> dict[str, float]:
       ``eta_cross_min_n_per_s`` / ``eta_cross_eps_min_n_per_s``, and per variant
       ``admissible_<variant>``, ``eta_min_<variant>_n_per_s``, ``eta_max_<variant>_n_per_s``,
       ``eta_realised_<variant>`` (admissible and the achieved rate >= eta_min: condition 2 holds for
-      an admissible eta), ``u_switch_min_<variant>_v`` (least admissible U_switch at this E_alpha);
+      an admissible eta), ``u_switch_min_<variant>_v`` (least admissible U_switch at this E_alpha)
+      and its what-ifs ``u_switch_min_<variant>_{keep_intz,rate_2a,corrected}_v`` (:func:`min_u_switch_v`);
     eq. 92: ``v_gamma1_measured_mps`` (speed away from the target) / ``v_gamma1_eq92_mps``; eq. 100:
       ``v_eps1_measured_mps`` / ``v_eps1_eq100_mps`` (with measured |E(gamma2)|) / the bound's
       ``v_eps1_eq107_mps`` (E(gamma2) = E_alpha);
@@ -293,6 +327,9 @@ def audit_trajectory(traj: Any, p: Any) -> dict[str, float]:
         row[f"eta_min_{var}_n_per_s"] = float(r.eta_min)
         row[f"eta_max_{var}_n_per_s"] = float(r.eta_max)
         row[f"u_switch_min_{var}_v"] = float(bounds.min_admissible_u_switch_v(ea, b, a, zmax, p, var))
+        for tag, kw in (("keep_intz", dict(keep_intz=True)), ("rate_2a", dict(rate_2a=True)),
+                        ("corrected", dict(keep_intz=True, rate_2a=True))):
+            row[f"u_switch_min_{var}_{tag}_v"] = min_u_switch_v(ea, b, a, row["z_ref_m"], zmax, p, var, **kw)
     v92 = float(bounds.v_gamma1_mps(ea, b, a, p))
     row["v_gamma1_eq92_mps"] = v92
     row["v_eps1_eq107_mps"] = v92  # eq. 100 with E(gamma2) = E_alpha (eq. 107's worst case)
@@ -479,6 +516,8 @@ MARGIN_COLUMNS = {
     "margin_ii_eq107_consistent_m": "eq.107 cons. [m]",
     "u_switch_min_paper_v": "U_min paper [V]",
     "u_switch_min_consistent_v": "U_min cons. [V]",
+    "u_switch_min_paper_corrected_v": "U_min paper, ∫Z kept + 2a rate [V]",
+    "u_switch_min_consistent_corrected_v": "U_min cons., ∫Z kept + 2a rate [V]",
 }
 """Condition (i) / (ii) margins in metres and the contribution of each proof step (module docstring)."""
 

@@ -1,12 +1,17 @@
-"""Per-run stability verdicts from stored metrics, and the analytic verdict at each run's point.
+"""Per-run empirical classes from stored metrics (VSC and PID rows alike; the theorem itself is
+checked in :mod:`vbmsweep.theorem`).
 
 - ``diverged``: the run left the envelope (metric of the same name);
 - ``bounded``: not diverged and ``cycle_amplitude_m <= max_amplitude_m``;
-- ``contracting``: the paper's condition 3(a) read off the alpha-point sequence: every
-  |E(alpha_k+1)| <= |E(alpha_k)| + ``contract_tol_m`` for as long as |E(alpha_k)| is above the limit
-  band ``band_factor * a`` (once inside the band, the cycle has reached its limit and small
-  fluctuations do not count);
-- ``stable`` = bounded and contracting.
+- ``contracting``: the paper's condition 3(a) on the same-side turning points,
+  ``growth_3a_m <= contract_tol_m`` (|E(eps2)| <= |E(alpha)| for every same-side pair; no pair:
+  vacuously true).  At ts = 0.1 s the sampled limit cycle wanders by ~0.2 m from cycle to cycle,
+  so this sampled criterion fails on most runs that reach their limit cycle (see README);
+- ``stable`` = bounded and contracting;
+- ``contracting_band``: a *secondary* criterion kept for comparison with earlier datasets, not
+  the paper's: |E| at successive exits from region 2 (``alpha_errors_m``, which alternate between
+  the two sides of the cycle) does not grow by more than ``contract_tol_m`` while above
+  ``band_factor * a``.
 """
 
 from __future__ import annotations
@@ -45,8 +50,8 @@ def alpha_matrix(alpha_column) -> np.ndarray:
     return out
 
 
-def contracting(alpha: np.ndarray, a_m, band_factor: float = 2.0, tol_m: float = 0.01) -> np.ndarray:
-    """Condition 3(a) on each row of the alpha matrix (see module docstring)."""
+def contracting_band(alpha: np.ndarray, a_m, band_factor: float = 2.0, tol_m: float = 0.01) -> np.ndarray:
+    """The secondary 2a-band criterion on each row of the region-2 exit matrix (module docstring)."""
     alpha = np.asarray(alpha, dtype=float)
     prev, nxt = alpha[:, :-1], alpha[:, 1:]
     band = band_factor * np.asarray(a_m, dtype=float).reshape(-1, 1)
@@ -55,13 +60,26 @@ def contracting(alpha: np.ndarray, a_m, band_factor: float = 2.0, tol_m: float =
     return ~np.any(violated, axis=1)
 
 
+def contracting(growth_3a_m, tol_m: float = 0.01) -> np.ndarray:
+    """Condition 3(a) on the same-side turning points: ``growth_3a_m <= tol_m`` (NaN: no pair, true)."""
+    g = np.asarray(growth_3a_m, dtype=float)
+    return ~(g > tol_m)
+
+
 def classify(df, th: Thresholds = Thresholds()):
-    """A copy of ``df`` with boolean columns ``bounded``, ``contracting``, ``stable``."""
+    """A copy of ``df`` with boolean columns ``bounded``, ``contracting``, ``stable`` and the
+    secondary ``contracting_band`` (where ``alpha_errors_m`` is present)."""
     out = df.copy()
     div = out["diverged"].to_numpy(bool)
     out["bounded"] = ~div & (out["cycle_amplitude_m"].to_numpy(float) <= th.max_amplitude_m)
-    alpha = alpha_matrix(out["alpha_errors_m"]) if "alpha_errors_m" in out else np.full((len(out), 1), np.nan)
-    out["contracting"] = contracting(alpha, out["a_m"].to_numpy(float), th.band_factor, th.contract_tol_m)
+    if "alpha_errors_m" in out:
+        out["contracting_band"] = contracting_band(alpha_matrix(out["alpha_errors_m"]), out["a_m"].to_numpy(float),
+                                                   th.band_factor, th.contract_tol_m)
+    if "growth_3a_m" in out:
+        out["contracting"] = contracting(out["growth_3a_m"], th.contract_tol_m)
+    else:
+        raise ValueError("the dataset has no growth_3a_m column (written before the per-cycle metrics): "
+                         "re-run it with --force to classify it")
     out["stable"] = out["bounded"] & out["contracting"]
     return out
 
@@ -80,17 +98,16 @@ def plant_of(df):
 
 
 def mission_depth_m(df) -> np.ndarray:
-    """Z_max used for a run's analytic verdict: the deepest of the start and the reference, plus a."""
-    z0 = df["z_ref_m"].to_numpy(float) - df["e0_m"].to_numpy(float)
-    return np.maximum(df["z_ref_m"].to_numpy(float), z0) + df["a_m"].to_numpy(float)
+    """Z_max of a run's analytic verdict: the deepest point it reached (``z_deepest_m``)."""
+    return df["z_deepest_m"].to_numpy(float)
 
 
 def analytic_verdicts(df) -> dict[str, np.ndarray]:
-    """Admissible per variant at each run's own E_alpha = |E0|, b, a and mission depth (runs with
-    |E0| <= a never leave region 1c at the start: NaN there, excluded from comparisons)."""
-    e_alpha = np.abs(df["e0_m"].to_numpy(float))
+    """Admissible per variant at each run's own E_alpha = |E(alpha)| (``alpha_e_m``), b, a and
+    Z_max = ``z_deepest_m`` (NaN where the run has no alpha point, e.g. a start in the dead band)."""
+    e_alpha = np.abs(df["alpha_e_m"].to_numpy(float))
     a = df["a_m"].to_numpy(float)
-    has = e_alpha > a
+    has = np.isfinite(e_alpha)
     ea = np.where(has, e_alpha, 1.0)
     out = {}
     plant = plant_of(df)

@@ -7,6 +7,7 @@ import json
 import math
 import sys
 import time
+from pathlib import Path
 from typing import Sequence
 
 from .params import PARAMETERS, ParameterError, make_params, n_periods, validate_value
@@ -287,15 +288,93 @@ def cmd_map(args) -> int:
     return 0
 
 
-def cmd_compare(args) -> int:
-    from .compare import report
+def _tolerances(args):
+    from .theorem import Tolerances
 
     try:
-        path = report(args.dataset, args.out_dir, _thresholds(args))
-    except FileNotFoundError as exc:
+        return Tolerances(args.tol_3a_m, args.tol_3b_n, args.max_amplitude_m)
+    except ValueError as exc:
         raise CliError(str(exc)) from None
-    print(path)
+
+
+def cmd_compare(args) -> int:
+    from . import use_cpu_devices
+    from .compare import report
+
+    use_cpu_devices(args.devices)
+    if args.max_confirm is not None and args.max_confirm < 0:
+        raise CliError(f"--max-confirm = {args.max_confirm} must be >= 0")
+    try:
+        path, rep, cex = report(args.dataset, args.out_dir, _tolerances(args), confirm=not args.no_confirm,
+                                max_confirm=args.max_confirm)
+    except (FileNotFoundError, ValueError) as exc:
+        raise CliError(str(exc)) from None
+    if args.json:
+        keep = ["run_id", *[k for k in cex.columns if k in _input_names()], "e_alpha_m", "growth_3a_m",
+                "growth_3b_n", "confirmed", "reproduce"]
+        keep += [k for k in cex.columns if k.startswith(("counterexample_", "confirmed_"))]
+        rep = {**rep, "report": str(path),
+               "counterexamples": [{k: _jsonable(r[k]) for k in keep if k in r} for _, r in cex.iterrows()]}
+        print(json.dumps(rep))
+    else:
+        for v in ("paper", "consistent"):
+            r = rep[v]
+            print(f"{v}: {r['covered']} covered, counter-examples 3(a) {r['counterexamples_3a']} "
+                  f"(confirmed {r.get('confirmed_3a', '-')}), 3(b) {r['counterexamples_3b']} "
+                  f"(confirmed {r.get('confirmed_3b', '-')}), unbounded {r['unbounded']}; "
+                  f"rate < {r['rate_upper95']:.3g} (95 %)")
+        print(path)
     return 0
+
+
+def cmd_falsify(args) -> int:
+    from . import use_cpu_devices
+    from .config import ConfigError, load
+    from .falsify import Search, falsify, search_from_experiment, write
+
+    use_cpu_devices(args.devices)
+    if args.budget < 48:
+        raise CliError(f"--budget = {args.budget} must be at least 48 simulations (16 per conclusion)")
+    try:
+        exp = load(args.experiment) if args.experiment else None
+        search = search_from_experiment(exp) if exp else Search()
+        search = Search(search.box, search.base, _tolerances(args))
+    except (ConfigError, ValueError) as exc:
+        raise CliError(str(exc)) from None
+
+    def progress(conclusion, gen, best):
+        if not args.json:
+            print(f"  {conclusion}: generation {gen}, worst violation in it {best:.4g}", file=sys.stderr)
+
+    evaluated, worst = falsify(search, variant=args.variant, budget=args.budget, seed=args.seed,
+                               progress=None if args.no_progress else progress)
+    out = Path(args.out or f"results/falsify-{args.variant}")
+    meta = {"variant": args.variant, "budget": str(args.budget), "seed": str(args.seed),
+            "search_box": json.dumps(search.box), "search_base": json.dumps(search.base),
+            "experiment": exp.text if exp else ""}
+    write(evaluated, worst, out, meta)
+    res = {"variant": args.variant, "evaluated": int(len(evaluated)),
+           "covered": int(evaluated[f"covered_{args.variant}"].sum()), "box": search.box, "base": search.base,
+           "worst": worst, "dataset": str(out)}
+    if args.json:
+        print(json.dumps(res, default=float))
+    else:
+        print(f"{res['evaluated']} runs evaluated ({res['covered']} covered, variant {args.variant}); "
+              f"dataset {out}/evaluated.parquet")
+        for c, w in worst.items():
+            if w is None:
+                print(f"  {c}: no covered run breaks it")
+            else:
+                print(f"  {c}: worst violation {w['violation']:.4g} at |E(alpha)| = {w['e_alpha_m']:.3g} m, "
+                      f"{'confirmed at ts/10 and ts/100' if w['confirmed'] else 'NOT confirmed (sampled only)'}\n"
+                      f"      {w['reproduce']}")
+    return 0
+
+
+def _input_names():
+    from .theorem import INPUT_NAMES
+
+    return set(INPUT_NAMES)
 
 
 def cmd_refine(args) -> int:
@@ -416,17 +495,48 @@ def build_parser() -> argparse.ArgumentParser:
     _add_thresholds(mp)
     mp.set_defaults(func=cmd_map)
 
-    cp = sub.add_parser("compare", help="Markdown report: analytic verdicts against simulation")
+    cp = sub.add_parser("compare", help="the theorem against a dataset: coverage, counter-examples (confirmed at "
+                                        "ts/10 and ts/100), Clopper-Pearson rates; Markdown report")
     cp.add_argument("dataset")
     cp.add_argument("--out-dir", help="default: DATASET/compare")
-    _add_thresholds(cp)
+    cp.add_argument("--json", action="store_true", help="print the summary and the counter-examples as one JSON object")
+    cp.add_argument("--tol-3a-m", type=float, default=0.01,
+                    help="3(a) is broken when a same-side turning point grows by more than this [m] (0.01)")
+    cp.add_argument("--tol-3b-n", type=float, default=1e-3,
+                    help="3(b) is broken when |F_net| at same-side band exits grows by more than this [N] (0.001)")
+    cp.add_argument("--max-amplitude-m", type=float, default=5.0, help="bounded: cycle amplitude at most this [m] (5)")
+    cp.add_argument("--no-confirm", action="store_true", help="do not re-simulate counter-examples at ts/10, ts/100")
+    cp.add_argument("--max-confirm", type=int, default=5000,
+                    help="re-simulate at most this many counter-examples, largest 3(a) growth first (5000)")
+    cp.add_argument("--devices", type=int, default=None, help="CPU devices to shard over (default: all cores)")
     cp.set_defaults(func=cmd_compare)
+
+    fz = sub.add_parser("falsify", help="search the covered set for the worst violation of 3(a), 3(b), "
+                                        "boundedness (differential evolution on the batched engine)")
+    fz.add_argument("experiment", nargs="?",
+                    help="optional TOML: its random/LHS/Sobol axes (low, high) are the search box and its [base] "
+                         "the fixed inputs (default: the paper's ranges, U_switch 0.5-14.8 V, b 0.0175-0.07 N, "
+                         "Z_ref 5-95 m, E0 -5..5 m; a = 0.5 m, ts = 0.1 s, 600 s)")
+    fz.add_argument("--variant", choices=("paper", "consistent"), default="paper",
+                    help="which reading of the bounds defines the covered set (paper)")
+    fz.add_argument("--budget", type=int, default=3000, help="simulations in all, split over the 3 conclusions (3000)")
+    fz.add_argument("--seed", type=int, default=0, help="optimiser seed (0)")
+    fz.add_argument("--out", help="output folder (default results/falsify-VARIANT)")
+    fz.add_argument("--json", action="store_true", help="print the result as one JSON object")
+    fz.add_argument("--tol-3a-m", type=float, default=0.01, help="3(a) tolerance [m] (0.01)")
+    fz.add_argument("--tol-3b-n", type=float, default=1e-3, help="3(b) tolerance [N] (0.001)")
+    fz.add_argument("--max-amplitude-m", type=float, default=5.0, help="bounded: cycle amplitude at most this [m] (5)")
+    fz.add_argument("--no-progress", action="store_true", help="no per-generation lines on stderr")
+    fz.add_argument("--devices", type=int, default=None, help="CPU devices to shard over (default: all cores)")
+    fz.set_defaults(func=cmd_falsify)
 
     rf = sub.add_parser("refine", help="locate the critical U_switch by vectorised bisection")
     rf.add_argument("experiment", help="experiment TOML; its design over everything but u_switch_v")
     rf.add_argument("--out", help="dataset folder (default results/<name>-critical)")
     rf.add_argument("--tol-v", type=float, default=0.01)
-    rf.add_argument("--criterion", choices=("stable", "bounded"), default="stable")
+    rf.add_argument("--criterion", choices=("stable", "bounded"), default="bounded",
+                    help="bounded (default): the divergence boundary; stable: bounded and 3(a) on the sampled "
+                         "turning points (fails on most runs at ts = 0.1 s, see README)")
     rf.add_argument("--devices", type=int, default=None)
     _add_thresholds(rf)
     rf.set_defaults(func=cmd_refine)

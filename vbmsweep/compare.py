@@ -1,5 +1,6 @@
-"""The analytic-versus-empirical report: confusion tables, soundness violations, conservatism,
-the empirical return map (``vbmsweep compare``)."""
+"""The theorem against simulation (``vbmsweep compare``): coverage and conclusions per variant,
+counter-examples confirmed at finer ts, exact binomial intervals, conservatism of the lower bound,
+and the return map of the same-side turning points.  VSC rows only."""
 
 from __future__ import annotations
 
@@ -8,145 +9,194 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from . import bounds
-from .classify import PLANT_NAMES, Thresholds, analytic_verdicts, classify, mission_depth_m, plant_of
+from . import bounds, theorem
+from .classify import Thresholds, analytic_verdicts, classify
 
-COLUMNS = ["run_id", "u_switch_v", "a_m", "b_n", "z_ref_m", "e0_m", "diverged", "diverged_at_s",
-           "cycle_amplitude_m", "alpha_errors_m", "on_time_s", *PLANT_NAMES]
+COUNTEREXAMPLES_FILE = "counterexamples.parquet"
 
 
 def confusion(analytic: np.ndarray, empirical: np.ndarray) -> dict[str, float]:
-    """Counts and rates of analytic (admissible) against empirical (stable) verdicts."""
+    """Counts of an analytic verdict (covered / admissible) against an empirical one (holds)."""
     an = np.asarray(analytic, bool)
     em = np.asarray(empirical, bool)
-    n = len(an)
-    c = {"admissible & stable": int(np.sum(an & em)), "admissible & not stable": int(np.sum(an & ~em)),
-         "not admissible & stable": int(np.sum(~an & em)), "not admissible & not stable": int(np.sum(~an & ~em))}
-    c["n"] = n
-    c["soundness violation rate"] = c["admissible & not stable"] / max(1, int(an.sum()))
-    c["certified fraction of stable"] = c["admissible & stable"] / max(1, int(em.sum()))
+    c = {"covered & holds": int(np.sum(an & em)), "covered & broken": int(np.sum(an & ~em)),
+         "not covered & holds": int(np.sum(~an & em)), "not covered & broken": int(np.sum(~an & ~em))}
+    c["n"] = len(an)
+    c["violation rate"] = c["covered & broken"] / max(1, int(an.sum()))
+    c["covered fraction of holding"] = c["covered & holds"] / max(1, int(em.sum()))
     return c
 
 
-def evaluate(df: pd.DataFrame, th: Thresholds = Thresholds()) -> pd.DataFrame:
-    """Rows with empirical classes and analytic verdicts (runs without an alpha point dropped)."""
-    out = classify(df, th)
-    av = analytic_verdicts(out)
-    for k, v in av.items():
+def evaluate(df: pd.DataFrame, tol: theorem.Tolerances = theorem.Tolerances()) -> pd.DataFrame:
+    """VSC rows with the empirical classes, the run-level admissibility (at |E(alpha)|, Z_max =
+    z_deepest_m) and the theorem's verdicts (coverage, broken conclusions, counter-examples)."""
+    df = df[theorem.vsc_rows(df)]
+    out = classify(df, Thresholds(max_amplitude_m=tol.max_amplitude_m, contract_tol_m=tol.tol_3a_m))
+    for k, v in analytic_verdicts(out).items():
         out[k] = v
-    return out[out["has_alpha"]].copy()
+    return out.join(theorem.verdicts(out, tol))
 
 
-def lowest_stable(ev: pd.DataFrame) -> pd.DataFrame:
-    """Per (E0, Z_ref, b): the lowest empirically stable U_switch (above which every simulated
-    U_switch is stable) against the analytic lowest admissible U_switch of each variant."""
+def lowest_bounded(ev: pd.DataFrame) -> pd.DataFrame:
+    """Per (E0, Z_ref, b, a) with a point alpha: the lowest simulated U_switch from which every
+    higher one stays bounded, against the lowest simulated U_switch the bounds admit (each run at its
+    own |E(alpha)| and deepest point; paper variant) and the pressure load (kz/ku) Z_ref."""
     rows = []
-    for (e0, z, b), g in ev.groupby(["e0_m", "z_ref_m", "b_n"]):
+    keys = [k for k in ("e0_m", "z_ref_m", "b_n", "a_m") if k in ev]
+    for key, g in ev[ev["has_alpha"]].groupby(keys):
         g = g.sort_values("u_switch_v")
         u = g["u_switch_v"].to_numpy()
-        st = g["stable"].to_numpy(bool)
-        # lowest U from which all higher simulated U are stable
-        ok_above = np.flip(np.cumprod(np.flip(st))).astype(bool)
-        u_emp = float(u[ok_above][0]) if ok_above.any() else np.nan
-        first = g.iloc[[0]]
-        rec = {"e0_m": e0, "z_ref_m": z, "b_n": b, "lowest_stable_u_v": u_emp,
-               "any_stable": bool(st.any())}
-        for v in bounds.VARIANTS:
-            val = bounds.min_admissible_u_switch_v(abs(e0), b, float(first["a_m"].iloc[0]),
-                                                   float(mission_depth_m(first)[0]), p=plant_of(first), variant=v)
-            rec[f"lowest_admissible_{v}_v"] = float(np.asarray(val).ravel()[0])
+        ok = g["bounded"].to_numpy(bool)
+        above = np.flip(np.cumprod(np.flip(ok))).astype(bool)
+        adm = g["admissible_paper"].to_numpy() == 1.0
+        rec = dict(zip(keys, key))
+        rec.update(lowest_bounded_u_v=float(u[above][0]) if above.any() else np.nan,
+                   lowest_admissible_paper_v=float(u[adm][0]) if adm.any() else np.nan,
+                   pressure_load_v=float(g["kz_ku"].iloc[0] * rec["z_ref_m"]) if "kz_ku" in g else np.nan)
         rows.append(rec)
     return pd.DataFrame(rows)
 
 
+def same_side_pairs(peaks) -> tuple[np.ndarray, np.ndarray]:
+    """(|P_j|, |P_j+1|) for successive turning points on the same side, from ``peak_errors_m``."""
+    xs, ys = [], []
+    for row in peaks:
+        r = np.asarray(row, float)
+        r = r[np.isfinite(r)]
+        for side in (r[r > 0], -r[r < 0]):
+            xs.append(side[:-1])
+            ys.append(side[1:])
+    return (np.concatenate(xs), np.concatenate(ys)) if xs else (np.zeros(0), np.zeros(0))
+
+
 def return_map_figure(ev: pd.DataFrame, path: Path) -> Path:
-    from .classify import alpha_matrix
     from .plots import _pyplot
 
     plt = _pyplot()
-    al = alpha_matrix(ev["alpha_errors_m"])
-    x, y = al[:, :-1].ravel(), al[:, 1:].ravel()
-    ok = np.isfinite(x) & np.isfinite(y)
-    fig, ax = plt.subplots(figsize=(6, 5.5), constrained_layout=True)
-    ax.hexbin(x[ok], y[ok], gridsize=60, bins="log", cmap="viridis", mincnt=1)
-    hi = float(np.nanmax(np.r_[x[ok], y[ok], 1.0]))
-    ax.plot([0, hi], [0, hi], "k--", lw=1, label="identity |E(α_k+1)| = |E(α_k)|")
-    ax.set_xlabel("|E(α_k)| [m]")
-    ax.set_ylabel("|E(α_k+1)| [m]")
-    ax.set_title("Empirical return map of the α points (log count)", fontsize=10)
+    x, y = same_side_pairs(ev["peak_errors_m"])
+    fig, ax = plt.subplots(figsize=(6.2, 5.5), constrained_layout=True)
+    if len(x):
+        hb = ax.hexbin(x, y, gridsize=60, bins="log", cmap="viridis", mincnt=1)
+        fig.colorbar(hb, ax=ax, label="pairs (log count)")
+    hi = float(np.nanmax(np.r_[x, y, 1.0]))
+    ax.plot([0, hi], [0, hi], "k--", lw=1, label="identity: |E(ε2)| = |E(α)| (condition 3(a))")
+    ax.set_xlabel("|E| at a turning point [m]")
+    ax.set_ylabel("|E| at the next turning point on the same side [m]")
+    ax.set_title("Return map of the same-side turning points (γ2, ε2, …)", fontsize=10)
     ax.legend(fontsize=8, loc="upper left")
     fig.savefig(path, dpi=100)
     plt.close(fig)
     return path
 
 
-def report(dataset: str | Path, out_dir: str | Path | None = None, th: Thresholds = Thresholds()) -> Path:
-    """Write ``compare.md`` and its figures next to the dataset (or into ``out_dir``)."""
+def analyse(dataset: str | Path, tol: theorem.Tolerances = theorem.Tolerances(), confirm: bool = True,
+            max_confirm: int | None = 5000):
+    """``(ev, report, counterexamples)`` for a dataset (see :func:`vbmsweep.theorem.summary`)."""
+    from .store import load
+
+    df = load(dataset)
+    ev = evaluate(df, tol)
+    rep, cex = theorem.summary(ev, tol, confirm_runs=confirm, max_confirm=max_confirm)
+    rep["ts_s"] = sorted(float(t) for t in ev["ts_s"].unique()) if "ts_s" in ev else []
+    return ev, rep, cex
+
+
+def _fmt_rate(k: int, n: int, cp_hi: float) -> str:
+    if n == 0:
+        return "no covered run"
+    return f"{k} of {n} ⇒ rate {k / n:.3g}, one-sided 95 % upper bound {cp_hi:.2g}"
+
+
+def report(dataset: str | Path, out_dir: str | Path | None = None, tol: theorem.Tolerances = theorem.Tolerances(),
+           confirm: bool = True, max_confirm: int | None = 5000):
+    """Write ``compare.md`` and its figures (default ``DATASET/compare``) and
+    ``DATASET/counterexamples.parquet``; returns ``(path, report, counterexamples)``."""
+    from . import store
     from .maps import map_figure
-    from .store import load, read_manifest
 
     dataset = Path(dataset)
     out_dir = Path(out_dir) if out_dir is not None else dataset / "compare"
     out_dir.mkdir(parents=True, exist_ok=True)
-    df = load(dataset)
-    df = df[[c for c in COLUMNS if c in df.columns]]
-    ev = evaluate(df, th)
-    name = (read_manifest(dataset) or {}).get("experiment", dataset.name)
-    lines = [f"# Analytic bounds against simulation: `{name}`", "",
-             f"{len(df)} simulated runs; {len(ev)} start outside the dead band (|E0| > a) and are compared "
-             f"(E_α = |E0|, Z_max = deepest of start and reference + a, each run's own b, a and plant).", "",
-             f"Empirical classes: stable = bounded (not diverged, cycle amplitude ≤ {th.max_amplitude_m:g} m) and "
-             f"contracting (|E(α_k+1)| ≤ |E(α_k)| + {th.contract_tol_m:g} m while |E(α_k)| > {th.band_factor:g}·a).", "",
-             f"- diverged: {int(ev['diverged'].sum())}, bounded: {int(ev['bounded'].sum())}, "
-             f"contracting: {int(ev['contracting'].sum())}, stable: {int(ev['stable'].sum())}", ""]
+    ev, rep, cex = analyse(dataset, tol, confirm, max_confirm)
+    name = (store.read_manifest(dataset) or {}).get("experiment", dataset.name)
+    ts = ", ".join(f"{t:g}" for t in rep["ts_s"])
+    lines = [f"# The paper's theorem against simulation: `{name}`", "",
+             f"{rep['vsc_runs']} VSC runs (ts = {ts} s); {rep['out_of_scope']} outside the proof's assumptions "
+             f"(time-varying F_dist, observer or sensor); {rep['with_alpha']} reach a point α (|E(α)| > a).", "",
+             "A run is **covered** when it is in scope, has a point α, U_switch is admissible (eqs. 95, 107, 113) at "
+             "E_α = |E(α)| with Z_max = the deepest point reached, and an admissible η is at most the smallest F_net "
+             f"rate measured in region 2 (condition 2). Conclusions: **3(a)** no same-side turning point farther than "
+             f"the one before (from α; tolerance {tol.tol_3a_m:g} m), **3(b)** |F_net| at same-side band exits does not "
+             f"grow (tolerance {tol.tol_3b_n:g} N), **bounded** (not diverged, cycle amplitude ≤ "
+             f"{tol.max_amplitude_m:g} m). A counter-example is *confirmed* when it is still covered and still broken "
+             "when re-simulated with exact stepping at ts/10 and at ts/100; otherwise it is *sampled-only*.", ""]
     for v in bounds.VARIANTS:
-        c = confusion(ev[f"admissible_{v}"].to_numpy() == 1.0, ev["stable"].to_numpy())
-        lines += [f"## Variant `{v}`", "", "| | empirically stable | not stable |", "|---|---:|---:|",
-                  f"| admissible | {c['admissible & stable']} | {c['admissible & not stable']} |",
-                  f"| not admissible | {c['not admissible & stable']} | {c['not admissible & not stable']} |", "",
-                  f"- soundness violations (admissible but not stable): **{c['admissible & not stable']}** "
-                  f"({100 * c['soundness violation rate']:.2f} % of admissible runs)",
-                  f"- fraction of the empirically stable runs that the bound certifies: "
-                  f"**{100 * c['certified fraction of stable']:.1f} %**", ""]
-        viol = ev[(ev[f"admissible_{v}"] == 1.0) & ~ev["stable"]]
-        if len(viol):
-            cols = ["run_id", "u_switch_v", "e0_m", "z_ref_m", "b_n", "diverged", "cycle_amplitude_m", "contracting"]
-            lines += [f"Violations (first 20 of {len(viol)}; all in `violations_{v}.csv`):", "",
-                      _table(viol.head(20)[cols]), ""]
-            viol[cols].to_csv(out_dir / f"violations_{v}.csv", index=False)
-    low = lowest_stable(ev)
-    if len(low):
-        ratio = low["lowest_admissible_paper_v"] / low["lowest_stable_u_v"]
-        lines += ["## Conservatism", "",
-                  "Lowest empirically stable U_switch (every higher simulated U_switch stable) against the lowest "
-                  "admissible U_switch of the bounds, per (E0, Z_ref, b):", "",
-                  f"- lowest stable U_switch: median {np.nanmedian(low['lowest_stable_u_v']):.2f} V, "
-                  f"range {np.nanmin(low['lowest_stable_u_v']):.2f} to {np.nanmax(low['lowest_stable_u_v']):.2f} V",
-                  f"- paper bound's lowest admissible U_switch: median {np.nanmedian(low['lowest_admissible_paper_v']):.2f} V "
-                  f"(median {np.nanmedian(ratio):.1f}x the empirical one)",
-                  f"- consistent bound: admissible below the battery for "
-                  f"{int(np.sum(low['lowest_admissible_consistent_v'] <= 14.8))} of {len(low)} settings", "",
-                  "Per Z_ref (median over E0 and b):", "",
-                  _table(low.groupby("z_ref_m")[["lowest_stable_u_v", "lowest_admissible_paper_v"]].median().reset_index()),
-                  ""]
-        low.to_csv(out_dir / "lowest_stable.csv", index=False)
+        r = rep[v]
+        lines += [f"## Variant `{v}`", "", f"Covered runs: **{r['covered']}**.", "",
+                  "| conclusion | covered runs breaking it (at ts) | confirmed at ts/10 and ts/100 | not re-simulated |",
+                  "|---|---:|---:|---:|"]
+        for c, label in (("3a", "3(a) turning points"), ("3b", "3(b) exit forces"), ("bounded", "bounded")):
+            k = "unbounded" if c == "bounded" else f"counterexamples_{c}"
+            kc = "confirmed_unbounded" if c == "bounded" else f"confirmed_{c}"
+            lines.append(f"| {label} | {r[k]} | {r.get(kc, '–')} | {r.get(f'unchecked_{c}', '–')} |")
+        lines += ["", f"- counter-examples (any conclusion, at ts): {_fmt_rate(r['counterexamples'], r['covered'], r['rate_upper95'])}"]
+        if "confirmed" in r:
+            lines.append(f"- confirmed (continuous-time) counter-examples: "
+                         f"{_fmt_rate(r['confirmed'], r['covered'], r['confirmed_rate_upper95'])}")
+        inscope = ev[theorem.in_scope(ev) & ev["has_alpha"]]
+        lines += ["", "Runs in scope with a point α: covered against conclusion held (at ts):", "",
+                  "| | 3(a) holds | 3(a) broken | bounded | unbounded |", "|---|---:|---:|---:|---:|"]
+        cov = inscope[f"covered_{v}"].to_numpy(bool)
+        a_ok = ~inscope["broken_3a"].to_numpy(bool)
+        b_ok = ~inscope["broken_bounded"].to_numpy(bool)
+        for label, m in (("covered", cov), ("not covered", ~cov)):
+            lines.append(f"| {label} | {int((m & a_ok).sum())} | {int((m & ~a_ok).sum())} | "
+                         f"{int((m & b_ok).sum())} | {int((m & ~b_ok).sum())} |")
+        lines.append("")
+    if len(cex):
+        cex.to_parquet(dataset / COUNTEREXAMPLES_FILE, index=False)
+        order = cex.sort_values("growth_3a_m", ascending=False, na_position="last")
+        cols = [c for c in ("run_id", "u_switch_v", "b_n", "a_m", "z_ref_m", "e0_m", "ts_s", "e_alpha_m", "growth_3a_m",
+                            "growth_3a_m_ts10", "growth_3a_m_ts100", "growth_3b_n", "diverged", "confirmed")
+                if c in order]
+        lines += [f"## Counter-examples ({len(cex)} runs; the 20 with the largest 3(a) growth; all in "
+                  f"`{COUNTEREXAMPLES_FILE}`)", "", _table(order.head(20)[cols]), "",
+                  "Reproduce the worst ones:", "", "```bash",
+                  *[f"{line}" for line in order["reproduce"].head(5)], "```", ""]
+    else:
+        (dataset / COUNTEREXAMPLES_FILE).unlink(missing_ok=True)
+        lines += ["## Counter-examples", "", "None among the covered runs.", ""]
+    low = lowest_bounded(ev)
+    if len(low) and low["lowest_bounded_u_v"].notna().any():
+        ratio = low["lowest_admissible_paper_v"] / low["lowest_bounded_u_v"]
+        lines += ["## Conservatism of the lower bound", "",
+                  "Per (E0, Z_ref, b, a): the lowest simulated U_switch from which every higher one stays bounded, "
+                  "against the lowest simulated U_switch the paper variant admits (each run at its own |E(α)| and "
+                  "deepest point) and the pressure load (kz/ku)·Z_ref:", "",
+                  f"- lowest bounded U_switch: median {np.nanmedian(low['lowest_bounded_u_v']):.2f} V "
+                  f"({np.nanmedian(low['lowest_bounded_u_v'] / low['pressure_load_v']):.2f} × the pressure load)",
+                  f"- lowest admissible U_switch (paper): median {np.nanmedian(low['lowest_admissible_paper_v']):.2f} V, "
+                  f"{np.nanmedian(ratio):.1f} × the lowest bounded one", "",
+                  _table(low.groupby("z_ref_m")[["lowest_bounded_u_v", "lowest_admissible_paper_v",
+                                                 "pressure_load_v"]].median().reset_index()), ""]
+        low.to_csv(out_dir / "lowest_bounded.csv", index=False)
     rm = return_map_figure(ev, out_dir / "return_map.png")
     lines += ["## Return map", "", f"![return map]({rm.name})", ""]
     try:
-        facet = next((f for f in ("z_ref_m", "b_n") if df[f].nunique() > 1), None)
-        mp = map_figure(dataset, x="u_switch_v", y="e0_m", facet=facet, metric="stable",
-                        out=out_dir / "stable_map.png", df=df, th=th)
-        lines += ["## Stability map", "", f"![stable map]({mp.name})", ""]
+        facet = next((f for f in ("z_ref_m", "b_n") if f in ev and ev[f].nunique() > 1), None)
+        mp = map_figure(dataset, x="u_switch_v", y="e0_m", facet=facet, metric="bounded",
+                        out=out_dir / "bounded_map.png", df=ev, th=Thresholds(max_amplitude_m=tol.max_amplitude_m))
+        lines += ["## Bounded runs", "", f"![bounded map]({mp.name})", ""]
     except ValueError:
         pass
     path = out_dir / "compare.md"
     path.write_text("\n".join(lines) + "\n")
-    return path
+    return path, rep, cex
 
 
 def _table(df: pd.DataFrame) -> str:
     cols = list(df.columns)
     out = ["| " + " | ".join(cols) + " |", "|" + "---:|" * len(cols)]
     for _, r in df.iterrows():
-        out.append("| " + " | ".join(f"{v:.2f}" if isinstance(v, float) else str(v) for v in r) + " |")
+        out.append("| " + " | ".join(f"{v:.3g}" if isinstance(v, float) else str(v) for v in r) + " |")
     return "\n".join(out)

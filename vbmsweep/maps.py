@@ -96,6 +96,8 @@ def map_figure(dataset, x: str, y: str, out, facet: str | None = None, metric: s
             raise ValueError(f"'{k}' is not a column of the dataset")
     for k, v in (where or {}).items():
         df = df[np.isclose(df[k].astype(float), float(v))]
+    if "controller_id" in df and metric != "energy_j":
+        df = df[df["controller_id"] == 0]  # the VSC's map (energy maps may compare controllers)
     if len(df) == 0:
         raise ValueError("no rows left after the filters")
     cl = classify(df, th or Thresholds())
@@ -118,7 +120,7 @@ def map_figure(dataset, x: str, y: str, out, facet: str | None = None, metric: s
         vmax = vmin + 1.0
     norm = None
     pos = vals[vals > 0]
-    if metric not in ("stable", "bounded", "contracting", "diverged") and len(pos) and vmin >= 0 and \
+    if metric not in ("stable", "bounded", "contracting", "contracting_band", "diverged") and len(pos) and vmin >= 0 and \
             vmax / float(pos.min()) > 20:
         from matplotlib.colors import LogNorm
 
@@ -130,7 +132,7 @@ def map_figure(dataset, x: str, y: str, out, facet: str | None = None, metric: s
             {"any": "max", "all": "min"}.get(agg, agg)).unstack().reindex(index=ys, columns=xs)
         kw = {"norm": norm} if norm is not None else {"vmin": vmin, "vmax": vmax}
         im = ax.pcolormesh(_edges(xs), _edges(ys), grid.to_numpy(), cmap="viridis", shading="flat", **kw)
-        if metric == "stable" and grid.shape[0] > 1 and grid.shape[1] > 1:
+        if metric in ("stable", "bounded") and grid.shape[0] > 1 and grid.shape[1] > 1:
             ax.contour(xs, ys, np.nan_to_num(grid.to_numpy(), nan=0.0), levels=[0.5], colors="r", linewidths=1.5)
         if x == "u_switch_v":
             b = float(fv) if facet == "b_n" else float(sub["b_n"].median())
@@ -158,7 +160,7 @@ def map_figure(dataset, x: str, y: str, out, facet: str | None = None, metric: s
     fig.colorbar(im, ax=axes, label=f"{metric} ({agg} over other inputs)")
     filt = ", ".join(f"{k} = {v:g}" for k, v in (where or {}).items())
     fig.suptitle(f"{metric} over ({x}, {y})" + (f", {filt}" if filt else "") +
-                 ("; red: empirical stable/unstable boundary" if metric == "stable" else ""), fontsize=10)
+                 (f"; red: empirical {metric} boundary" if metric in ("stable", "bounded") else ""), fontsize=10)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=100)

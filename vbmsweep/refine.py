@@ -21,17 +21,21 @@ CRITERIA = ("stable", "bounded")
 def _stable(values: dict[str, np.ndarray], exp: Experiment, th: Thresholds, criterion: str = "stable") -> np.ndarray:
     params, _ = make_params(values)
     steps = int(np.max(np.round(np.asarray(params.horizon_s) / np.asarray(params.ts_s))))
+    from .runner import _controller, _sensor, _terms
+
+    # the same engine options as the experiment's own runs: observer, sensor, disturbances, controller
     m = simulate(params, n_periods=steps, substeps=exp.substeps, method=exp.method, dtype=exp.dtype,
-                 chunk_size=exp.chunk_size)
+                 chunk_size=exp.chunk_size, controller=_controller(exp), terms=_terms(exp),
+                 observer=exp.use_observer, sensor=_sensor(exp))
     bounded = ~m["diverged"] & (m["cycle_amplitude_m"] <= th.max_amplitude_m)
     if criterion == "bounded":
         return bounded
-    return bounded & contracting(m["alpha_errors_m"], np.asarray(params.a_m), th.band_factor, th.contract_tol_m)
+    return bounded & contracting(m["growth_3a_m"], th.contract_tol_m)
 
 
 def critical_u_switch(settings: dict[str, np.ndarray], exp: Experiment, lo_v: float = 0.05,
                       hi_v: float = BATTERY_V, tol_v: float = 0.01, th: Thresholds = Thresholds(),
-                      criterion: str = "stable") -> pd.DataFrame:
+                      criterion: str = "bounded") -> pd.DataFrame:
     """Bisect, for each setting (row of ``settings``), the U_switch in [lo_v, hi_v] where the run
     turns stable, to ``tol_v``.  Assumes one crossing (unstable below, stable above), and reports
     ``status``: ``bracketed``, ``stable_everywhere`` (stable at lo_v) or ``never_stable`` (not at hi_v).
@@ -63,7 +67,7 @@ def critical_u_switch(settings: dict[str, np.ndarray], exp: Experiment, lo_v: fl
 
 
 def refine_experiment(exp: Experiment, out: str | Path | None = None, tol_v: float = 0.01,
-                      th: Thresholds = Thresholds(), criterion: str = "stable") -> Path:
+                      th: Thresholds = Thresholds(), criterion: str = "bounded") -> Path:
     """Every design point of ``exp`` except its u_switch_v axis becomes a setting; writes a Parquet
     dataset ``<output>-critical/critical.parquet`` with the experiment as metadata."""
     from . import store

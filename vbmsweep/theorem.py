@@ -36,8 +36,8 @@ CONCLUSIONS = ("3a", "3b", "bounded")
 CONFIRM_FACTORS = (10, 100)
 """ts is divided by each of these to confirm a counter-example (MODEL.md: re-simulate at ts/10, ts/100)."""
 
-INPUT_NAMES = tuple(n for n in PARAMETERS if not PARAMETERS[n].static) + tuple(
-    f"step{i}_{k}" for i in range(N_STEPS_MAX) for k in ("time_s", "n"))
+INPUT_NAMES = tuple(dict.fromkeys([*(n for n in PARAMETERS if not PARAMETERS[n].static),
+                                   *(f"step{i}_{k}" for i in range(N_STEPS_MAX) for k in ("time_s", "n"))]))
 """The traced inputs a dataset row carries (enough to re-simulate it)."""
 
 
@@ -57,9 +57,12 @@ class Tolerances:
 
 
 def _col(df: pd.DataFrame, name: str, default: float | None = None) -> np.ndarray:
+    """A column as floats; missing (column or value) means ``default`` (the parameter's own)."""
+    d = PARAMETERS[name].default if default is None else default
     if name in df:
-        return df[name].to_numpy(float)
-    return np.full(len(df), PARAMETERS[name].default if default is None else default, dtype=float)
+        x = df[name].to_numpy(float)
+        return np.where(np.isnan(x), d, x)
+    return np.full(len(df), d, dtype=float)
 
 
 def vsc_rows(df: pd.DataFrame) -> np.ndarray:
@@ -78,12 +81,13 @@ def in_scope(df: pd.DataFrame) -> np.ndarray:
     return vsc_rows(df) & ~varying & ~sensed
 
 
-def coverage(df: pd.DataFrame, variant: str) -> dict[str, np.ndarray]:
+def coverage(df: pd.DataFrame, variant: str, admissible_fn=None) -> dict[str, np.ndarray]:
     """Per row: ``has_alpha``, ``admissible`` (at |E(alpha)|, Z_max = z_deepest_m), ``eta_ok``
-    (an admissible eta <= eta_measured), ``covered``, and the admissible ``eta_min``/``eta_max`` [N/s]."""
+    (an admissible eta <= eta_measured), ``covered``, and the admissible ``eta_min``/``eta_max`` [N/s].
+    ``admissible_fn`` replaces :func:`vbmsweep.bounds.admissible` (a test hook: same signature)."""
     ea = np.abs(_col(df, "alpha_e_m", np.nan))
     has = np.isfinite(ea)
-    adm = bounds.admissible(_col(df, "u_switch_v"), np.where(has, ea, 1.0), _col(df, "b_n"), _col(df, "a_m"),
+    adm = (admissible_fn or bounds.admissible)(_col(df, "u_switch_v"), np.where(has, ea, 1.0), _col(df, "b_n"), _col(df, "a_m"),
                             _col(df, "z_deepest_m", np.nan), p=plant_of(df), variant=variant)
     eta_meas = _col(df, "eta_measured_n_per_s", np.nan)
     admissible = has & np.asarray(adm.admissible, bool)
@@ -99,25 +103,25 @@ def broken(df: pd.DataFrame, tol: Tolerances = Tolerances()) -> dict[str, np.nda
         return {
             "3a": _col(df, "growth_3a_m", np.nan) > tol.tol_3a_m,
             "3b": _col(df, "growth_3b_n", np.nan) > tol.tol_3b_n,
-            "bounded": df["diverged"].to_numpy(bool) | ~(_col(df, "cycle_amplitude_m") <= tol.max_amplitude_m),
+            "bounded": df["diverged"].to_numpy(bool) | ~(_col(df, "cycle_amplitude_m", np.nan) <= tol.max_amplitude_m),
         }
 
 
-def verdicts(df: pd.DataFrame, tol: Tolerances = Tolerances()) -> pd.DataFrame:
+def verdicts(df: pd.DataFrame, tol: Tolerances = Tolerances(), admissible_fn=None) -> pd.DataFrame:
     """Columns ``covered_<variant>``, ``broken_<conclusion>`` and ``counterexample_<conclusion>_<variant>``."""
     out = pd.DataFrame(index=df.index)
     br = broken(df, tol)
     for c in CONCLUSIONS:
         out[f"broken_{c}"] = br[c]
     for v in bounds.VARIANTS:
-        cov = coverage(df, v)["covered"]
+        cov = coverage(df, v, admissible_fn)["covered"]
         out[f"covered_{v}"] = cov
         for c in CONCLUSIONS:
             out[f"counterexample_{c}_{v}"] = cov & br[c]
     return out
 
 
-def _resimulate(rows: pd.DataFrame, factor: int, chunk_size: int = 4096) -> pd.DataFrame:
+def resimulate(rows: pd.DataFrame, factor: int = 1, chunk_size: int = 4096) -> pd.DataFrame:
     """The rows' runs again with ts/``factor`` (exact stepping, float64): their metrics, same index."""
     from .integrate import simulate
     from .metrics import METRIC_NAMES
@@ -135,7 +139,7 @@ def _resimulate(rows: pd.DataFrame, factor: int, chunk_size: int = 4096) -> pd.D
 
 
 def confirm(df: pd.DataFrame, ver: pd.DataFrame, tol: Tolerances = Tolerances(),
-            factors=CONFIRM_FACTORS, max_runs: int | None = None) -> pd.DataFrame:
+            factors=CONFIRM_FACTORS, max_runs: int | None = None, admissible_fn=None) -> pd.DataFrame:
     """Re-simulate the counter-examples at ts/factor for each factor in turn; a run goes on to the
     next factor only while it still breaks something there.  Returns, per counter-example row
     (index of ``df``), ``confirmed_<conclusion>_<variant>`` and, per factor, the growths seen
@@ -148,16 +152,17 @@ def confirm(df: pd.DataFrame, ver: pd.DataFrame, tol: Tolerances = Tolerances(),
         order = np.argsort(-np.nan_to_num(df.loc[idx, "growth_3a_m"].to_numpy(float), nan=-np.inf), kind="stable")
         idx = idx[order[:max_runs]]
     res = pd.DataFrame(index=df.index[any_cex])
-    alive = {(c, v): ver.loc[idx, f"counterexample_{c}_{v}"].to_numpy(bool) for c in CONCLUSIONS for v in bounds.VARIANTS}
+    alive = {(c, v): ver.loc[idx, f"counterexample_{c}_{v}"].to_numpy(bool).copy()
+             for c in CONCLUSIONS for v in bounds.VARIANTS}
     todo = idx
     for f in factors:
         for k in ("growth_3a_m", "growth_3b_n", "diverged", "alpha_e_m", "z_deepest_m"):
             res[f"{k}_ts{f}"] = np.nan
         if len(todo) == 0:
             continue
-        fine = _resimulate(df.loc[todo], f)
+        fine = resimulate(df.loc[todo], f)
         fine.index = todo
-        fv = verdicts(fine, tol)
+        fv = verdicts(fine, tol, admissible_fn)
         for k in ("growth_3a_m", "growth_3b_n", "diverged", "alpha_e_m", "z_deepest_m"):
             res.loc[todo, f"{k}_ts{f}"] = fine[k].to_numpy(float)
         pos = idx.get_indexer(todo)
