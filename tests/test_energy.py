@@ -16,27 +16,34 @@ def test_zero_energy_when_the_brake_never_releases():
     m, tr = run_traj(e0_m=0.3, a_m=0.5, horizon_s=600.0)  # starts inside the dead band at rest
     assert np.all(tr.u_v == 0)
     assert m["energy_j"] == 0.0 and m["regen_j"] == 0.0 and m["hydraulic_work_j"] == 0.0
+    assert m["hydraulic_work_out_j"] == 0.0 and m["hydraulic_work_in_j"] == 0.0
     assert m["on_time_s"] == 0.0 and m["brake_releases"] == 0
 
 
 def test_constant_voltage_energy_matches_the_motor_model_closed_form():
     # U = 1.6 V held for 200 s (the released mode of test_engine, no stop): the energy is
-    # int U (i0 + (kz/ku) Z(t)/R) dt with Z(t) from the matrix exponential, integrated by quad.
+    # int U (i0 + (kz/ku) Z(t)/R) dt with Z(t) from the matrix exponential, integrated by quad,
+    # and R = eta (kz/ku) / (rho g K1 A) by hand (eta = 0.6: 0.5921 ohm)
     horizon = 200.0
     z0 = 49.0
     x0 = [z0, 0.0, TABLE2["psi"] * 9810.0 * z0]
-    r, i0 = 2.0, 0.5
+    r, i0 = 0.6 * 0.0331 / (9810.0 * 4.44e-4 * 7.7e-3), 0.5
+    assert r == pytest.approx(0.5921, abs=1e-4)
 
     def power(t):
         z = _released_closed_form(1.6, x0, t)[0]
         return 1.6 * (i0 + TABLE2["kz_ku"] * z / r)
 
     want = scipy.integrate.quad(power, 0.0, horizon, limit=200, epsabs=1e-10)[0]
-    m, tr = run_traj(controller=CONST_U, horizon_s=horizon, ts_s=0.1, u_switch_v=5.0, z_ref_m=50.0, e0_m=1.0,
-                     motor_r_ohm=r, motor_i0_a=i0, div_error_m=1e4, div_depth_m=1e4)
+    kw = dict(controller=CONST_U, horizon_s=horizon, ts_s=0.1, u_switch_v=5.0, z_ref_m=50.0, e0_m=1.0,
+              motor_i0_a=i0, div_error_m=1e4, div_depth_m=1e4)
+    m, tr = run_traj(drive_efficiency=0.6, **kw)
     # midpoint depth per 0.1 s period: error O(ts^2 * Z'') on a smooth Z(t), far below 1e-6 relative
     assert m["energy_j"] == pytest.approx(want, rel=1e-6)
     assert m["regen_j"] == 0.0
+    # the same drive given by its resistance
+    m_r, _ = run_traj(motor_r_ohm=r, **kw)
+    assert m_r["energy_j"] == pytest.approx(m["energy_j"], rel=1e-12)
     # hydraulic work: int rho g Z |dV| = int Z |dF/dt| dt, with dF/dt from the same closed form
     def hyd(t):
         z = _released_closed_form(1.6, x0, t)[0]
@@ -44,17 +51,98 @@ def test_constant_voltage_energy_matches_the_motor_model_closed_form():
 
     want_h = scipy.integrate.quad(hyd, 0.0, horizon, limit=200)[0]
     assert m["hydraulic_work_j"] == pytest.approx(want_h, rel=1e-4)
+    # 1.6 V beats the pressure load (1.62 V at 49 m) only until it sinks a little: both directions
+    assert m["hydraulic_work_out_j"] + m["hydraulic_work_in_j"] == pytest.approx(m["hydraulic_work_j"], rel=1e-12)
+    assert m["energy_j"] >= m["hydraulic_work_out_j"]
 
 
 def test_regeneration_is_not_counted_in_energy():
     # sinking with a small no-load current: P = |U| (i0 - (kz/ku) Z / R) < 0 -> regen_j, not energy_j
     neg = type(CONST_U)("const-minus", lambda p: (), lambda obs, s, p: (-1.0 + 0.0 * obs.z_m, s))
-    m, tr = run_traj(controller=neg, horizon_s=20.0, motor_i0_a=0.1, motor_r_ohm=2.0, div_error_m=1e4)
-    # at ~49 m: i = -0.1 + 1.62/2 = 0.71 A, so P ~ -0.71 W: about 14.2 J over 20 s
+    m, tr = run_traj(controller=neg, horizon_s=20.0, motor_i0_a=0.1, drive_efficiency=1.0, div_error_m=1e4)
+    # R = 0.9869 ohm at eta = 1; at ~49 m: i = -0.1 + 1.62/0.987 = 1.54 A, P ~ -1.54 W: ~31 J over 20 s
+    r = 0.0331 / (9810.0 * 4.44e-4 * 7.7e-3)
     assert m["energy_j"] == 0.0
     z_mid = 0.5 * (tr.z_m[1:] + tr.z_m[:-1])
-    assert m["regen_j"] == pytest.approx(np.sum(0.1 * 1.0 * (-0.1 + 0.0331 * z_mid / 2.0)), rel=1e-12)
-    assert 14.0 < m["regen_j"] < 14.6
+    assert m["regen_j"] == pytest.approx(np.sum(0.1 * 1.0 * (-0.1 + 0.0331 * z_mid / r)), rel=1e-12)
+    assert 30.0 < m["regen_j"] < 31.5
+    # what comes back never exceeds the hydraulic work the pressure put in (eta = 1 here)
+    assert m["regen_j"] <= m["hydraulic_work_in_j"] and m["hydraulic_work_out_j"] == 0.0
+
+
+def test_brake_release_energy_is_added_per_release():
+    kw = dict(u_switch_v=14.0, z_ref_m=50.0, e0_m=3.0, horizon_s=600.0)
+    m0, _ = run_traj(**kw)
+    m1, _ = run_traj(brake_release_j=2.5, **kw)
+    assert m0["brake_releases"] > 5
+    assert m1["energy_j"] - m0["energy_j"] == pytest.approx(2.5 * m0["brake_releases"], rel=1e-12)
+    assert m1["brake_releases"] == m0["brake_releases"]
+
+
+def test_no_energy_is_drawn_with_the_brake_on():
+    # brake on for the whole run (a huge dead band): F frozen, U = 0, no energy, no work
+    m, tr = run_traj(a_m=50.0, e0_m=10.0, z_ref_m=50.0, horizon_s=300.0, brake_release_j=3.0)
+    assert np.all(tr.u_v == 0) and m["energy_j"] == 0.0 and m["hydraulic_work_j"] == 0.0
+
+
+@pytest.mark.parametrize("r, ok", [(0.98, True), (0.9869, True), (0.99, False), (2.0, False)])
+def test_winding_resistance_above_the_efficiency_limit_is_refused(r, ok):
+    from vbmsweep.params import ParameterError
+
+    if ok:
+        make_params(motor_r_ohm=r)
+        return
+    with pytest.raises(ParameterError, match=r"motor_r_ohm.*\(0, 0\.9869\] ohm"):
+        make_params(motor_r_ohm=r)
+
+
+def test_cli_names_the_efficiency_limit(capsys):
+    from vbmsweep.cli import main
+
+    assert main(["simulate", "--set", "motor_r_ohm=2", "--json"]) == 2
+    err = capsys.readouterr().err
+    assert "motor_r_ohm" in err and "0.9869" in err and len(err.strip().splitlines()) == 1
+
+
+def _energy_batch(values, horizon=600.0):
+    p, _ = make_params({**values, "horizon_s": horizon})
+    return integrate.simulate(p, n_periods=int(round(horizon / np.min(np.asarray(p.ts_s)))), chunk_size=1024)
+
+
+def test_drive_never_makes_energy_on_a_random_sweep_of_the_parameter_table():
+    # every run of a random sweep over the whole parameter table (VSC and PID, both drive knobs,
+    # missions, plants): the battery supplies at least the hydraulic work pumped out
+    rng = np.random.default_rng(11)
+    n = 512
+    values = dict(
+        controller_id=rng.integers(0, 2, n).astype(float), u_switch_v=rng.uniform(0.5, 14.8, n),
+        a_m=rng.uniform(0.05, 3.0, n), b_n=rng.uniform(0.005, 0.3, n), z_ref_m=rng.uniform(0.0, 140.0, n),
+        e0_m=rng.uniform(-10.0, 10.0, n), drive_efficiency=rng.uniform(0.01, 1.0, n),
+        motor_i0_a=rng.uniform(0.0, 10.0, n), brake_release_j=rng.uniform(0.0, 20.0, n),
+        K1=4.44e-4 * rng.uniform(0.5, 1.5, n), kz_ku=3.31e-2 * rng.uniform(0.0, 2.0, n),
+        psi=3.4e-7 * rng.uniform(0.0, 2.0, n), pid_kp=rng.uniform(0, 50, n), pid_kd=rng.uniform(0, 500, n),
+        pid_kf=rng.uniform(0, 300, n), pid_u_min_v=rng.uniform(0, 6, n), ts_s=rng.choice([0.05, 0.1, 0.5], n),
+    )
+    values["e0_m"] = np.minimum(values["e0_m"], values["z_ref_m"])  # start at or below the surface
+    p, _ = make_params({**values, "horizon_s": 600.0})
+    m = integrate.simulate(p, n_periods=12_000, chunk_size=1024, controller=SWITCH)
+    assert np.all(m["energy_j"] >= m["hydraulic_work_out_j"] - 1e-9)
+    assert np.all(m["regen_j"] <= m["hydraulic_work_in_j"] + 1e-9)
+    assert np.all(m["energy_j"] >= m["brake_releases"] * values["brake_release_j"] - 1e-9)
+    assert np.mean(m["hydraulic_work_out_j"] > 0) > 0.3  # the check is not vacuous
+
+
+@pytest.mark.parametrize("name", ["drive_efficiency", "motor_i0_a", "u_switch_v", "z_ref_m", "kz_ku", "K1", "A_m2"])
+def test_drive_never_makes_energy_at_the_extremes_of_each_range(name):
+    from vbmsweep.params import PARAMETERS
+
+    spec = PARAMETERS[name]
+    lo = spec.lo * (1 + 1e-9) + 1e-9 if spec.lo_open else spec.lo
+    hi = {"z_ref_m": 140.0, "K1": 1e-3, "A_m2": 0.02, "kz_ku": 1.0}.get(name, spec.hi)  # the plant's own limits
+    vals = np.array([lo, hi])
+    base = dict(u_switch_v=14.8, e0_m=-3.0, z_ref_m=60.0, drive_efficiency=1.0, motor_i0_a=0.0)
+    m = _energy_batch({**base, name: vals}, horizon=300.0)
+    assert np.all(m["energy_j"] >= m["hydraulic_work_out_j"] - 1e-9), (name, m["energy_j"], m["hydraulic_work_out_j"])
 
 
 def _ref_pid(kp, ki, kd, kf, u_min, a=0.5, battery=14.8, ts=0.1):
@@ -117,7 +205,8 @@ def test_energy_report_tunes_the_pid_per_condition(tmp_path):
     def row(cond, cid, rms, energy, kf=0.0, u=14.0, div=False):
         return dict(scenario=cond, controller_id=float(cid), u_switch_v=u, a_m=0.5, b_n=0.035, pid_kp=1.0,
                     pid_ki=0.0, pid_kd=50.0, pid_kf=kf, pid_u_min_v=1.0, diverged=div, rms_error_m=rms,
-                    energy_j=energy, on_time_s=1.0, volt_seconds=1.0, brake_releases=1)
+                    energy_j=energy, on_time_s=1.0, volt_seconds=1.0, brake_releases=1, drive_efficiency=0.6,
+                    brake_release_j=0.0)
 
     rows = [row("A", 0, 0.8, 100.0), row("A", 0, 0.7, 300.0, u=10.0),
             row("A", 1, 0.9, 10.0),             # tracks worse than the VSC: infeasible
@@ -127,16 +216,20 @@ def test_energy_report_tunes_the_pid_per_condition(tmp_path):
             row("B", 0, 0.5, 50.0), row("B", 1, 0.4, 200.0)]
     df = pd.DataFrame(rows)
     t = compare_conditions(df).set_index("condition")
-    assert t.loc["A", "pid_energy_j"] == 80.0 and t.loc["A", "pid_feasible"] == 2
+    assert t.loc["A", "pid_energy_j"] == 80.0 and t.loc["A", "pid_feasible"]
     assert t.loc["A", "ratio_vsc_over_pid"] == pytest.approx(100.0 / 80.0)
     assert t.loc["A", "plain_pid_energy_j"] == 125.0
     assert t.loc["B", "ratio_vsc_over_pid"] == pytest.approx(0.25)
     cols = {k: np.array([r[k] for r in rows]) for k in rows[0]}
     cols["run_id"] = np.arange(len(rows))
     store.write_chunk(tmp_path, 0, cols, {})
-    md = report(tmp_path).read_text()
-    assert "mean VSC/PID energy ratio over the 2 conditions with a feasible PID: 0.75" in md  # (1.25 + 0.25)/2
-    assert "saves at least 22 % against the tuned PID: B" in md
+    md = report(tmp_path, tune="grid").read_text()
+    # per drive assumption: geometric mean of 1.25 and 0.25 = 0.559, a 44 % saving: exceeded
+    assert "| 0.6 | 0 | 0.56 | exceeded |" in md
+    from vbmsweep.energy import verdict_22
+
+    assert [verdict_22(x) for x in (0.5, 0.78, 0.7, 0.95, 3.0, np.nan)] == [
+        "exceeded", "reproduced", "reproduced", "contradicted", "contradicted", "no feasible PID"]
 
 
 def test_energy_vs_pid_experiment_end_to_end_reduced(tmp_path):
@@ -151,11 +244,36 @@ def test_energy_vs_pid_experiment_end_to_end_reduced(tmp_path):
     text = text.replace("horizon_s = 3600.0", "horizon_s = 300.0")
     for name, value in (("pid_kp", "[1.0, 4.0]"), ("pid_kd", "[50.0]"), ("pid_kf", "[0.0, 300.0]"),
                         ("pid_u_min_v", "[2.0]"), ("pid_ki", "[0.0]"), ("a_m", "[0.5]"), ("b_n", "[0.035]"),
-                        ("u_switch_v", "[14.0]")):
+                        ("u_switch_v", "[14.0]"), ("drive_efficiency", "[0.6]"), ("brake_release_j", "[0.0, 5.0]")):
         text = re.sub(rf"^{name} = \[.*\]$", f"{name} = {value}", text, flags=re.M)
     exp = parse(text, output=tmp_path / "e")
-    assert len(exp) == (1 + 4) * 8
+    assert len(exp) == (1 + 4) * 2 * 8
     out = run_experiment(exp, progress=False)
-    assert main(["energy-report", str(out)]) == 0
+    assert main(["energy-report", str(out), "--budget", "32"]) == 0
     md = (out / "energy" / "energy.md").read_text()
-    assert "mean VSC/PID energy ratio" in md and (out / "energy" / "pareto.png").stat().st_size > 10_000
+    assert "differential evolution" in md and (out / "energy" / "pareto.png").stat().st_size > 10_000
+    import pandas as pd
+
+    runs = pd.read_parquet(out / "energy" / "pid_runs.parquet")
+    assert set(runs["pid_family"]) == {"pid", "plain_pid"} and (runs.loc[runs["pid_family"] == "plain_pid", "pid_kf"] == 0).all()
+
+
+def test_de_tuner_improves_on_the_grid_optimum():
+    # started from the grid's best, the bounded optimiser over a box that contains the grid ends at
+    # least as low, and it does search: it evaluates points off the grid
+    from vbmsweep.runner import simulate_table
+    from vbmsweep.tune import tune_pid
+    import pandas as pd
+
+    cond = dict(z_ref_m=50.0, e0_m=5.0, a_m=0.5, horizon_s=600.0, drive_efficiency=0.6)
+    ref = simulate_table(pd.DataFrame([{**cond, "u_switch_v": 14.0, "b_n": 0.035}])).iloc[0]
+    grid = [dict(pid_kp=kp, pid_ki=0.0, pid_kd=kd, pid_kf=kf, pid_u_min_v=um) for kp in (1.0, 4.0) for kd in (50.0, 200.0)
+            for kf in (0.0, 300.0) for um in (0.5, 4.0)]
+    g = simulate_table(pd.DataFrame([{**cond, **x, "controller_id": 1.0} for x in grid]))
+    ok = g[~g["diverged"] & (g["rms_error_m"] <= ref["rms_error_m"])]
+    g_best = ok.loc[ok["energy_j"].idxmin()]
+    best, runs = tune_pid(cond, float(ref["rms_error_m"]), budget=256, seed=1,
+                          x0={k: g_best[k] for k in ("pid_kp", "pid_ki", "pid_kd", "pid_kf", "pid_u_min_v")})
+    assert best["feasible"] and best["rms_error_m"] <= ref["rms_error_m"] and len(runs) == best["evaluated"]
+    assert len(ok) and best["energy_j"] <= g_best["energy_j"] + 1e-9
+    assert runs["pid_kp"].nunique() > 100

@@ -103,3 +103,13 @@ def test_compare_json_confirms_the_small_e_alpha_counterexample(tmp_path, capsys
     assert main(shlex.split(line)[1:]) == 0
     sim = json.loads(capsys.readouterr().out)
     assert sim["growth_3a_m"] == pytest.approx(small[0]["growth_3a_m"], abs=1e-12)
+
+
+def test_audit_cli_prints_both_tables(capsys):
+    assert main(["audit", "--e0-m", "0.6", "--horizon-s", "300"]) == 0
+    out = capsys.readouterr().out
+    assert "eq.94 paper [s]" in out and "(i) margin meas [m]" in out
+    assert main(["audit", "--e0-m", "0.6", "--horizon-s", "300", "--json"]) == 0
+    row = json.loads(capsys.readouterr().out)[0]
+    # the small-E_alpha start grows (3(a) broken), while the paper's eq. 95 predicts a positive margin
+    assert row["outcome_3a_m"] > 0.1 and row["margin_i_eq95_paper_m"] > 0 > row["margin_i_measured_m"]

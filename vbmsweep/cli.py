@@ -371,6 +371,37 @@ def cmd_falsify(args) -> int:
     return 0
 
 
+def _floats(text: str, name: str) -> list[float]:
+    try:
+        return [float(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise CliError(f"{name} expects comma-separated numbers, got {text!r}") from None
+
+
+def cmd_audit(args) -> int:
+    from .audit import MARGIN_COLUMNS, SUMMARY_COLUMNS, audit_table, markdown_table
+
+    base = {"b_n": 0.035, "a_m": 0.5, "z_ref_m": 50.0, "ts_s": args.ts_s, "horizon_s": args.horizon_s,
+            **_parse_sets(args.set or [])}
+    runs = [{**base, "u_switch_v": u, "e0_m": e} for u in _floats(args.u_switch_v, "--u-switch-v")
+            for e in _floats(args.e0_m, "--e0-m")]
+    for r in runs:
+        for k, v in r.items():
+            validate_value(k, v)
+    df = audit_table(runs)
+    if args.json:
+        print(df.to_json(orient="records"))
+        return 0
+    text = ("## Proof steps against the trajectory\n\n" + markdown_table(df, SUMMARY_COLUMNS) +
+            "\n## Condition (i)/(ii) margins [m], split by proof step\n\n" + markdown_table(df, MARGIN_COLUMNS))
+    if args.md:
+        Path(args.md).write_text(text)
+        print(args.md)
+    else:
+        print(text)
+    return 0
+
+
 def _input_names():
     from .theorem import INPUT_NAMES
 
@@ -393,15 +424,19 @@ def cmd_refine(args) -> int:
 
 
 def cmd_energy_report(args) -> int:
+    from . import use_cpu_devices
     from .energy import REFERENCE, report
 
+    use_cpu_devices(args.devices)
+    if args.budget < 16:
+        raise CliError(f"--budget = {args.budget} must be at least 16 runs per tuning")
     ref = dict(REFERENCE)
     for k, v in _where(args.reference).items():
         if k not in ref:
             raise CliError(f"--reference {k}: one of {', '.join(ref)}")
         ref[k] = v
     try:
-        print(report(args.dataset, args.out_dir, ref))
+        print(report(args.dataset, args.out_dir, ref, tune=args.tune, budget=args.budget, seed=args.seed))
     except (ValueError, FileNotFoundError) as exc:
         raise CliError(str(exc)) from None
     return 0
@@ -530,6 +565,18 @@ def build_parser() -> argparse.ArgumentParser:
     fz.add_argument("--devices", type=int, default=None, help="CPU devices to shard over (default: all cores)")
     fz.set_defaults(func=cmd_falsify)
 
+    au = sub.add_parser("audit", help="proof-step audit: each intermediate quantity of the paper's proof "
+                                      "(eqs. 38, 50, 88/97, 92, 93/103, 95, 107, 113) beside the trajectory")
+    au.add_argument("--u-switch-v", default="14", help="comma-separated U_switch values [V] (14)")
+    au.add_argument("--e0-m", default="0.6,0.8,1,2,5", help="comma-separated start errors E0 [m] (0.6,0.8,1,2,5)")
+    au.add_argument("--ts-s", type=float, default=0.01, help="sample period [s] (0.01)")
+    au.add_argument("--horizon-s", type=float, default=600.0, help="simulated time [s] (600)")
+    au.add_argument("--set", action="append", metavar="NAME=VALUE",
+                    help="any other simulator parameter (defaults here: b_n=0.035, a_m=0.5, z_ref_m=50)")
+    au.add_argument("--md", metavar="FILE", help="write the Markdown tables to FILE instead of printing them")
+    au.add_argument("--json", action="store_true", help="print every audited quantity as JSON records")
+    au.set_defaults(func=cmd_audit)
+
     rf = sub.add_parser("refine", help="locate the critical U_switch by vectorised bisection")
     rf.add_argument("experiment", help="experiment TOML; its design over everything but u_switch_v")
     rf.add_argument("--out", help="dataset folder (default results/<name>-critical)")
@@ -546,6 +593,12 @@ def build_parser() -> argparse.ArgumentParser:
     er.add_argument("--out-dir", help="default: DATASET/energy")
     er.add_argument("--reference", action="append", metavar="NAME=VALUE",
                     help="reference VSC setting (u_switch_v, a_m, b_n; default 14, 0.5, 0.035)")
+    er.add_argument("--tune", choices=("de", "grid"), default="de",
+                    help="de (default): tune each PID by differential evolution on the engine; grid: pick from the "
+                         "sweep's own PID runs")
+    er.add_argument("--budget", type=int, default=400, help="simulations per PID tuning with --tune de (400)")
+    er.add_argument("--seed", type=int, default=0, help="optimiser seed (0)")
+    er.add_argument("--devices", type=int, default=None, help="CPU devices to shard over (default: all cores)")
     er.set_defaults(func=cmd_energy_report)
     return ap
 

@@ -2,10 +2,13 @@
 
 Per operating condition (scenario): the reference VSC is the run at the reference setting
 (default U_switch = 14 V, a = 0.5 m, b = 0.035 N); its RMS depth error is the tracking tolerance.
-The PID is tuned by the sweep itself: among the PID runs of that condition that did not diverge
-and track at least as well (``rms_error_m`` <= the reference's), the one with the lowest
-``energy_j``.  The report gives energy per condition, the VSC/PID energy ratio and its mean, the
-tracking cost, and the energy-tracking Pareto fronts of both families.
+A condition is a scenario under one drive assumption (``drive_efficiency``, ``brake_release_j``).
+The PID is tuned per condition by a bounded optimiser (:mod:`vbmsweep.tune`, differential
+evolution on the batched engine) or, with ``tune = "grid"``, by the sweep's own PID runs: the
+lowest ``energy_j`` among the PIDs that do not diverge and track at least as well
+(``rms_error_m`` <= the reference's).  The report gives energy per condition, the VSC/PID ratios
+with their tracking cost, a verdict on the group's 22 % claim per drive assumption, and the
+energy-tracking Pareto fronts of the families.
 """
 
 from __future__ import annotations
@@ -30,60 +33,145 @@ def pareto_front(rms: np.ndarray, energy: np.ndarray) -> np.ndarray:
     return np.array(front, dtype=int)
 
 
-def compare_conditions(df: pd.DataFrame, reference: dict[str, float] = REFERENCE) -> pd.DataFrame:
-    """One row per condition: reference VSC, tuned PID, their energies and tracking."""
+GROUP_KEYS = ("scenario", "drive_efficiency", "brake_release_j")
+"""An operating condition: the scenario and the drive assumptions (efficiency, brake energy)."""
+
+TUNED = ("pid_kp", "pid_ki", "pid_kd", "pid_kf", "pid_u_min_v")
+
+
+def _condition_inputs(ref: pd.Series) -> dict[str, float]:
+    """The simulator inputs of a condition, from its reference VSC row (controller settings dropped)."""
+    from .params import PARAMETERS
+
+    drop = {"controller_id", "u_switch_v", "b_n", *TUNED}
+    return {k: float(ref[k]) for k in ref.index if k in PARAMETERS and not PARAMETERS[k].static and k not in drop}
+
+
+def _grid_tuner(pid: pd.DataFrame):
+    """The sweep's own PID grid as the tuner: the lowest-energy feasible grid run."""
+    def tune(condition, rms_max_m, plain, group):
+        g = pid.loc[pid.index.intersection(group.index)]
+        ok = g[~g["diverged"] & (g["rms_error_m"] <= rms_max_m)]
+        if plain:
+            ok = ok[ok["pid_kf"] == 0]
+        if not len(ok):
+            return {"feasible": False, "evaluated": int(len(g))}, g.iloc[:0]
+        best = ok.loc[ok["energy_j"].idxmin()]
+        return {"feasible": True, "evaluated": int(len(g)), "at_edge": [],
+                **{k: float(best[k]) for k in (*TUNED, "energy_j", "rms_error_m", "on_time_s", "brake_releases")}}, g
+    return tune
+
+
+def de_tuner(budget: int = 400, seed: int = 0, observer: bool = False, grid: pd.DataFrame | None = None):
+    """Differential evolution on the batched engine (:func:`vbmsweep.tune.tune_pid`) as the tuner,
+    started from the best feasible run of the sweep's own PID grid where there is one."""
+    from .tune import tune_pid
+
+    grid_tune = _grid_tuner(grid) if grid is not None and len(grid) else None
+
+    def tune(condition, rms_max_m, plain, group):
+        x0 = None
+        if grid_tune is not None:
+            g, _ = grid_tune(condition, rms_max_m, plain, group)
+            x0 = {k: g[k] for k in TUNED} if g["feasible"] else None
+        return tune_pid(condition, rms_max_m, plain=plain, budget=budget, seed=seed, observer=observer, x0=x0)
+    return tune
+
+
+def _gains(r: dict) -> str:
+    if not r.get("feasible"):
+        return "none feasible"
+    edge = f" (at the box edge: {', '.join(r['at_edge'])})" if r.get("at_edge") else ""
+    return (f"kp {r['pid_kp']:.3g}, ki {r['pid_ki']:.3g}, kd {r['pid_kd']:.3g}, kf {r['pid_kf']:.3g}, "
+            f"brake < {r['pid_u_min_v']:.3g} V{edge}")
+
+
+def compare_conditions(df: pd.DataFrame, reference: dict[str, float] = REFERENCE, tuner=None,
+                       runs_out: list | None = None) -> pd.DataFrame:
+    """One row per condition (scenario x drive efficiency x brake energy): the reference VSC, the
+    VSC family's best setting at the same tolerance, and the tuned PID with and without F_net
+    feedback (``tuner``: default the sweep's own PID grid; :func:`de_tuner` for a bounded optimiser).
+    ``runs_out`` collects the PID runs each tuning evaluated (for the Pareto figure)."""
+    keys = [k for k in GROUP_KEYS if k in df]
+    tuner = tuner or _grid_tuner(df[df["controller_id"] == 1])
     rows = []
-    for cond, g in df.groupby("scenario", sort=False):
+    for key, g in df.groupby(keys, sort=False):
+        key = key if isinstance(key, tuple) else (key,)
         vsc = g[g["controller_id"] == 0]
-        pid = g[(g["controller_id"] == 1) & ~g["diverged"]]
         sel = np.ones(len(vsc), bool)
         for k, v in reference.items():
             sel &= np.isclose(vsc[k].to_numpy(float), v)
         if not sel.any():
-            raise ValueError(f"condition {cond!r}: no VSC run at the reference setting {reference}")
+            raise ValueError(f"condition {dict(zip(keys, key))}: no VSC run at the reference setting {reference}")
         ref = vsc[sel].iloc[0]
-        ok = pid[pid["rms_error_m"] <= ref["rms_error_m"]]
-        rec = {"condition": cond, "vsc_energy_j": ref["energy_j"], "vsc_rms_error_m": ref["rms_error_m"],
-               "vsc_on_time_s": ref["on_time_s"], "pid_feasible": len(ok), "pid_total": len(pid)}
+        rec = {"condition": key[0], **dict(zip(keys[1:], key[1:])), "vsc_energy_j": ref["energy_j"],
+               "vsc_rms_error_m": ref["rms_error_m"], "vsc_on_time_s": ref["on_time_s"],
+               "vsc_brake_releases": ref["brake_releases"]}
         vsc_ok = vsc[~vsc["diverged"] & (vsc["rms_error_m"] <= ref["rms_error_m"])]
         rec["vsc_best_energy_j"] = float(vsc_ok["energy_j"].min())
-        plain = ok[ok["pid_kf"] == 0]
-        rec["plain_pid_energy_j"] = float(plain["energy_j"].min()) if len(plain) else np.nan
-        rec["ratio_vsc_over_plain_pid"] = (ref["energy_j"] / rec["plain_pid_energy_j"]
-                                           if len(plain) and rec["plain_pid_energy_j"] > 0 else np.nan)
-        if len(ok):
-            best = ok.loc[ok["energy_j"].idxmin()]
-            rec.update(pid_energy_j=best["energy_j"], pid_rms_error_m=best["rms_error_m"], pid_on_time_s=best["on_time_s"],
-                       pid_gains=f"kp {best['pid_kp']:g}, ki {best['pid_ki']:g}, kd {best['pid_kd']:g}, "
-                                 f"kf {best['pid_kf']:g}, brake < {best['pid_u_min_v']:g} V")
-            rec["ratio_vsc_over_pid"] = ref["energy_j"] / best["energy_j"] if best["energy_j"] > 0 else np.inf
-        else:
-            rec.update(pid_energy_j=np.nan, pid_rms_error_m=np.nan, pid_on_time_s=np.nan, pid_gains="none feasible",
-                       ratio_vsc_over_pid=np.nan)
-        tightest = pid.loc[pid["rms_error_m"].idxmin()] if len(pid) else None
-        rec["pid_best_rms_error_m"] = np.nan if tightest is None else tightest["rms_error_m"]
-        rec["pid_best_rms_energy_j"] = np.nan if tightest is None else tightest["energy_j"]
+        cond = _condition_inputs(ref)
+        for plain, tag in ((False, "pid"), (True, "plain_pid")):
+            res, evaluated = tuner(cond, float(ref["rms_error_m"]), plain, g)
+            if runs_out is not None and len(evaluated):
+                runs_out.append(evaluated.assign(**dict(zip(keys, key)), pid_family=tag))
+            rec[f"{tag}_feasible"] = res["feasible"]
+            rec[f"{tag}_evaluated"] = res["evaluated"]
+            rec[f"{tag}_energy_j"] = res.get("energy_j", np.nan)
+            rec[f"{tag}_rms_error_m"] = res.get("rms_error_m", np.nan)
+            rec[f"{tag}_brake_releases"] = res.get("brake_releases", np.nan)
+            rec[f"{tag}_gains"] = _gains(res)
+            e = rec[f"{tag}_energy_j"]
+            rec[f"ratio_vsc_over_{tag}"] = ref["energy_j"] / e if np.isfinite(e) and e > 0 else np.nan
         rows.append(rec)
     return pd.DataFrame(rows)
 
 
-def pareto_figure(df: pd.DataFrame, path: Path) -> Path:
+def verdict_22(ratio: float) -> str:
+    """How a VSC/PID energy ratio stands against the group's "22 % less": reproduced when the saving
+    is 12-32 %, exceeded above 32 %, contradicted below 12 % (or when the VSC uses more)."""
+    if not np.isfinite(ratio):
+        return "no feasible PID"
+    saving = 1.0 - ratio
+    if saving > CLAIMED_SAVING + 0.10:
+        return "exceeded"
+    if saving >= CLAIMED_SAVING - 0.10:
+        return "reproduced"
+    return "contradicted"
+
+
+def pareto_figure(df: pd.DataFrame, pid_runs: pd.DataFrame, path: Path, drive: dict | None = None) -> Path:
+    """Energy against RMS error per operating condition (one panel each): the VSC family's runs and
+    the PID runs the tuning evaluated, with each family's Pareto front.  ``drive`` picks the drive
+    assumptions shown (default: the middle efficiency, no brake energy)."""
     from .plots import _pyplot
 
     plt = _pyplot()
-    conds = list(dict.fromkeys(df["scenario"]))
+    drive = drive or {}
+    sub, psub = df, pid_runs
+    for k, v in drive.items():
+        if k in sub:
+            sub = sub[np.isclose(sub[k].to_numpy(float), v)]
+        if len(psub) and k in psub:
+            psub = psub[np.isclose(psub[k].to_numpy(float), v)]
+    conds = list(dict.fromkeys(sub["scenario"]))
     ncol = min(4, len(conds))
     nrow = -(-len(conds) // ncol)
-    fig, axes = plt.subplots(nrow, ncol, figsize=(4.2 * ncol, 3.6 * nrow), squeeze=False, constrained_layout=True)
+    fig, axes = plt.subplots(nrow, ncol, figsize=(4.2 * ncol, 3.6 * nrow + 0.4), squeeze=False, constrained_layout=True)
     for ax in axes.ravel()[len(conds):]:
         ax.set_visible(False)
     for ax, cond in zip(axes.ravel(), conds):
-        g = df[(df["scenario"] == cond) & ~df["diverged"]]
-        for cid, name, col in ((0, "VSC", "C0"), (1, "PID", "C3")):
-            s = g[g["controller_id"] == cid]
+        g = sub[(sub["scenario"] == cond) & ~sub["diverged"]]
+        fams = [("VSC", "C0", g[g["controller_id"] == 0])]
+        if len(psub):
+            p = psub[(psub["scenario"] == cond) & ~psub["diverged"]]
+            fams.append(("PID (F_net feedback)", "C3", p[p["pid_family"] == "pid"]))
+            fams.append(("plain PID", "C2", p[p["pid_family"] == "plain_pid"]))
+        for name, col, s in fams:
+            if not len(s):
+                continue
             e = np.maximum(s["energy_j"].to_numpy(float), 1e-1)
             r = s["rms_error_m"].to_numpy(float)
-            ax.scatter(r, e, s=6, color=col, alpha=0.35)
+            ax.scatter(r, e, s=5, color=col, alpha=0.25)
             f = pareto_front(r, e)
             ax.step(r[f], e[f], where="post", color=col, lw=1.8, label=f"{name} front")
         ax.set_yscale("log")
@@ -92,56 +180,108 @@ def pareto_figure(df: pd.DataFrame, path: Path) -> Path:
         ax.set_ylabel("energy [J per hour]")
         ax.set_title(cond, fontsize=9)
         ax.legend(fontsize=7)
-    fig.suptitle("Energy-tracking trade-off: every run (dots) and each family's Pareto front", fontsize=10)
+    shown = ", ".join(f"{k} = {v:g}" for k, v in drive.items())
+    fig.suptitle("Energy-tracking trade-off per operating condition: runs (dots) and Pareto fronts"
+                 + (f" ({shown})" if shown else ""), fontsize=10)
     fig.savefig(path, dpi=100)
     plt.close(fig)
     return path
 
 
-def report(dataset: str | Path, out_dir: str | Path | None = None, reference: dict[str, float] = REFERENCE) -> Path:
-    """Write ``energy.md``, ``energy_conditions.csv`` and ``pareto.png``."""
-    from .store import load
+def _f(x, fmt=".1f"):
+    return "–" if not np.isfinite(x) else format(x, fmt)
+
+
+def report(dataset: str | Path, out_dir: str | Path | None = None, reference: dict[str, float] = REFERENCE,
+           tune: str = "de", budget: int = 400, seed: int = 0) -> Path:
+    """Write ``energy.md``, ``energy_conditions.csv``, ``pid_runs.parquet`` (every PID run the
+    tuning evaluated) and ``pareto.png``.  ``tune``: ``de`` (differential evolution, ``budget``
+    runs per tuning) or ``grid`` (the sweep's own PID runs)."""
+    from .store import load, read_manifest
 
     dataset = Path(dataset)
     out_dir = Path(out_dir) if out_dir else dataset / "energy"
     out_dir.mkdir(parents=True, exist_ok=True)
-    cols = ["scenario", "controller_id", "u_switch_v", "a_m", "b_n", "pid_kp", "pid_ki", "pid_kd", "pid_kf",
-            "pid_u_min_v", "diverged", "rms_error_m", "energy_j", "on_time_s", "volt_seconds", "brake_releases"]
-    df = load(dataset, columns=cols)
-    if set(df["controller_id"].unique()) != {0.0, 1.0}:
-        raise ValueError("the dataset needs both VSC (controller_id 0) and PID (controller_id 1) runs")
-    table = compare_conditions(df, reference)
+    df = load(dataset)
+    if not (df["controller_id"] == 0).any():
+        raise ValueError("the dataset needs VSC runs (controller_id 0) under each condition")
+    for k, d in (("drive_efficiency", None), ("brake_release_j", 0.0)):
+        if k not in df:
+            df[k] = d if d is not None else np.nan
+    observer = False
+    exp_file = dataset / "experiment.toml"
+    if exp_file.exists():
+        from .config import parse
+
+        observer = parse(exp_file.read_text()).use_observer
+    if tune == "de":
+        tuner = de_tuner(budget=budget, seed=seed, observer=observer, grid=df[df["controller_id"] == 1])
+    elif tune == "grid":
+        if not (df["controller_id"] == 1).any():
+            raise ValueError("tune = grid needs PID runs (controller_id 1) in the dataset")
+        tuner = None
+    else:
+        raise ValueError(f"tune must be 'de' or 'grid', got {tune!r}")
+    runs: list[pd.DataFrame] = []
+    table = compare_conditions(df, reference, tuner, runs_out=runs)
+    pid_runs = pd.concat(runs, ignore_index=True) if runs else pd.DataFrame()
     table.to_csv(out_dir / "energy_conditions.csv", index=False)
-    fig = pareto_figure(df, out_dir / "pareto.png")
-    ratios = table["ratio_vsc_over_pid"].to_numpy(float)
-    fin = ratios[np.isfinite(ratios)]
-    mean_ratio = float(np.mean(fin)) if len(fin) else np.nan
-    holds = table[np.isfinite(ratios) & (ratios <= 1 - CLAIMED_SAVING)]["condition"].tolist()
-    lines = [f"# VSC against tuned PID-based controllers: `{dataset.name}`", "",
-             f"Reference VSC: {', '.join(f'{k} = {v:g}' for k, v in reference.items())}. Tuned PID per condition: the "
-             f"lowest-energy PID run (of {int(table['pid_total'].max())}) that did not diverge and whose RMS depth error "
-             "is at most the reference VSC's.", "",
-             "| condition | VSC energy [J] | VSC RMS [m] | tuned PID energy [J] | PID RMS [m] | VSC/PID | "
-             "tuned plain PID (kf = 0) [J] | VSC/plain PID | feasible PIDs | tuned PID gains |",
-             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
+    if len(pid_runs):
+        from .metrics import LIST_METRICS
+
+        pid_runs.drop(columns=[c for c in LIST_METRICS if c in pid_runs]).to_parquet(out_dir / "pid_runs.parquet")
+    etas = sorted(df["drive_efficiency"].dropna().unique())
+    drive = {"drive_efficiency": etas[len(etas) // 2]} if etas else {}
+    drive["brake_release_j"] = float(df["brake_release_j"].min())
+    fig = pareto_figure(df, pid_runs, out_dir / "pareto.png", drive)
+    name = (read_manifest(dataset) or {}).get("experiment", dataset.name)
+    lines = [f"# VSC against tuned PID-based controllers: `{name}`", "",
+             f"Reference VSC: {', '.join(f'{k} = {v:g}' for k, v in reference.items())}. Per condition (scenario × drive "
+             "efficiency × brake-release energy) the PID is tuned "
+             + ("by differential evolution on the batched engine (box: "
+                + ", ".join(f"{k} {lo:g}–{hi:g}" for k, (lo, hi) in _box().items())
+                + f"; {budget} runs per tuning, started from the best run of the sweep's PID grid where one is feasible)"
+                if tune == "de" else "by the sweep's own PID grid")
+             + ": the lowest-energy PID that does not diverge and tracks at least as well (RMS depth error at most the "
+             "reference VSC's). *Plain PID*: the same without F_net feedback (kf = 0)."
+             + (" Every controller uses the disturbance observer and the experiment's depth sensor." if observer else ""),
+             "", "| condition | η | brake [J] | VSC energy [J] | VSC RMS [m] | VSC releases | tuned PID [J] | PID RMS [m] "
+             "| VSC/PID | tuned plain PID [J] | VSC/plain PID | tuned PID gains |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
     for _, r in table.iterrows():
-        lines.append(f"| {r['condition']} | {r['vsc_energy_j']:.1f} | {r['vsc_rms_error_m']:.3f} | {r['pid_energy_j']:.1f} | "
-                     f"{r['pid_rms_error_m']:.3f} | {r['ratio_vsc_over_pid']:.2f} | {r['plain_pid_energy_j']:.1f} | "
-                     f"{r['ratio_vsc_over_plain_pid']:.2f} | {r['pid_feasible']} | {r['pid_gains']} |")
-    lines += ["", f"- **mean VSC/PID energy ratio over the {len(fin)} conditions with a feasible PID: {mean_ratio:.2f}** "
-                  f"(the group's claim is about 0.78, i.e. 22 % less); geometric mean {float(np.exp(np.mean(np.log(fin)))):.2f}"
-              if len(fin) else "- no condition has a feasible PID",
-              f"- conditions where the VSC saves at least 22 % against the tuned PID: {', '.join(holds) if holds else 'none'}",
-              f"- against the tuned plain PID (no F_net feedback): mean ratio "
-              f"{float(np.nanmean(table['ratio_vsc_over_plain_pid'])):.2f}; VSC saves at least 22 % in "
-              f"{int(np.sum(table['ratio_vsc_over_plain_pid'] <= 1 - CLAIMED_SAVING))} of {len(table)} conditions",
-              f"- the VSC family's own best setting at the same tolerance: mean ratio (best VSC)/(tuned PID) "
-              f"{float(np.nanmean(table['vsc_best_energy_j'] / table['pid_energy_j'])):.2f}, "
-              f"(best VSC)/(tuned plain PID) {float(np.nanmean(table['vsc_best_energy_j'] / table['plain_pid_energy_j'])):.2f}",
-              f"- tracking: the tightest PID of each condition reaches a median RMS error of "
-              f"{np.nanmedian(table['pid_best_rms_error_m']):.3f} m against the reference VSC's "
-              f"{np.nanmedian(table['vsc_rms_error_m']):.3f} m, at a median {np.nanmedian(table['pid_best_rms_energy_j']):.0f} J",
+        lines.append(f"| {r['condition']} | {r.get('drive_efficiency', np.nan):g} | {r.get('brake_release_j', 0.0):g} | "
+                     f"{r['vsc_energy_j']:.1f} | {r['vsc_rms_error_m']:.3f} | {int(r['vsc_brake_releases'])} | "
+                     f"{_f(r['pid_energy_j'])} | {_f(r['pid_rms_error_m'], '.3f')} | {_f(r['ratio_vsc_over_pid'], '.2f')} | "
+                     f"{_f(r['plain_pid_energy_j'])} | {_f(r['ratio_vsc_over_plain_pid'], '.2f')} | {r['pid_gains']} |")
+    lines += ["", "Per drive assumption (geometric means over the conditions with a feasible PID), against the group's "
+              "\"22 % less than the best PID-based controller\" (reproduced: a saving of 12–32 %; exceeded: more; "
+              "contradicted: less, or the VSC uses more):", "",
+              "| η | brake [J] | VSC/PID | verdict | VSC/plain PID | verdict | best VSC/PID |", "|---:|---:|---:|---|---:|---|---:|"]
+    dkeys = [k for k in ("drive_efficiency", "brake_release_j") if k in table]
+    for key, g in table.groupby(dkeys, sort=True):
+        key = key if isinstance(key, tuple) else (key,)
+        gm = {c: _gmean(g[c]) for c in ("ratio_vsc_over_pid", "ratio_vsc_over_plain_pid")}
+        best = _gmean(g["vsc_best_energy_j"] / g["pid_energy_j"])
+        lines.append(f"| {key[0]:g} | {key[1] if len(key) > 1 else 0:g} | {_f(gm['ratio_vsc_over_pid'], '.2f')} | "
+                     f"{verdict_22(gm['ratio_vsc_over_pid'])} | {_f(gm['ratio_vsc_over_plain_pid'], '.2f')} | "
+                     f"{verdict_22(gm['ratio_vsc_over_plain_pid'])} | {_f(best, '.2f')} |")
+    edges = table["pid_gains"].str.contains("box edge").sum() + table["plain_pid_gains"].str.contains("box edge").sum()
+    lines += ["", f"- tuned optima on the upper edge of the box: {int(edges)} of {2 * len(table)}",
+              f"- reference VSC brake releases per hour: median {np.median(table['vsc_brake_releases']):.0f}; tuned PID: "
+              f"median {np.nanmedian(table['pid_brake_releases']):.0f}",
               "", f"![Pareto fronts]({fig.name})", ""]
     path = out_dir / "energy.md"
     path.write_text("\n".join(lines) + "\n")
     return path
+
+
+def _box():
+    from .tune import PID_BOX
+
+    return PID_BOX
+
+
+def _gmean(x) -> float:
+    x = np.asarray(x, float)
+    x = x[np.isfinite(x) & (x > 0)]
+    return float(np.exp(np.mean(np.log(x)))) if len(x) else np.nan

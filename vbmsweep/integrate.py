@@ -181,11 +181,13 @@ def _account(c: _Carry, k, f_net_k, p: RunParams):
     # mean depth over the period (Z is smooth on the 0.1 s scale): power and hydraulic work
     z_mid = 0.5 * (c.x_prev.z_m + c.x.z_m)
     power = jnp.where(c.u_prev != 0, mx.motor_power_w(c.u_prev, z_mid, c.released_prev, p), 0.0)
-    hydraulic = z_mid * jnp.abs(c.x.f_vbm_n - c.x_prev.f_vbm_n)  # p |dV| = rho g Z |dF| / (rho g)
+    df = c.x.f_vbm_n - c.x_prev.f_vbm_n  # p dV = rho g Z dF / (rho g) = Z dF
+    work_out, work_in = z_mid * jnp.maximum(df, 0.0), z_mid * jnp.maximum(-df, 0.0)
     m, event = mx.update(
         c.m, live=c.live_prev, ts_s=p.ts_s, u_prev_v=c.u_prev2, u_v=c.u_prev, e_sample_m=e_sample, a_m=p.a_m,
         e_next_m=e_next, t_next_s=t_next, in_cycle_window=t_next >= 0.75 * horizon - 1e-9 * horizon,
-        diverged_now=diverged_now, power_w=power, hydraulic_w=hydraulic,
+        diverged_now=diverged_now, power_w=power, work_out_j=work_out, work_in_j=work_in,
+        eta=mx.drive_efficiency(p), brake_release_j=p.brake_release_j,
     )
     cy, cev = mx.track_cycle(m.cy, live=c.live_prev, e_m=e_sample, f_net_n=c.f_net_prev, f_net_next_n=f_net_k,
                              u_before_v=c.u_prev2, u_v=c.u_prev, a_m=p.a_m, ts_s=p.ts_s, z_next_m=c.x.z_m)

@@ -8,9 +8,11 @@ instants up to the end or divergence), ``cycle_amplitude_m`` (max |E| over the l
 horizon; for a run diverged before that window, |E| at divergence), ``alpha_errors_m`` (|E| at the
 first ``N_ALPHA`` instants where U returns to 0 from region 2 while |E| > a; NaN-padded),
 ``on_time_s``, ``brake_releases`` (changes of U from 0 to non-zero), ``switch_count`` (changes of
-U), ``volt_seconds`` (integral of |U| dt), ``energy_j`` (electrical energy drawn from the battery),
-``regen_j`` (energy the pressure pushes back into the driver, not counted in ``energy_j``),
-``hydraulic_work_j`` (integral of p |dV| = rho g Z |dV|).
+U), ``volt_seconds`` (integral of |U| dt), ``energy_j`` (electrical energy drawn from the battery, brake
+releases included), ``regen_j`` (energy the pressure pushes back into the driver, not counted in
+``energy_j``), ``hydraulic_work_out_j`` (integral of p dV while water is pumped out against the
+pressure, raising buoyancy: rho g Z dV = Z dF with dF > 0), ``hydraulic_work_in_j`` (the same while
+the pressure pushes water in, dF < 0), ``hydraulic_work_j`` (their sum, kept for older scripts).
 
 The paper's cycle on the sampled trajectory (MODEL.md, "Empirical notions"; paper §4.3-4.5).  A
 *sample* is an instant t_k = k ts at which the controller decides U_k; the true state (Z, V, F) and
@@ -40,13 +42,19 @@ to the last one before the run left the envelope count.
   sides of the cycle alternate in it), the first ``N_ALPHA``.  It is *not* the alpha sequence of
   condition 3(a); use ``peak_errors_m`` and ``growth_3a_m``.
 
-Energy model (an assumption, see RELATED.md): a DC motor consistent with the reduced model.  The
-piston speed K1 (U - (kz/ku) Z) means (kz/ku) Z is the voltage dropped across the winding by the
-pressure-load current, so while the piston moves the current is ``i = i0 sign(U) + (kz/ku) Z / R``
-and the power ``P = U i``.  A motor held against a volume stop is stalled: ``P = U^2 / R``.  With
-the brake on no power is drawn.  When sinking (U < 0) the pressure drives the motor and ``P`` can
-be negative (regeneration): the driver does not recover it, so ``energy_j`` integrates ``max(P, 0)``
-and ``regen_j`` reports ``max(-P, 0)``.
+Energy model (an assumption; README "Energy"): a DC motor (resistance R, no-load current i0) drives
+the pump through a gear of efficiency eta = ``drive_efficiency``.  The reduced model's piston speed
+K1 (U - (kz/ku) Z) fixes the motor: its back-EMF constant is D/(K1 A) (D: displaced volume per
+radian), and the pressure-load current p D/(eta k) must drop (kz/ku) Z across R, so
+R = eta (kz/ku) / (rho g K1 A) and the load current is rho g K1 A Z / eta.  While the piston moves,
+``i = i0 sign(U) + rho g K1 A Z / eta`` and ``P = U i``; then the hydraulic power out,
+rho g Z K1 A (U - (kz/ku) Z), is at most eta (P - U i0 sign U) <= P: no parameter set makes energy.
+A motor held against a volume stop is stalled: ``P = U^2 / R``.  With the brake on no power is drawn;
+each brake release costs ``brake_release_j``.  When sinking (U < 0) the pressure back-drives the
+motor and ``P`` can be negative: the driver does not recover it (``energy_j`` integrates
+``max(P, 0)``), and ``regen_j`` reports what a recovering driver could get, ``max(-P, 0)`` capped at
+eta times the hydraulic work coming in.  ``motor_r_ohm > 0`` overrides R (then eta = R rho g K1 A /
+(kz/ku), validated to be <= 1).
 """
 
 from __future__ import annotations
@@ -62,7 +70,7 @@ N_CYCLE = 16
 METRIC_NAMES = (
     "diverged", "diverged_at_s", "final_error_m", "max_abs_error_m", "rms_error_m",
     "cycle_amplitude_m", "alpha_errors_m", "on_time_s", "brake_releases", "switch_count",
-    "volt_seconds", "energy_j", "regen_j", "hydraulic_work_j",
+    "volt_seconds", "energy_j", "regen_j", "hydraulic_work_out_j", "hydraulic_work_in_j", "hydraulic_work_j",
     "alpha_e_m", "alpha_f_net_n", "peak_errors_m", "growth_3a_m", "exit_f_net_n", "growth_3b_n",
     "eta_measured_n_per_s", "z_deepest_m", "limit_cycle_m",
 )
@@ -88,7 +96,8 @@ class MetricsCarry(NamedTuple):
     volt_seconds: Any
     energy_j: Any
     regen_j: Any
-    hydraulic_work_j: Any
+    hydraulic_work_out_j: Any
+    hydraulic_work_in_j: Any
     cy: Any  # CycleCarry
 
 
@@ -136,7 +145,7 @@ def init(e0_m, z0_m, a_m) -> MetricsCarry:
         sum_e2=z, max_abs_e=jnp.abs(e0_m), cycle_max_abs_e=z,
         alpha=jnp.full(jnp.shape(e0_m) + (N_ALPHA,), jnp.nan, dtype=z.dtype), n_alpha=i,
         on_time_s=z, brake_releases=i, switch_count=i, volt_seconds=z, energy_j=z, regen_j=z,
-        hydraulic_work_j=z, cy=init_cycle(e0_m, z0_m, a_m),
+        hydraulic_work_out_j=z, hydraulic_work_in_j=z, cy=init_cycle(e0_m, z0_m, a_m),
     )
 
 
@@ -158,10 +167,29 @@ def init_cycle(e0_m, z0_m, a_m) -> CycleCarry:
     )
 
 
+R_FLOOR_OHM = 1e-6
+"""Winding resistance used for a stalled motor when kz/ku = 0 makes the derived R vanish."""
+
+
+def drive_efficiency(p):
+    """The drive's efficiency eta: ``drive_efficiency``, or R rho g K1 A / (kz/ku) when R is given."""
+    k1a_rg = p.rho * p.g * p.K1 * p.A_m2
+    implied = p.motor_r_ohm * k1a_rg / jnp.where(p.kz_ku > 0, p.kz_ku, 1.0)
+    return jnp.where(p.motor_r_ohm > 0, implied, p.drive_efficiency)
+
+
+def motor_r_ohm(p):
+    """Winding resistance R = eta (kz/ku) / (rho g K1 A) [ohm], or the override ``motor_r_ohm``."""
+    derived = p.drive_efficiency * p.kz_ku / (p.rho * p.g * p.K1 * p.A_m2)
+    return jnp.where(p.motor_r_ohm > 0, p.motor_r_ohm, derived)
+
+
 def motor_power_w(u_v, z_m, moving, p):
-    """Electrical power P = U i of the motor model [W] (module docstring); 0 with U = 0."""
-    i_moving = p.motor_i0_a * jnp.sign(u_v) + p.kz_ku * z_m / p.motor_r_ohm
-    return jnp.where(moving, u_v * i_moving, u_v * u_v / p.motor_r_ohm)
+    """Electrical power P = U i of the drive model [W] (module docstring); 0 with U = 0.  The load
+    current (kz/ku) Z / R is written rho g K1 A Z / eta, which stays finite for kz/ku = 0."""
+    i_load = p.rho * p.g * p.K1 * p.A_m2 * z_m / drive_efficiency(p)
+    i_moving = p.motor_i0_a * jnp.sign(u_v) + i_load
+    return jnp.where(moving, u_v * i_moving, u_v * u_v / jnp.maximum(motor_r_ohm(p), R_FLOOR_OHM))
 
 
 def track_cycle(cy: CycleCarry, *, live, e_m, f_net_n, f_net_next_n, u_before_v, u_v, a_m, ts_s,
@@ -247,16 +275,19 @@ def finalize_cycle(cy: CycleCarry) -> dict[str, Any]:
 
 
 def update(m: MetricsCarry, *, live, ts_s, u_prev_v, u_v, e_sample_m, a_m, e_next_m, t_next_s,
-           in_cycle_window, diverged_now, power_w, hydraulic_w) -> MetricsCarry:
+           in_cycle_window, diverged_now, power_w, work_out_j, work_in_j, eta, brake_release_j) -> MetricsCarry:
     """Fold one control period into the accumulator (nothing changes where ``live`` is False).
 
     ``e_sample_m`` is E at the period's sample instant (when U was decided), ``e_next_m`` E at its
-    end; ``diverged_now`` says the end state left the envelope.  Returns ``(m, alpha_event)``: the
+    end; ``diverged_now`` says the end state left the envelope; ``work_out_j``/``work_in_j`` the
+    period's hydraulic work each way, ``eta`` the drive efficiency.  Returns ``(m, alpha_event)``: the
     alpha buffer is left to :func:`record_alpha`, which the integrator calls only on steps where
     some run of the batch has an alpha event (writing it every step costs ~30 % of the loop)."""
     abs_next = jnp.abs(e_next_m)
     alpha_event = live & (u_prev_v != 0) & (u_v == 0) & (jnp.abs(e_sample_m) > a_m)
     on = (u_v != 0)
+    release = live & (u_prev_v == 0) & on
+    regen = jnp.minimum(jnp.maximum(-power_w, 0.0) * ts_s, eta * work_in_j)
     return MetricsCarry(
         diverged_at_s=jnp.where(live & diverged_now, t_next_s, m.diverged_at_s),
         sum_e2=m.sum_e2 + jnp.where(live, e_next_m * e_next_m, 0.0),
@@ -266,12 +297,14 @@ def update(m: MetricsCarry, *, live, ts_s, u_prev_v, u_v, e_sample_m, a_m, e_nex
         alpha=m.alpha,
         n_alpha=m.n_alpha,
         on_time_s=m.on_time_s + jnp.where(live & on, ts_s, 0.0),
-        brake_releases=m.brake_releases + (live & (u_prev_v == 0) & on).astype(jnp.int32),
+        brake_releases=m.brake_releases + release.astype(jnp.int32),
         switch_count=m.switch_count + (live & (u_prev_v != u_v)).astype(jnp.int32),
         volt_seconds=m.volt_seconds + jnp.where(live, jnp.abs(u_v) * ts_s, 0.0),
-        energy_j=m.energy_j + jnp.where(live, jnp.maximum(power_w, 0.0) * ts_s, 0.0),
-        regen_j=m.regen_j + jnp.where(live, jnp.maximum(-power_w, 0.0) * ts_s, 0.0),
-        hydraulic_work_j=m.hydraulic_work_j + jnp.where(live, hydraulic_w, 0.0),
+        energy_j=m.energy_j + jnp.where(live, jnp.maximum(power_w, 0.0) * ts_s, 0.0)
+        + jnp.where(release, brake_release_j, 0.0),
+        regen_j=m.regen_j + jnp.where(live, regen, 0.0),
+        hydraulic_work_out_j=m.hydraulic_work_out_j + jnp.where(live, work_out_j, 0.0),
+        hydraulic_work_in_j=m.hydraulic_work_in_j + jnp.where(live, work_in_j, 0.0),
         cy=m.cy,
     ), alpha_event
 
@@ -315,6 +348,8 @@ def finalize(m: MetricsCarry, final_e_m, horizon_s, ts_s) -> dict[str, Any]:
         "volt_seconds": m.volt_seconds,
         "energy_j": m.energy_j,
         "regen_j": m.regen_j,
-        "hydraulic_work_j": m.hydraulic_work_j,
+        "hydraulic_work_out_j": m.hydraulic_work_out_j,
+        "hydraulic_work_in_j": m.hydraulic_work_in_j,
+        "hydraulic_work_j": m.hydraulic_work_out_j + m.hydraulic_work_in_j,
         **finalize_cycle(m.cy),
     }

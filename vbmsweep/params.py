@@ -98,9 +98,16 @@ _SPECS = [
     ParamSpec("vbm_volume_m3", 350e-6, 0.0, 1.0, "m^3",
               "VBM volume stroke each way about neutral (force limit rho*g*vbm_volume_m3)", lo_open=True),
     ParamSpec("battery_v", BATTERY_V, 0.0, 1000.0, "V", "battery voltage: |U| limit", lo_open=True),
-    # DC-motor energy model (assumption, RELATED.md): i = i0*sign(U) + (kz/ku)*Z/R while moving
-    ParamSpec("motor_r_ohm", 2.0, 0.0, 100.0, "ohm", "motor winding resistance R (energy model)", lo_open=True),
+    # DC-motor drive (assumption, README "Energy"): i = i0*sign(U) + (kz/ku)*Z/R while moving, with
+    # R = drive_efficiency*(kz/ku)/(rho g K1 A) so that no parameter set makes energy
+    ParamSpec("drive_efficiency", 0.5, 0.0, 1.0, "",
+              "pump-and-gear efficiency of the VBM drive; fixes the winding resistance "
+              "R = drive_efficiency*(kz/ku)/(rho*g*K1*A) of the reduced model (energy model)", lo_open=True),
+    ParamSpec("motor_r_ohm", 0.0, 0.0, 100.0, "ohm",
+              "winding resistance R override (0: derived from drive_efficiency); at most (kz/ku)/(rho*g*K1*A), "
+              "0.987 ohm for Table 2, above which the drive would make energy"),
     ParamSpec("motor_i0_a", 0.5, 0.0, 10.0, "A", "motor no-load current i0 (energy model)"),
+    ParamSpec("brake_release_j", 0.0, 0.0, 1.0e4, "J", "energy of one brake release (solenoid or clutch)"),
     # controller selection and PID-based baselines (sign: U = -(kp E + ki int E + kd dE/dt + kf F_net))
     ParamSpec("controller_id", 0.0, 0.0, 1.0, "", "0: VSC (Table 1); 1: PID-based baseline", integer=True),
     ParamSpec("pid_kp", 5.0, 0.0, 1000.0, "V/m", "PID proportional gain on E"),
@@ -165,8 +172,10 @@ class RunParams(NamedTuple):
     g: Any
     vbm_volume_m3: Any
     battery_v: Any
+    drive_efficiency: Any
     motor_r_ohm: Any
     motor_i0_a: Any
+    brake_release_j: Any
     controller_id: Any
     pid_kp: Any
     pid_ki: Any
@@ -261,6 +270,12 @@ def check_consistency(values: dict[str, Any]) -> None:
             "rho*g*vbm_volume_m3]: the start at F_net = 0 needs the VBM force F(0) = psi*rho*g*Z(0) - f_dist_n "
             f"within the volume stops (|F| <= {float(np.min(f_lim)):g} N); got |F(0)| = {float(np.max(np.abs(f0))):g} N"
         )
+    r_max = v["kz_ku"] / (v["rho"] * v["g"] * v["K1"] * v["A_m2"])
+    if np.any((v["motor_r_ohm"] > 0) & (v["motor_r_ohm"] > r_max * (1 + 1e-12))):
+        raise ParameterError(
+            "parameter 'motor_r_ohm' must be 0 (derive R from drive_efficiency) or in (0, (kz/ku)/(rho*g*K1*A)] = "
+            f"(0, {float(np.min(r_max)):.4g}] ohm: a larger R would put more hydraulic work into the water than the "
+            f"battery supplies (efficiency > 1); got {float(np.max(v['motor_r_ohm'])):g}")
     if np.any(v["ramp_end_s"] <= v["ramp_start_s"]):
         raise ParameterError("parameter 'ramp_end_s' must be > ramp_start_s")
     if np.any(v["ts_s"] > v["horizon_s"]):

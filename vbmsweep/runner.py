@@ -98,6 +98,33 @@ def simulate_chunk(exp: Experiment, index: int, varying: RunParams | None = None
     return cols
 
 
+def simulate_table(rows, ts_factor: int = 1, controller=None, chunk_size: int = 4096, observer: bool = False):
+    """Simulate the runs a table describes (one row per run, columns named as the simulator's
+    inputs; missing inputs take their defaults) with ts divided by ``ts_factor`` (exact stepping,
+    float64): a DataFrame of the given inputs and every metric, on the table's index.  The
+    controller follows ``controller_id`` unless given; ``observer``: it sees the disturbance
+    observer's estimates (the depth sensor's noise and quantisation follow the table)."""
+    import pandas as pd
+
+    from .integrate import simulate
+    from .params import PARAMETERS
+
+    names = [k for k in rows.columns if k in PARAMETERS and not PARAMETERS[k].static]
+    values = {k: rows[k].to_numpy(float) for k in names}
+    values["ts_s"] = np.asarray(values.get("ts_s", np.full(len(rows), PARAMETERS["ts_s"].default))) / ts_factor
+    params, _ = make_params(values)
+    if controller is None:
+        controller = for_batch(np.unique(np.asarray(params.controller_id)).tolist())
+    steps = int(np.max(np.round(np.asarray(params.horizon_s) / np.asarray(params.ts_s))))
+    m = simulate(params, n_periods=max(1, steps), method="exact", dtype="float64", chunk_size=chunk_size,
+                 controller=controller, observer=observer)
+    out = rows[names].copy()
+    out["ts_s"] = values["ts_s"]
+    for k in METRIC_NAMES:
+        out[k] = list(m[k]) if np.ndim(m[k]) > 1 else m[k]
+    return out
+
+
 def _manifest(exp: Experiment, complete: bool, prov: dict) -> dict:
     return {"experiment": exp.name, "sha256": exp.sha256, "n_runs": len(exp), "chunk_size": exp.chunk_size,
             "n_chunks": n_chunks(exp), "complete": complete, "updated": store.now_iso(), **prov}

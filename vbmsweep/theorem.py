@@ -122,20 +122,10 @@ def verdicts(df: pd.DataFrame, tol: Tolerances = Tolerances(), admissible_fn=Non
 
 
 def resimulate(rows: pd.DataFrame, factor: int = 1, chunk_size: int = 4096) -> pd.DataFrame:
-    """The rows' runs again with ts/``factor`` (exact stepping, float64): their metrics, same index."""
-    from .integrate import simulate
-    from .metrics import METRIC_NAMES
+    """The rows' (VSC) runs again with ts/``factor`` (exact stepping, float64): inputs and metrics."""
+    from .runner import simulate_table
 
-    values = {k: rows[k].to_numpy(float) for k in INPUT_NAMES if k in rows}
-    values["ts_s"] = values["ts_s"] / factor
-    params, _ = make_params(values)
-    steps = int(np.max(np.round(np.asarray(params.horizon_s) / np.asarray(params.ts_s))))
-    m = simulate(params, n_periods=max(1, steps), method="exact", dtype="float64", chunk_size=chunk_size)
-    out = rows[[k for k in INPUT_NAMES if k in rows]].copy()
-    out["ts_s"] = values["ts_s"]
-    for k in METRIC_NAMES:
-        out[k] = list(m[k]) if np.ndim(m[k]) > 1 else m[k]
-    return out
+    return simulate_table(rows, ts_factor=factor, chunk_size=chunk_size)
 
 
 def confirm(df: pd.DataFrame, ver: pd.DataFrame, tol: Tolerances = Tolerances(),
