@@ -302,11 +302,13 @@ def cmd_compare(args) -> int:
     from .compare import report
 
     use_cpu_devices(args.devices)
-    if args.max_confirm is not None and args.max_confirm < 0:
-        raise CliError(f"--max-confirm = {args.max_confirm} must be >= 0")
+    for name in ("max_confirm", "max_confirm_fine"):
+        v = getattr(args, name)
+        if v is not None and v < 0:
+            raise CliError(f"--{name.replace('_', '-')} = {v} must be >= 0")
     try:
         path, rep, cex = report(args.dataset, args.out_dir, _tolerances(args), confirm=not args.no_confirm,
-                                max_confirm=args.max_confirm)
+                                max_confirm=args.max_confirm, max_confirm_fine=args.max_confirm_fine)
     except (FileNotFoundError, ValueError) as exc:
         raise CliError(str(exc)) from None
     if args.json:
@@ -541,8 +543,11 @@ def build_parser() -> argparse.ArgumentParser:
                     help="3(b) is broken when |F_net| at same-side band exits grows by more than this [N] (0.001)")
     cp.add_argument("--max-amplitude-m", type=float, default=5.0, help="bounded: cycle amplitude at most this [m] (5)")
     cp.add_argument("--no-confirm", action="store_true", help="do not re-simulate counter-examples at ts/10, ts/100")
-    cp.add_argument("--max-confirm", type=int, default=5000,
-                    help="re-simulate at most this many counter-examples, largest 3(a) growth first (5000)")
+    cp.add_argument("--max-confirm", type=int, default=None,
+                    help="re-simulate at most this many counter-examples at ts/10, a seeded random sample (default: all)")
+    cp.add_argument("--max-confirm-fine", type=int, default=None,
+                    help="... and at most this many of the survivors at ts/100, the costly stage (default: all); "
+                         "a sample gives the confirmed fraction with its exact 95 %% interval")
     cp.add_argument("--devices", type=int, default=None, help="CPU devices to shard over (default: all cores)")
     cp.set_defaults(func=cmd_compare)
 

@@ -75,10 +75,10 @@ def return_map_figure(ev: pd.DataFrame, path: Path) -> Path:
     plt = _pyplot()
     x, y = same_side_pairs(ev["peak_errors_m"])
     fig, ax = plt.subplots(figsize=(6.2, 5.5), constrained_layout=True)
+    hi = float(np.nanmax(np.r_[x, y, 1.0])) * 1.02
     if len(x):
-        hb = ax.hexbin(x, y, gridsize=60, bins="log", cmap="viridis", mincnt=1)
+        hb = ax.hexbin(x, y, gridsize=60, bins="log", cmap="viridis", mincnt=1, extent=(0, hi, 0, hi))
         fig.colorbar(hb, ax=ax, label="pairs (log count)")
-    hi = float(np.nanmax(np.r_[x, y, 1.0]))
     ax.plot([0, hi], [0, hi], "k--", lw=1, label="identity: |E(ε2)| = |E(α)| (condition 3(a))")
     ax.set_xlabel("|E| at a turning point [m]")
     ax.set_ylabel("|E| at the next turning point on the same side [m]")
@@ -90,13 +90,14 @@ def return_map_figure(ev: pd.DataFrame, path: Path) -> Path:
 
 
 def analyse(dataset: str | Path, tol: theorem.Tolerances = theorem.Tolerances(), confirm: bool = True,
-            max_confirm: int | None = 5000):
+            max_confirm: int | None = None, max_confirm_fine: int | None = None):
     """``(ev, report, counterexamples)`` for a dataset (see :func:`vbmsweep.theorem.summary`)."""
     from .store import load
 
     df = load(dataset)
     ev = evaluate(df, tol)
-    rep, cex = theorem.summary(ev, tol, confirm_runs=confirm, max_confirm=max_confirm)
+    rep, cex = theorem.summary(ev, tol, confirm_runs=confirm, max_confirm=max_confirm,
+                               max_confirm_fine=max_confirm_fine)
     rep["ts_s"] = sorted(float(t) for t in ev["ts_s"].unique()) if "ts_s" in ev else []
     return ev, rep, cex
 
@@ -108,7 +109,7 @@ def _fmt_rate(k: int, n: int, cp_hi: float) -> str:
 
 
 def report(dataset: str | Path, out_dir: str | Path | None = None, tol: theorem.Tolerances = theorem.Tolerances(),
-           confirm: bool = True, max_confirm: int | None = 5000):
+           confirm: bool = True, max_confirm: int | None = None, max_confirm_fine: int | None = None):
     """Write ``compare.md`` and its figures (default ``DATASET/compare``) and
     ``DATASET/counterexamples.parquet``; returns ``(path, report, counterexamples)``."""
     from . import store
@@ -117,7 +118,7 @@ def report(dataset: str | Path, out_dir: str | Path | None = None, tol: theorem.
     dataset = Path(dataset)
     out_dir = Path(out_dir) if out_dir is not None else dataset / "compare"
     out_dir.mkdir(parents=True, exist_ok=True)
-    ev, rep, cex = analyse(dataset, tol, confirm, max_confirm)
+    ev, rep, cex = analyse(dataset, tol, confirm, max_confirm, max_confirm_fine)
     name = (store.read_manifest(dataset) or {}).get("experiment", dataset.name)
     ts = ", ".join(f"{t:g}" for t in rep["ts_s"])
     lines = [f"# The paper's theorem against simulation: `{name}`", "",
@@ -143,6 +144,13 @@ def report(dataset: str | Path, out_dir: str | Path | None = None, tol: theorem.
         if "confirmed" in r:
             lines.append(f"- confirmed (continuous-time) counter-examples: "
                          f"{_fmt_rate(r['confirmed'], r['covered'], r['confirmed_rate_upper95'])}")
+            for c in ("3a", "3b", "unbounded"):
+                if f"confirmed_{c}_estimate" in r:
+                    lo, hi = r[f"confirmed_{c}_estimate_ci95"]
+                    stage = next(k for k in r if k.startswith(f"sampled_{c}_ts"))
+                    lines.append(f"- {c}: a random sample of {r[stage][0]} of the {r[stage][1]} candidates was re-simulated "
+                                 f"at {stage.rsplit('_', 1)[1].replace('ts', 'ts/')}; estimated confirmed count "
+                                 f"{r[f'confirmed_{c}_estimate']:.0f} (95 % CI {lo:.0f}–{hi:.0f})")
         inscope = ev[theorem.in_scope(ev) & ev["has_alpha"]]
         lines += ["", "Runs in scope with a point α: covered against conclusion held (at ts):", "",
                   "| | 3(a) holds | 3(a) broken | bounded | unbounded |", "|---|---:|---:|---:|---:|"]

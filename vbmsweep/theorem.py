@@ -121,33 +121,61 @@ def verdicts(df: pd.DataFrame, tol: Tolerances = Tolerances(), admissible_fn=Non
     return out
 
 
+ENERGY_INPUTS = ("drive_efficiency", "motor_r_ohm", "motor_i0_a", "brake_release_j")
+"""Inputs of the energy model only: they do not change the trajectory, so a re-simulation for the
+theorem leaves them at their defaults (datasets written before the energy-conserving drive carry a
+motor_r_ohm that is refused today)."""
+
+
 def resimulate(rows: pd.DataFrame, factor: int = 1, chunk_size: int = 4096) -> pd.DataFrame:
-    """The rows' (VSC) runs again with ts/``factor`` (exact stepping, float64): inputs and metrics."""
+    """The rows' (VSC) runs again with ts/``factor`` (exact stepping, float64): inputs and metrics
+    (the energy model's inputs at their defaults: they do not change the trajectory)."""
     from .runner import simulate_table
 
-    return simulate_table(rows, ts_factor=factor, chunk_size=chunk_size)
+    return simulate_table(rows.drop(columns=[c for c in ENERGY_INPUTS if c in rows]), ts_factor=factor,
+                          chunk_size=chunk_size)
 
 
 def confirm(df: pd.DataFrame, ver: pd.DataFrame, tol: Tolerances = Tolerances(),
-            factors=CONFIRM_FACTORS, max_runs: int | None = None, admissible_fn=None) -> pd.DataFrame:
+            factors=CONFIRM_FACTORS, max_runs: int | None = None, admissible_fn=None,
+            max_final: int | None = None) -> pd.DataFrame:
     """Re-simulate the counter-examples at ts/factor for each factor in turn; a run goes on to the
     next factor only while it still breaks something there.  Returns, per counter-example row
     (index of ``df``), ``confirmed_<conclusion>_<variant>`` and, per factor, the growths seen
     (``growth_3a_m_ts<f>``, ``growth_3b_n_ts<f>``, ``diverged_ts<f>``).  ``max_runs`` caps the
-    number re-simulated (the worst 3(a) growths first); the others get ``confirmed`` = NaN."""
+    number re-simulated at the first factor and ``max_final`` at the last (the costly ts/100 stage):
+    each a seeded uniform random sample of that stage's candidates, so the confirmed fraction among
+    them estimates the whole's; the runs left out get ``confirmed`` = NaN."""
     cex_cols = [f"counterexample_{c}_{v}" for c in CONCLUSIONS for v in bounds.VARIANTS]
     any_cex = ver[cex_cols].any(axis=1).to_numpy()
     idx = df.index[any_cex]
-    if max_runs is not None and len(idx) > max_runs:
-        order = np.argsort(-np.nan_to_num(df.loc[idx, "growth_3a_m"].to_numpy(float), nan=-np.inf), kind="stable")
-        idx = idx[order[:max_runs]]
-    res = pd.DataFrame(index=df.index[any_cex])
+    rng = np.random.default_rng(0)
+
+    def sample(ix, cap):
+        if cap is None or len(ix) <= cap:
+            return ix
+        return ix[np.sort(rng.choice(len(ix), size=cap, replace=False))]
+
+    res = pd.DataFrame(index=idx)
     alive = {(c, v): ver.loc[idx, f"counterexample_{c}_{v}"].to_numpy(bool).copy()
              for c in CONCLUSIONS for v in bounds.VARIANTS}
+    checked = np.zeros(len(idx), bool)  # re-simulated at every factor (or dropped out on the way)
     todo = idx
-    for f in factors:
+    for i, f in enumerate(factors):
         for k in ("growth_3a_m", "growth_3b_n", "diverged", "alpha_e_m", "z_deepest_m"):
             res[f"{k}_ts{f}"] = np.nan
+        cap = max_runs if i == 0 else (max_final if i == len(factors) - 1 else None)
+        keep = sample(todo, cap)
+        kept = np.isin(idx, keep)
+        # per conclusion: candidates at this stage, and how many of them the sample keeps
+        res.attrs[f"stage_ts{f}"] = {f"{c}_{v}": [int(a.sum()), int((a & kept).sum())] for (c, v), a in alive.items()}
+        left_out = idx.get_indexer(todo.difference(keep))
+        for a in alive.values():
+            a[left_out] = False
+        checked[left_out] = False
+        todo = keep
+        if i == 0:
+            checked[idx.get_indexer(todo)] = True
         if len(todo) == 0:
             continue
         fine = resimulate(df.loc[todo], f)
@@ -162,9 +190,7 @@ def confirm(df: pd.DataFrame, ver: pd.DataFrame, tol: Tolerances = Tolerances(),
             still |= a[pos]
         todo = todo[still]
     for (c, v), a in alive.items():
-        col = np.full(len(res), np.nan)
-        col[res.index.get_indexer(idx)] = a.astype(float)
-        res[f"confirmed_{c}_{v}"] = col
+        res[f"confirmed_{c}_{v}"] = np.where(checked, a.astype(float), np.nan)
     return res
 
 
@@ -182,10 +208,10 @@ def clopper_pearson(k: int, n: int, confidence: float = 0.95) -> dict[str, float
 
 def reproduce_line(row: pd.Series, ts_factor: int = 1) -> str:
     """A ``vbmsweep simulate`` command that re-runs a dataset row (inputs that differ from the
-    defaults only)."""
+    defaults only; the energy model's inputs left out)."""
     sets = []
     for k in INPUT_NAMES:
-        if k not in row:
+        if k not in row or k in ENERGY_INPUTS:
             continue
         v = float(row[k]) / (ts_factor if k == "ts_s" else 1)
         default = PARAMETERS[k].default if k in PARAMETERS else 0.0
@@ -195,7 +221,7 @@ def reproduce_line(row: pd.Series, ts_factor: int = 1) -> str:
 
 
 def summary(df: pd.DataFrame, tol: Tolerances = Tolerances(), confirm_runs: bool = True,
-            max_confirm: int | None = 5000) -> tuple[dict, pd.DataFrame]:
+            max_confirm: int | None = None, max_confirm_fine: int | None = None) -> tuple[dict, pd.DataFrame]:
     """The theorem against a dataset: ``(report, counterexamples)``.
 
     ``report`` has, per variant, ``covered``, ``counterexamples_3a``, ``confirmed_3a``,
@@ -207,7 +233,7 @@ def summary(df: pd.DataFrame, tol: Tolerances = Tolerances(), confirm_runs: bool
     reproduce line."""
     df = df[vsc_rows(df)]
     ver = verdicts(df, tol)
-    conf = confirm(df, ver, tol, max_runs=max_confirm) if confirm_runs else None
+    conf = confirm(df, ver, tol, max_runs=max_confirm, max_final=max_confirm_fine) if confirm_runs else None
     scope = in_scope(df)
     rep: dict = {"vsc_runs": int(len(df)), "out_of_scope": int((~scope).sum()),
                  "with_alpha": int(np.isfinite(_col(df, "alpha_e_m", np.nan)).sum()),
@@ -232,6 +258,16 @@ def summary(df: pd.DataFrame, tol: Tolerances = Tolerances(), confirm_runs: bool
                 anyconf |= ok
                 r["confirmed_unbounded" if c == "bounded" else f"confirmed_{c}"] = int(ok.sum())
                 r[f"unchecked_{c}"] = int((cx & col.isna().to_numpy()).sum())
+                for f in CONFIRM_FACTORS:  # sampled stages: estimate the confirmed count of the whole
+                    n_cand, n_kept = conf.attrs.get(f"stage_ts{f}", {}).get(f"{c}_{v}", [0, 0])
+                    if n_kept < n_cand:
+                        stage_hits = int(ok.sum())  # every confirmed run went through every stage's sample
+                        cf = clopper_pearson(stage_hits, n_kept) if n_kept else None
+                        if cf is not None:
+                            key = "unbounded" if c == "bounded" else c
+                            r[f"confirmed_{key}_estimate"] = n_cand * cf["rate"]
+                            r[f"confirmed_{key}_estimate_ci95"] = [n_cand * cf["ci_low"], n_cand * cf["ci_high"]]
+                            r[f"sampled_{key}_ts{f}"] = [n_kept, n_cand]
         cp = clopper_pearson(int(anyc.sum()), n)
         r.update(counterexamples=int(anyc.sum()), rate=cp["rate"], rate_ci95=[cp["ci_low"], cp["ci_high"]],
                  rate_upper95=cp["upper"])
