@@ -150,3 +150,19 @@ def test_refinement_matches_a_brute_force_scan(criterion, z_ref, e0):
     # the divergence boundary sits just above the pressure load (kz/ku) * Z at the deepest point
     if criterion == "bounded":
         assert 0.0331 * z_ref < brute < 0.0331 * (z_ref + 6.0)
+
+
+def test_refine_runs_the_experiments_own_observer_and_sensor(monkeypatch):
+    import vbmsweep.refine as rf
+
+    seen = {}
+    real = rf.simulate
+
+    def spy(params, **kw):
+        seen.update(kw)
+        return real(params, **kw)
+
+    monkeypatch.setattr(rf, "simulate", spy)
+    exp = parse('name = "r"\nhorizon_s = 60.0\nts_s = 0.1\nuse_observer = true\n[base]\ndepth_noise_m = 0.002\n')
+    rf.critical_u_switch({"z_ref_m": np.array([50.0]), "e0_m": np.array([2.0])}, exp, tol_v=1.0)
+    assert seen["observer"] is True and seen["sensor"] == (True, False)

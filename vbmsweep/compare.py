@@ -89,6 +89,75 @@ def return_map_figure(ev: pd.DataFrame, path: Path) -> Path:
     return path
 
 
+VERDICT_CLASSES = (
+    ("no point α (dead-band start, or region 2 never left)", "#bdbdbd"),
+    ("not covered, bounded", "#9ecae1"),
+    ("not covered, diverged", "#252525"),
+    ("covered, conclusions hold", "#31a354"),
+    ("covered, broken at ts only (sampled)", "#fed976"),
+    ("covered, confirmed counter-example", "#de2d26"),
+    ("covered, broken, not re-simulated", "#fd8d3c"),
+)
+
+
+def verdict_classes(ev: pd.DataFrame, cex: pd.DataFrame, variant: str = "paper") -> np.ndarray:
+    """Index into :data:`VERDICT_CLASSES` per row of ``ev``."""
+    cls = np.where(~ev["has_alpha"].to_numpy(bool), 0,
+                   np.where(ev["broken_bounded"].to_numpy(bool), 2, 1))
+    cov = ev[f"covered_{variant}"].to_numpy(bool)
+    anyc = np.zeros(len(ev), bool)
+    for c in theorem.CONCLUSIONS:
+        anyc |= ev[f"counterexample_{c}_{variant}"].to_numpy(bool)
+    cls = np.where(cov, np.where(anyc, 4, 3), cls)
+    if len(cex) and "confirmed" in cex:
+        conf = pd.Series(np.nan, index=ev["run_id"].to_numpy())
+        keys = [f"confirmed_{c}_{variant}" for c in theorem.CONCLUSIONS if f"confirmed_{c}_{variant}" in cex]
+        if keys:
+            val = cex[keys].max(axis=1, skipna=True).where(cex[keys].notna().any(axis=1))
+            conf.loc[cex["run_id"].to_numpy()] = val.to_numpy()
+        conf = conf.to_numpy()
+        cls = np.where(cov & anyc & (conf == 1.0), 5, np.where(cov & anyc & np.isnan(conf), 6, cls))
+    return cls
+
+
+def verdict_map_figure(ev: pd.DataFrame, cex: pd.DataFrame, path: Path, variant: str = "paper",
+                       max_panels: int = 5) -> Path | None:
+    """Per run over (U_switch, E0), one panel per Z_ref (at most ``max_panels``, evenly chosen): the
+    theorem's verdict class (:data:`VERDICT_CLASSES`).  None unless the dataset is a grid over both."""
+    from matplotlib.colors import ListedColormap
+    from matplotlib.patches import Patch
+
+    from .maps import _edges
+    from .plots import _pyplot
+
+    if not {"u_switch_v", "e0_m"} <= set(ev) or ev["u_switch_v"].nunique() < 2 or ev["e0_m"].nunique() < 2:
+        return None
+    plt = _pyplot()
+    ev = ev.assign(_cls=verdict_classes(ev, cex, variant))
+    zs = np.sort(ev["z_ref_m"].unique()) if "z_ref_m" in ev else np.array([np.nan])
+    if len(zs) > max_panels:
+        zs = zs[np.unique(np.round(np.linspace(0, len(zs) - 1, max_panels)).astype(int))]
+    fig, axes = plt.subplots(1, len(zs), figsize=(3.3 * len(zs) + 0.5, 3.9), squeeze=False, constrained_layout=True)
+    cmap = ListedColormap([c for _, c in VERDICT_CLASSES])
+    us, es = np.sort(ev["u_switch_v"].unique()), np.sort(ev["e0_m"].unique())
+    for ax, z in zip(axes[0], zs):
+        sub = ev if np.isnan(z) else ev[ev["z_ref_m"] == z]
+        # several runs per cell (other inputs): show the worst class
+        grid = sub.groupby(["e0_m", "u_switch_v"])["_cls"].max().unstack().reindex(index=es, columns=us)
+        ax.pcolormesh(_edges(us), _edges(es), grid.to_numpy(float), cmap=cmap, vmin=-0.5,
+                      vmax=len(VERDICT_CLASSES) - 0.5, shading="flat")
+        ax.set_title(f"Z_ref = {z:g} m", fontsize=9)
+        ax.set_xlabel("U_switch [V]")
+        ax.set_ylabel("E0 [m]")
+    fig.legend(handles=[Patch(color=c, label=l) for l, c in VERDICT_CLASSES], loc="outside lower center", ncol=4,
+               fontsize=7, frameon=False)
+    fig.suptitle(f"The theorem run by run ({variant} variant; confirmed = still broken at ts/10 and ts/100)",
+                 fontsize=10)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
 def analyse(dataset: str | Path, tol: theorem.Tolerances = theorem.Tolerances(), confirm: bool = True,
             max_confirm: int | None = None, max_confirm_fine: int | None = None):
     """``(ev, report, counterexamples)`` for a dataset (see :func:`vbmsweep.theorem.summary`)."""
@@ -190,6 +259,10 @@ def report(dataset: str | Path, out_dir: str | Path | None = None, tol: theorem.
         low.to_csv(out_dir / "lowest_bounded.csv", index=False)
     rm = return_map_figure(ev, out_dir / "return_map.png")
     lines += ["## Return map", "", f"![return map]({rm.name})", ""]
+    for v in bounds.VARIANTS:
+        vm = verdict_map_figure(ev, cex, out_dir / f"verdict_map_{v}.png", variant=v)
+        if vm is not None:
+            lines += [f"## Verdicts, {v} variant", "", f"![verdict map]({vm.name})", ""]
     try:
         facet = next((f for f in ("z_ref_m", "b_n") if f in ev and ev[f].nunique() > 1), None)
         mp = map_figure(dataset, x="u_switch_v", y="e0_m", facet=facet, metric="bounded",
