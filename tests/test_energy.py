@@ -104,6 +104,17 @@ def test_cli_names_the_efficiency_limit(capsys):
     assert "motor_r_ohm" in err and "0.9869" in err and len(err.strip().splitlines()) == 1
 
 
+def test_experiment_file_with_a_winding_resistance_above_the_limit_is_refused(tmp_path):
+    from vbmsweep.config import ConfigError, parse
+    from vbmsweep.runner import run_experiment
+
+    text = 'name = "r"\nhorizon_s = 60.0\n[base]\nmotor_r_ohm = 2.0\n[design]\nkind = "grid"\n' \
+           '[design.axes]\nu_switch_v = [10.0, 14.0]\n'
+    with pytest.raises((ConfigError, ValueError), match=r"motor_r_ohm.*0\.9869\] ohm"):
+        run_experiment(parse(text, output=tmp_path / "o"), progress=False)
+    assert not (tmp_path / "o").exists()
+
+
 def _energy_batch(values, horizon=600.0):
     p, _ = make_params({**values, "horizon_s": horizon})
     return integrate.simulate(p, n_periods=int(round(horizon / np.min(np.asarray(p.ts_s)))), chunk_size=1024)

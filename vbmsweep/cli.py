@@ -238,10 +238,15 @@ def cmd_run(args) -> int:
 def cmd_query(args) -> int:
     from .query import query
 
+    if args.max_rows < 1:
+        raise CliError(f"--max-rows = {args.max_rows} must be an integer >= 1")
     try:
         df = query(args.dataset, args.sql)
     except (FileNotFoundError, ValueError) as exc:
         raise CliError(str(exc)) from None
+    if len(df) > args.max_rows and not (args.json or args.csv):
+        print(f"vbmsweep query: showing {args.max_rows} of {len(df)} rows (--max-rows)", file=sys.stderr)
+        df = df.head(args.max_rows)
     if args.json:
         print(df.to_json(orient="records"))
     elif args.csv:
@@ -515,7 +520,8 @@ def build_parser() -> argparse.ArgumentParser:
     fmt = q.add_mutually_exclusive_group()
     fmt.add_argument("--csv", action="store_true")
     fmt.add_argument("--json", action="store_true")
-    q.add_argument("--max-rows", type=int, default=200)
+    q.add_argument("--max-rows", type=int, default=200,
+                   help="print at most this many rows in the table view (200; --csv and --json print all)")
     q.set_defaults(func=cmd_query)
 
     mp = sub.add_parser("map", help="heatmap of a metric over two inputs, with the analytic bounds")

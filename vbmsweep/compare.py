@@ -222,12 +222,15 @@ def report(dataset: str | Path, out_dir: str | Path | None = None, tol: theorem.
                                  f"{r[f'confirmed_{c}_estimate']:.0f} (95 % CI {lo:.0f}–{hi:.0f})")
         inscope = ev[theorem.in_scope(ev) & ev["has_alpha"]]
         lines += ["", "Runs in scope with a point α: covered against conclusion held (at ts):", "",
-                  "| | 3(a) holds | 3(a) broken | bounded | unbounded |", "|---|---:|---:|---:|---:|"]
+                  "| | 3(a) holds | 3(a) broken | 3(b) holds | 3(b) broken | bounded | unbounded |",
+                  "|---|---:|---:|---:|---:|---:|---:|"]
         cov = inscope[f"covered_{v}"].to_numpy(bool)
         a_ok = ~inscope["broken_3a"].to_numpy(bool)
+        f_ok = ~inscope["broken_3b"].to_numpy(bool)
         b_ok = ~inscope["broken_bounded"].to_numpy(bool)
         for label, m in (("covered", cov), ("not covered", ~cov)):
             lines.append(f"| {label} | {int((m & a_ok).sum())} | {int((m & ~a_ok).sum())} | "
+                         f"{int((m & f_ok).sum())} | {int((m & ~f_ok).sum())} | "
                          f"{int((m & b_ok).sum())} | {int((m & ~b_ok).sum())} |")
         lines.append("")
     if len(cex):
