@@ -79,6 +79,16 @@ def test_brake_release_energy_is_added_per_release():
     assert m1["brake_releases"] == m0["brake_releases"]
 
 
+def test_surfacing_run_keeps_work_and_regeneration_non_negative():
+    # an upward load step carries the vehicle above the surface within one long period: the gauge
+    # pressure there is 0, so no work term (and no regeneration) may turn negative (review finding)
+    for ts in (0.1, 1.0, 5.0):
+        m, _ = run_traj(z_ref_m=0.6, e0_m=0.599, step0_time_s=0.01, step0_n=100.0, ts_s=ts, horizon_s=60.0)
+        assert m["diverged"]
+        assert min(m["regen_j"], m["hydraulic_work_in_j"], m["hydraulic_work_out_j"]) >= 0.0
+        assert m["regen_j"] <= m["hydraulic_work_in_j"] and m["energy_j"] >= m["hydraulic_work_out_j"]
+
+
 def test_no_energy_is_drawn_with_the_brake_on():
     # brake on for the whole run (a huge dead band): F frozen, U = 0, no energy, no work
     m, tr = run_traj(a_m=50.0, e0_m=10.0, z_ref_m=50.0, horizon_s=300.0, brake_release_j=3.0)

@@ -298,3 +298,68 @@ def test_run_cli_rejects_bad_dask_arguments(tmp_path, capsys):
     assert "--workers must be an integer >= 1" in capsys.readouterr().err
     assert main(["run", str(f), "--out", str(tmp_path / "o"), "--scheduler", "localhost:8786"]) == 2
     assert "tcp://HOST:PORT" in capsys.readouterr().err
+
+
+def test_truncated_chunk_is_verified_and_recomputed_on_resume(tmp_path, capsys):
+    out, exp = _run(SMALL, tmp_path / "a")
+    clean = vbmsweep.load(out)
+    victim = out / store.chunk_name(2)
+    with open(victim, "r+b") as fh:
+        fh.truncate(2000)
+    with pytest.raises(ValueError, match="damaged"):
+        vbmsweep.load(out)
+    stamps = {p.name: p.stat().st_mtime_ns for p in store.chunk_files(out)}
+    capsys.readouterr()
+    run_experiment(exp, progress=False)
+    err = capsys.readouterr().err
+    assert "recomputing chunk-000002.parquet: unreadable" in err
+    after = {p.name: p.stat().st_mtime_ns for p in store.chunk_files(out)}
+    assert all(after[k] == stamps[k] for k in stamps if k != victim.name)  # the sound chunks were kept
+    assert_same_rows(vbmsweep.load(out), clean)
+
+
+def test_a_chunk_of_another_experiment_or_size_is_recomputed(tmp_path, capsys):
+    out, exp = _run(SMALL, tmp_path / "a")
+    other, _ = _run(SMALL.replace("seed = 7", "seed = 8"), tmp_path / "b")
+    (out / store.chunk_name(1)).write_bytes((other / store.chunk_name(1)).read_bytes())
+    capsys.readouterr()
+    run_experiment(exp, progress=False)
+    assert "recomputing chunk-000001.parquet: written by another experiment" in capsys.readouterr().err
+    assert list(vbmsweep.load(out)["run_id"]) == list(range(len(exp)))
+
+
+def test_load_warns_on_an_incomplete_dataset(tmp_path, capsys):
+    out, exp = _run(SMALL, tmp_path / "a")
+    man = store.read_manifest(out)
+    store.write_manifest(out, {**man, "complete": False})
+    (out / store.chunk_name(3)).unlink()
+    capsys.readouterr()
+    vbmsweep.load(out)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "incomplete (3 of 4 chunks)" in err[0]
+
+
+def test_a_second_writer_is_refused_with_the_holders_pid(tmp_path):
+    slow = SMALL.replace("horizon_s = 120.0", "horizon_s = 3000.0").replace("chunk_size = 8", "chunk_size = 2")
+    f = tmp_path / "slow.toml"
+    f.write_text(slow)
+    out = tmp_path / "d"
+    exe = str(Path(sys.executable).with_name("vbmsweep"))
+    first = subprocess.Popen([exe, "run", str(f), "--out", str(out), "--no-progress", "--no-figure"],
+                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        for _ in range(600):  # wait until the first writer holds the lock (its PID is in the file)
+            if (out / ".lock").exists() and (out / ".lock").read_text().strip() == str(first.pid):
+                break
+            time.sleep(0.1)
+        second = subprocess.run([exe, "run", str(f), "--out", str(out), "--no-progress", "--no-figure"],
+                                capture_output=True, text=True, timeout=300)
+        assert second.returncode == 2
+        lines = second.stderr.strip().splitlines()
+        assert len(lines) == 1 and f"PID {first.pid}" in lines[0] and "Traceback" not in second.stderr
+        assert first.wait(timeout=600) == 0, first.stderr.read()
+    finally:
+        if first.poll() is None:
+            first.kill()
+    df = vbmsweep.load(out)
+    assert list(df["run_id"]) == list(range(32)) and store.read_manifest(out)["complete"]

@@ -178,8 +178,9 @@ def _account(c: _Carry, k, f_net_k, p: RunParams):
     e_next = p.z_ref_m - c.x.z_m
     diverged_now = ((c.x.z_m < 0) & (p.div_surface > 0.5)) | (c.x.z_m > p.div_depth_m) | (
         jnp.abs(e_next) > p.div_error_m) | ~jnp.isfinite(c.x.z_m)
-    # mean depth over the period (Z is smooth on the 0.1 s scale): power and hydraulic work
-    z_mid = 0.5 * (c.x_prev.z_m + c.x.z_m)
+    # mean depth over the period (Z is smooth on the 0.1 s scale): power and hydraulic work; above
+    # the surface the gauge pressure is 0, not negative (a surfacing run's last period)
+    z_mid = jnp.maximum(0.5 * (c.x_prev.z_m + c.x.z_m), 0.0)
     power = jnp.where(c.u_prev != 0, mx.motor_power_w(c.u_prev, z_mid, c.released_prev, p), 0.0)
     df = c.x.f_vbm_n - c.x_prev.f_vbm_n  # p dV = rho g Z dF / (rho g) = Z dF
     work_out, work_in = z_mid * jnp.maximum(df, 0.0), z_mid * jnp.maximum(-df, 0.0)

@@ -287,7 +287,7 @@ def update(m: MetricsCarry, *, live, ts_s, u_prev_v, u_v, e_sample_m, a_m, e_nex
     alpha_event = live & (u_prev_v != 0) & (u_v == 0) & (jnp.abs(e_sample_m) > a_m)
     on = (u_v != 0)
     release = live & (u_prev_v == 0) & on
-    regen = jnp.minimum(jnp.maximum(-power_w, 0.0) * ts_s, eta * work_in_j)
+    regen = jnp.maximum(jnp.minimum(jnp.maximum(-power_w, 0.0) * ts_s, eta * work_in_j), 0.0)
     return MetricsCarry(
         diverged_at_s=jnp.where(live & diverged_now, t_next_s, m.diverged_at_s),
         sum_e2=m.sum_e2 + jnp.where(live, e_next_m * e_next_m, 0.0),

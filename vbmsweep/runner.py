@@ -158,8 +158,37 @@ def run_experiment(exp: Experiment, *, force: bool = False, progress: bool = Tru
     """Run every chunk not yet on disk; return the dataset folder.
 
     ``executor``, if given, is a callable ``(exp, chunk_indices, metadata) -> iterable of finished
-    chunk indices`` (the Dask backend); by default chunks run here, in order."""
+    chunk indices`` (the Dask backend); by default chunks run here, in order.  The whole run holds
+    the dataset's writer lock: a second writer is refused with the holder's PID."""
+    out = Path(exp.output)
+    out.mkdir(parents=True, exist_ok=True)
+    try:
+        with store.dataset_lock(out):
+            return _run_locked(exp, force, progress, executor)
+    except store.DatasetLocked as exc:
+        raise RunError(str(exc)) from None
+
+
+def verify_chunks(exp: Experiment) -> list[tuple[int, str]]:
+    """Check every chunk file on disk (footer row count, experiment sha256); remove the bad ones so
+    they are recomputed, and return ``(index, why)`` for each."""
+    bad = []
+    for i in sorted(store.done_chunks(exp.output)):
+        if i >= n_chunks(exp):
+            why = "beyond the experiment's last chunk"
+        else:
+            why = store.chunk_problem(Path(exp.output) / store.chunk_name(i),
+                                      min(exp.chunk_size, len(exp) - i * exp.chunk_size), exp.sha256)
+        if why:
+            (Path(exp.output) / store.chunk_name(i)).unlink()
+            bad.append((i, why))
+    return bad
+
+
+def _run_locked(exp: Experiment, force: bool, progress: bool, executor) -> Path:
     out = prepare_output(exp, force)
+    for i, why in verify_chunks(exp):
+        print(f"vbmsweep: recomputing {store.chunk_name(i)}: {why}", file=sys.stderr)
     prov = store.provenance()
     meta = {"experiment": exp.text, "experiment_sha256": exp.sha256, "experiment_name": exp.name, **prov}
     (out / "experiment.toml").write_text(exp.text)

@@ -81,6 +81,75 @@ def write_manifest(path: str | Path, manifest: dict) -> None:
     _atomic_write_bytes(Path(path) / MANIFEST, (json.dumps(manifest, indent=2) + "\n").encode())
 
 
+LOCK = ".lock"
+
+
+class DatasetLocked(RuntimeError):
+    """Another process holds the dataset's writer lock; the message names its PID."""
+
+
+class dataset_lock:
+    """The one-writer lock of a dataset folder: an advisory ``fcntl`` lock on ``.lock`` holding the
+    writer's PID, held for a whole run (released by the OS if the writer dies)."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path) / LOCK
+        self.fh = None
+
+    def __enter__(self):
+        import fcntl
+
+        self.fh = open(self.path, "a+")
+        try:
+            fcntl.flock(self.fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            self.fh.seek(0)
+            holder = self.fh.read().strip() or "?"
+            self.fh.close()
+            raise DatasetLocked(f"{self.path.parent} is being written by another vbmsweep run (PID {holder}); "
+                                "wait for it to finish, or choose another --out") from None
+        self.fh.seek(0)
+        self.fh.truncate()
+        self.fh.write(str(os.getpid()))
+        self.fh.flush()
+        return self
+
+    def __exit__(self, *exc):
+        import fcntl
+
+        fcntl.flock(self.fh.fileno(), fcntl.LOCK_UN)
+        self.fh.close()
+        return False
+
+
+def chunk_problem(path: Path, expected_rows: int, sha256: str) -> str | None:
+    """Why a chunk file cannot be trusted (unreadable footer, wrong row count, another experiment's
+    rows), or None when it is sound.  Reads the Parquet footer only."""
+    import pyarrow.parquet as pq
+
+    try:
+        md = pq.read_metadata(path)
+    except Exception as exc:  # pyarrow raises ArrowInvalid, OSError, ... for a damaged file
+        return f"unreadable ({type(exc).__name__}: {str(exc).splitlines()[0][:80]})"
+    if md.num_rows != expected_rows:
+        return f"{md.num_rows} rows where {expected_rows} are expected"
+    kv = md.metadata or {}
+    got = kv.get((META_PREFIX + "experiment_sha256").encode(), b"").decode()
+    if got != sha256:
+        return f"written by another experiment (sha256 {got[:12] or 'missing'})"
+    return None
+
+
+def _unreadable(path: Path) -> bool:
+    import pyarrow.parquet as pq
+
+    try:
+        pq.read_metadata(path)
+        return False
+    except Exception:
+        return True
+
+
 def remove_stale_temporaries(path: str | Path) -> None:
     for p in Path(path).glob(".chunk-*.tmp-*"):
         p.unlink(missing_ok=True)
@@ -150,15 +219,33 @@ def load(path: str | Path, filters=None, columns: Sequence[str] | None = None):
     files = [str(p) for p in chunk_files(path)]
     if not files:
         raise FileNotFoundError(f"no chunk files under {str(path)!r}")
-    dset = ds.dataset(files, format="parquet")
+    warn_if_incomplete(path)
     expr = pq.filters_to_expression(filters) if isinstance(filters, list) else filters
     cols = None if columns is None else list(dict.fromkeys(["run_id", *columns]))
-    table = dset.to_table(columns=cols, filter=expr)
+    try:
+        table = ds.dataset(files, format="parquet").to_table(columns=cols, filter=expr)
+    except (OSError, ValueError) as exc:  # pyarrow's ArrowInvalid is a ValueError
+        bad = next((f for f in files if _unreadable(Path(f))), None)
+        if bad is None:
+            raise
+        raise ValueError(f"{bad}: this chunk file is damaged ({str(exc).splitlines()[0][:100]}); re-run the "
+                         "experiment on this output to recompute it") from None
     df = table.to_pandas()
     df = df.sort_values("run_id", kind="stable").reset_index(drop=True)
     if columns is not None and "run_id" not in columns:
         df = df.drop(columns="run_id")
     return df
+
+
+def warn_if_incomplete(path: str | Path) -> None:
+    """One line on stderr when the manifest says the dataset is not complete."""
+    import sys
+
+    man = read_manifest(path)
+    if man is not None and not man.get("complete", False):
+        have = len(chunk_files(path))
+        print(f"vbmsweep: warning: {path} is incomplete ({have} of {man.get('n_chunks', '?')} chunks); "
+              "re-run its experiment to finish it", file=sys.stderr)
 
 
 def now_iso() -> str:
