@@ -50,9 +50,55 @@ def _emit(out: dict, as_json: bool) -> None:
         print(f"{k:{width}s}{v}")
 
 
+def _writable_file(path: str | None, option: str) -> None:
+    """Refuse before any work an output file whose folder does not exist or cannot be written."""
+    if not path:
+        return
+    import os
+
+    folder = Path(path).resolve().parent
+    if not folder.is_dir():
+        raise CliError(f"{option} {path}: the folder {folder} does not exist; create it first")
+    if not os.access(folder, os.W_OK):
+        raise CliError(f"{option} {path}: the folder {folder} is not writable")
+    if Path(path).is_dir():
+        raise CliError(f"{option} {path}: is a folder; give a file name")
+
+
+def _writable_dir(path: str | Path, option: str) -> None:
+    """Refuse before any work an output folder that is a file, sits under a file, or is not writable."""
+    import os
+
+    p = Path(path)
+    if str(path).strip() == "":
+        raise CliError(f"{option}: an empty path; give a folder (for example results/NAME)")
+    if p.exists() and not p.is_dir():
+        raise CliError(f"{option} {path}: is a file, not a folder; choose another path")
+    parent = p
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir():
+        raise CliError(f"{option} {path}: {parent} is a file, so the folder cannot be created; choose another path")
+    if not os.access(parent, os.W_OK):
+        raise CliError(f"{option} {path}: {parent} is not writable")
+
+
+def _devices(n: int | None, option: str = "--devices") -> int | None:
+    import os
+
+    if n is None:
+        return None
+    cores = os.cpu_count() or 1
+    if not 1 <= n <= cores:
+        raise CliError(f"{option} = {n} must be an integer in [1, {cores}] (this machine's cores)")
+    return n
+
+
 def cmd_simulate(args) -> int:
     from . import use_cpu_devices
 
+    _writable_file(args.plot, "--plot")
+    _writable_file(args.csv, "--csv")
     use_cpu_devices(1)
     from .integrate import simulate_trajectory
 
@@ -91,6 +137,10 @@ def cmd_bench(args) -> int:
 
     if args.runs < 1:
         raise CliError(f"--runs must be an integer >= 1, got {args.runs}")
+    if args.chunk_size < 1:
+        raise CliError(f"--chunk-size must be an integer >= 1, got {args.chunk_size}")
+    if args.repeat < 1:
+        raise CliError(f"--repeat must be an integer >= 1, got {args.repeat}")
     for name in ("horizon_s", "ts_s"):
         validate_value(name, getattr(args, name))
     rng = np.random.default_rng(args.seed)
@@ -208,14 +258,22 @@ def cmd_run(args) -> int:
         exp = load(path, output=args.out)
     except ConfigError as exc:
         raise CliError(str(exc)) from None
+    _writable_dir(exp.output, "--out" if args.out is not None else "output")
+    _devices(args.devices)
     executor = None
     if args.scheduler is not None or args.workers is not None:
         if args.workers is not None and args.workers < 1:
             raise CliError(f"--workers must be an integer >= 1, got {args.workers}")
         if args.scheduler and not args.scheduler.startswith(("tcp://", "tls://", "inproc://", "ucx://")):
             raise CliError(f"--scheduler expects an address like tcp://HOST:PORT, got {args.scheduler!r}")
-        from .distributed import dask_executor
+        from .distributed import check_scheduler, dask_executor
 
+        if args.scheduler:
+            try:
+                check_scheduler(args.scheduler)
+            except OSError as exc:
+                raise CliError(f"--scheduler {args.scheduler}: cannot reach a Dask scheduler there ({exc}); "
+                               "start one with 'dask scheduler' or check the address") from None
         executor = dask_executor(scheduler=args.scheduler, n_workers=args.workers)
     else:
         use_cpu_devices(args.devices)
@@ -423,6 +481,10 @@ def cmd_refine(args) -> int:
     use_cpu_devices(args.devices)
     try:
         exp = load(args.experiment)
+    except ConfigError as exc:
+        raise CliError(str(exc)) from None
+    _writable_dir(args.out or f"{exp.output}-critical", "--out")
+    try:
         out = refine_experiment(exp, out=args.out, tol_v=args.tol_v, th=_thresholds(args), criterion=args.criterion)
     except (ConfigError, ValueError) as exc:
         raise CliError(str(exc)) from None
@@ -617,12 +679,38 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     ap = build_parser()
     args = ap.parse_args(argv)
+    if getattr(args, "devices", None) is not None:
+        try:
+            _devices(args.devices)
+        except CliError as exc:
+            print(f"vbmsweep {args.command}: error: {exc}", file=sys.stderr)
+            return 2
     try:
         return args.func(args)
     except (CliError, ParameterError) as exc:
         print(f"vbmsweep {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print(f"vbmsweep {args.command}: interrupted; re-run to resume (finished chunks are kept)", file=sys.stderr)
+        return 130
+    except OSError as exc:  # the environment: a full disk, a read-only filesystem, a vanished folder
+        where = f"{exc.filename}: " if getattr(exc, "filename", None) else ""
+        print(f"vbmsweep {args.command}: error: {where}{exc.strerror or exc}", file=sys.stderr)
+        return 1
+
+
+def console() -> None:
+    """The ``vbmsweep`` command: :func:`main`, and after Ctrl-C an immediate exit (130) once the
+    message is out, since tearing down the interpreter under a running XLA computation can crash."""
+    import os
+
+    rc = main()
+    if rc == 130:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(130)
+    sys.exit(rc)
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    console()

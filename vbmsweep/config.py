@@ -273,9 +273,12 @@ def parse(text: str, source: str = "<string>", output: str | Path | None = None)
         raise ConfigError(f"the design has {n_runs} runs; at most {MAX_RUNS} per experiment")
     _check_memory(chunk_size)
     _check_rows(design, chunk_size)
-    out = Path(output) if output is not None else Path(doc.get("output", f"results/{name}"))
     if "output" in doc and not isinstance(doc["output"], str):
         raise ConfigError("output: expected a path string")
+    if "output" in doc and not doc["output"].strip():
+        raise ConfigError('output: an empty path would write into the current folder; give a folder such as '
+                          f'"results/{name}", or leave the key out')
+    out = Path(output) if output is not None else Path(doc.get("output", f"results/{name}"))
     return Experiment(name=name, description=description, text=text, sha256=hashlib.sha256(text.encode()).hexdigest(),
                       seed=seed, method=method, dtype=dtype, substeps=substeps, use_observer=uo,
                       chunk_size=chunk_size, output=out,
@@ -322,8 +325,10 @@ def load(path: str | Path, output: str | Path | None = None) -> Experiment:
     """Read and validate an experiment file."""
     p = Path(path)
     try:
-        text = p.read_text()
+        text = p.read_bytes().decode("utf-8")
     except OSError as exc:
         raise ConfigError(f"cannot read experiment file {str(p)!r}: {exc.strerror}") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"{str(p)!r} is not a UTF-8 text file: an experiment is a TOML file") from None
     return parse(text, str(p), output)
 

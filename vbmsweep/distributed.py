@@ -25,6 +25,18 @@ def run_chunk_task(text: str, output: str, index: int, meta: dict, devices_per_w
     return index
 
 
+def check_scheduler(address: str, timeout_s: float = 10.0) -> None:
+    """Raise OSError unless a Dask scheduler answers at ``address`` within ``timeout_s``."""
+    try:
+        from dask.distributed import Client
+    except ImportError as exc:  # pragma: no cover - depends on the optional extra
+        raise ImportError("Dask backend needs the 'dask' extra: pip install 'vbmsweep[dask]'") from exc
+    try:
+        Client(address, timeout=timeout_s).close()
+    except (OSError, TimeoutError) as exc:
+        raise OSError(str(exc).splitlines()[0] if str(exc) else type(exc).__name__) from None
+
+
 def dask_executor(scheduler: str | None = None, n_workers: int | None = None, devices_per_worker: int = 1):
     """An executor for :func:`vbmsweep.runner.run_experiment` that runs chunks as Dask tasks, on
     the cluster at ``scheduler`` or on a local cluster of ``n_workers`` processes."""

@@ -243,6 +243,10 @@ def _validate_array(name: str, arr: np.ndarray) -> None:
         validate_value(name, float(a[~ok][0]))  # raises with the offending value
 
 
+MAX_PERIODS = 2**31 - 2
+"""Most control periods in one run: the loop's step counter is an int32."""
+
+
 def check_consistency(values: dict[str, Any]) -> None:
     """Cross-parameter checks on a dict of (possibly array) values; raises ParameterError."""
     v = {k: np.asarray(x, dtype=float) for k, x in values.items()}
@@ -280,6 +284,11 @@ def check_consistency(values: dict[str, Any]) -> None:
         raise ParameterError("parameter 'ramp_end_s' must be > ramp_start_s")
     if np.any(v["ts_s"] > v["horizon_s"]):
         raise ParameterError("parameter 'ts_s' must be in (0, horizon_s]")
+    periods = np.round(v["horizon_s"] / v["ts_s"])
+    if np.any(periods > MAX_PERIODS):
+        raise ParameterError(
+            f"parameters 'horizon_s' / 'ts_s' must give at most {MAX_PERIODS} control periods (int32 step counter); "
+            f"got {float(np.max(periods)):.3g}: raise ts_s or shorten horizon_s")
 
 
 def defaults() -> dict[str, float]:

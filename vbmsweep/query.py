@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from .store import chunk_files
+from .store import chunk_files, warn_if_incomplete
 
 READ_STATEMENTS = ("SELECT", "EXPLAIN")
 
@@ -31,6 +31,7 @@ def connect(dataset: str | Path):
     files = [str(f.resolve()) for f in chunk_files(dataset)]
     if not files:
         raise FileNotFoundError(f"no chunk files under {str(dataset)!r}")
+    warn_if_incomplete(dataset)
     listing = ", ".join(_quote(f) for f in files)
     con = duckdb.connect(config={"autoinstall_known_extensions": False, "autoload_known_extensions": False})
     con.execute(f"SET allowed_paths = [{listing}]")

@@ -141,9 +141,15 @@ def prepare_output(exp: Experiment, force: bool = False) -> Path:
                            "rerun with --force to replace it, or choose another --out")
         store.clear(out)
     elif man is None and store.chunk_files(out):
-        if not force:
-            raise RunError(f"{out} holds chunk files without a manifest; rerun with --force or choose another --out")
-        store.clear(out)
+        # a lost or damaged manifest: the chunks say whose they are (each is verified before reuse)
+        owners = {store.chunk_sha256(p) for p in store.chunk_files(out)} - {None}
+        if owners != {exp.sha256}:
+            if not force:
+                raise RunError(f"{out} holds chunk files of another experiment and no readable manifest; rerun "
+                               "with --force to replace them, or choose another --out")
+            store.clear(out)
+        else:
+            print(f"vbmsweep: {out}: manifest missing or damaged; rebuilt from the chunks' metadata", file=sys.stderr)
     store.remove_stale_temporaries(out)
     return out
 

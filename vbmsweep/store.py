@@ -71,10 +71,27 @@ def _atomic_write_bytes(path: Path, data: bytes) -> None:
 
 
 def read_manifest(path: str | Path) -> dict | None:
+    """The manifest, or None when it is missing or damaged (not JSON, not an object): the chunks'
+    own metadata then say which experiment they belong to."""
     p = Path(path) / MANIFEST
     if not p.exists():
         return None
-    return json.loads(p.read_text())
+    try:
+        man = json.loads(p.read_text())
+    except (ValueError, UnicodeDecodeError):
+        return None
+    return man if isinstance(man, dict) else None
+
+
+def chunk_sha256(path: Path) -> str | None:
+    """The experiment sha256 a chunk file's metadata carries (None if unreadable)."""
+    import pyarrow.parquet as pq
+
+    try:
+        kv = pq.read_metadata(path).metadata or {}
+    except Exception:
+        return None
+    return kv.get((META_PREFIX + "experiment_sha256").encode(), b"").decode() or None
 
 
 def write_manifest(path: str | Path, manifest: dict) -> None:

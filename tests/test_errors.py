@@ -1,0 +1,104 @@
+"""Bad input and a hostile environment through the installed CLI (subprocess): each case exits
+with its code, prints a single line on stderr, no traceback, and writes or loses nothing."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+EXE = str(Path(sys.executable).with_name("vbmsweep"))
+OK = 'name = "c"\nhorizon_s = 30.0\nchunk_size = 2\n[design.axes]\nu_switch_v = [10.0, 14.0, 12.0]\n'
+
+
+def _tree(root: Path):
+    return sorted((str(p.relative_to(root)), p.stat().st_size) for p in root.rglob("*") if p.is_file())
+
+
+def _cli(args, cwd, timeout=300):
+    return subprocess.run([EXE, *args], cwd=cwd, capture_output=True, text=True, timeout=timeout,
+                          env={**os.environ, "JAX_PLATFORMS": "cpu"})
+
+
+def _one_line(r, code):
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == code, (r.returncode, r.stderr)
+    assert len(lines) == 1 and "Traceback" not in r.stderr, r.stderr
+    return lines[0]
+
+
+CASES = [
+    (["run", "ok.toml", "--out", "afile"], 2, "is a file"),
+    (["run", "ok.toml", "--out", "afile/sub"], 2, "afile is a file"),
+    (["run", "bin.toml"], 2, "not a UTF-8 text file"),
+    (["run", "ok.toml", "--out", "d", "--devices", "0"], 2, "--devices = 0"),
+    (["run", "ok.toml", "--out", "d", "--devices", "-1"], 2, "--devices = -1"),
+    (["run", "ok.toml", "--out", "d", "--devices", "4096"], 2, "--devices = 4096"),
+    (["simulate", "--set", "ts_s=1e-9"], 2, "at most 2147483646 control periods"),
+    (["simulate", "--plot", "nowhere/x.png"], 2, "does not exist"),
+    (["simulate", "--csv", "nowhere/x.csv"], 2, "does not exist"),
+    (["bench", "--chunk-size", "0"], 2, "--chunk-size"),
+    (["query", "data", ""], 2, "the SQL is empty"),
+    (["query", "data", "SELECT 1", "--max-rows", "-1"], 2, "--max-rows"),
+    (["refine", "ok.toml", "--out", "afile"], 2, "is a file"),
+    (["simulate", "--set", "motor_r_ohm=2"], 2, "0.9869] ohm"),
+    (["run", "empty_out.toml"], 2, "an empty path"),
+]
+
+
+@pytest.fixture(scope="module")
+def workdir(tmp_path_factory):
+    d = tmp_path_factory.mktemp("errors")
+    (d / "ok.toml").write_text(OK)
+    (d / "bin.toml").write_bytes(b"\x00\x01\x02\xff")
+    (d / "afile").write_text("x")
+    (d / "empty_out.toml").write_text(OK.replace('name = "c"', 'name = "c"\noutput = ""'))
+    assert _cli(["run", "ok.toml", "--out", "data", "--no-progress", "--no-figure"], d).returncode == 0
+    return d
+
+
+@pytest.mark.parametrize("args, code, text", CASES, ids=[" ".join(c[0][:3]) for c in CASES])
+def test_one_line_errors(workdir, args, code, text):
+    before = _tree(workdir)
+    line = _one_line(_cli(args, workdir), code)
+    assert text in line
+    assert _tree(workdir) == before  # nothing written, nothing lost
+
+
+def test_unreachable_scheduler_is_refused_before_anything_is_written(workdir):
+    r = _cli(["run", "ok.toml", "--out", "sched", "--scheduler", "tcp://127.0.0.1:9", "--no-progress"], workdir)
+    assert "cannot reach a Dask scheduler" in _one_line(r, 2)
+    assert not (workdir / "sched" / "manifest.json").exists()
+
+
+@pytest.mark.parametrize("damage", [b"{\"experiment\": ", b"[1, 2, 3]", b""])
+def test_a_damaged_or_lost_manifest_is_rebuilt_from_the_chunks(workdir, damage):
+    import vbmsweep
+
+    out = workdir / "data"
+    rows = vbmsweep.load(out)
+    (out / "manifest.json").write_bytes(damage)
+    r = _cli(["run", "ok.toml", "--out", "data", "--no-progress", "--no-figure"], workdir)
+    assert r.returncode == 0 and "rebuilt from the chunks" in r.stderr and "Traceback" not in r.stderr
+    assert vbmsweep.load(out).equals(rows)
+
+
+def test_ctrl_c_exits_130_with_one_line(tmp_path):
+    (tmp_path / "slow.toml").write_text(OK.replace("horizon_s = 30.0", "horizon_s = 36000.0")
+                                        .replace("[10.0, 14.0, 12.0]", "[10.0, 14.0, 12.0, 11.0, 13.0, 9.0]"))
+    p = subprocess.Popen([EXE, "run", "slow.toml", "--out", "d", "--no-progress", "--no-figure"], cwd=tmp_path,
+                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                         env={**os.environ, "JAX_PLATFORMS": "cpu"})
+    for _ in range(600):  # interrupt once the run holds its lock, i.e. is simulating
+        if (tmp_path / "d" / ".lock").exists() and (tmp_path / "d" / ".lock").read_text().strip():
+            break
+        time.sleep(0.1)
+    time.sleep(1.0)
+    p.send_signal(signal.SIGINT)
+    err = p.communicate(timeout=300)[1]
+    assert p.returncode == 130 and "Traceback" not in err
+    assert err.strip().splitlines()[-1].endswith("interrupted; re-run to resume (finished chunks are kept)")
+    assert not list((tmp_path / "d").glob("chunk-*.tmp*"))
