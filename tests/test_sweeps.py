@@ -363,3 +363,14 @@ def test_a_second_writer_is_refused_with_the_holders_pid(tmp_path):
             first.kill()
     df = vbmsweep.load(out)
     assert list(df["run_id"]) == list(range(32)) and store.read_manifest(out)["complete"]
+
+
+def test_comments_and_formatting_do_not_change_the_experiment(tmp_path):
+    out, exp = _run(SMALL, tmp_path / "a")
+    stamps = {p.name: p.stat().st_mtime_ns for p in store.chunk_files(out)}
+    edited = "# a new comment\n" + SMALL.replace("seed = 7", "seed   =   7   # same value")
+    again = parse(edited, output=out)
+    assert again.sha256 == exp.sha256
+    run_experiment(again, progress=False)  # nothing to recompute
+    assert {p.name: p.stat().st_mtime_ns for p in store.chunk_files(out)} == stamps
+    assert parse(SMALL.replace("seed = 7", "seed = 8")).sha256 != exp.sha256

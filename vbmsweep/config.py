@@ -155,6 +155,14 @@ def _axis(name: str, spec: Any, kind: str) -> Axis:
     return Axis(name, dist=dist, low=lo, high=hi)
 
 
+def canonical_sha256(doc: dict) -> str:
+    """An experiment's identity: the sha256 of its parsed content in canonical JSON (sorted keys),
+    so comments, key order and formatting do not change it, while any value does."""
+    import json
+
+    return hashlib.sha256(json.dumps(doc, sort_keys=True, separators=(",", ":"), default=str).encode()).hexdigest()
+
+
 def parse(text: str, source: str = "<string>", output: str | Path | None = None) -> Experiment:
     """Validate an experiment's TOML text; raises :class:`ConfigError`."""
     try:
@@ -279,7 +287,7 @@ def parse(text: str, source: str = "<string>", output: str | Path | None = None)
         raise ConfigError('output: an empty path would write into the current folder; give a folder such as '
                           f'"results/{name}", or leave the key out')
     out = Path(output) if output is not None else Path(doc.get("output", f"results/{name}"))
-    return Experiment(name=name, description=description, text=text, sha256=hashlib.sha256(text.encode()).hexdigest(),
+    return Experiment(name=name, description=description, text=text, sha256=canonical_sha256(doc),
                       seed=seed, method=method, dtype=dtype, substeps=substeps, use_observer=uo,
                       chunk_size=chunk_size, output=out,
                       controller=controller, design=design)
