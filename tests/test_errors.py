@@ -46,6 +46,7 @@ CASES = [
     (["refine", "ok.toml", "--out", "afile"], 2, "is a file"),
     (["simulate", "--set", "motor_r_ohm=2"], 2, "0.9869] ohm"),
     (["run", "empty_out.toml"], 2, "an empty path"),
+    (["run", "shadow.toml"], 2, "also set in [base]"),
 ]
 
 
@@ -55,6 +56,7 @@ def workdir(tmp_path_factory):
     (d / "ok.toml").write_text(OK)
     (d / "bin.toml").write_bytes(b"\x00\x01\x02\xff")
     (d / "afile").write_text("x")
+    (d / "shadow.toml").write_text(OK + "[base]\nu_switch_v = 11.0\n")
     (d / "empty_out.toml").write_text(OK.replace('name = "c"', 'name = "c"\noutput = ""'))
     assert _cli(["run", "ok.toml", "--out", "data", "--no-progress", "--no-figure"], d).returncode == 0
     return d
@@ -83,6 +85,7 @@ def test_a_damaged_or_lost_manifest_is_rebuilt_from_the_chunks(workdir, damage):
     (out / "manifest.json").write_bytes(damage)
     r = _cli(["run", "ok.toml", "--out", "data", "--no-progress", "--no-figure"], workdir)
     assert r.returncode == 0 and "rebuilt from the chunks" in r.stderr and "Traceback" not in r.stderr
+    assert "(3 runs: 0 computed" in r.stdout and "3 already on disk" in r.stdout  # a resume says what it did
     assert vbmsweep.load(out).equals(rows)
 
 

@@ -374,3 +374,31 @@ def test_comments_and_formatting_do_not_change_the_experiment(tmp_path):
     run_experiment(again, progress=False)  # nothing to recompute
     assert {p.name: p.stat().st_mtime_ns for p in store.chunk_files(out)} == stamps
     assert parse(SMALL.replace("seed = 7", "seed = 8")).sha256 != exp.sha256
+
+
+def test_grids_are_indexed_by_arithmetic_never_materialised():
+    from vbmsweep import design as dz
+
+    big = ('name = "big"\nhorizon_s = 60.0\n[design.axes]\nu_switch_v = { linspace = [1.0, 14.0, 10000] }\n'
+           'e0_m = { linspace = [-2.0, 2.0, 1000] }\n')
+    exp = parse(big)  # 10^7 runs: sized from the axis lengths, checked at the grid's corners
+    assert len(exp) == 10_000_000 and exp.design._points is None
+    rows = exp.design.rows(9_999_998, 10_000_000)
+    assert list(rows["u_switch_v"]) == [14.0, 14.0] and list(rows["e0_m"]) == pytest.approx([2.0 - 4.0 / 999, 2.0])
+    with pytest.raises(ConfigError, match="at most 100000000 per experiment"):
+        parse(big.replace("10000]", "1000000]").replace("1000]", "1000000]"))
+    # the decoded points equal itertools.product's, for grids and unions of grids
+    for name in ("paper-fig9", "energy-vs-pid", "disturbances", "uncertainty"):
+        d = parse((REPO / "experiments" / f"{name}.toml").read_text()).design
+        ref = dz._points(d)
+        assert set(ref) == set(d.points)
+        assert all(np.array_equal(np.asarray(ref[k], float), d.points[k], equal_nan=True) for k in ref), name
+
+
+def test_a_bad_combination_is_found_at_the_grid_corners():
+    # z_ref = 5 m with e0 = 10 m starts above the surface; only that corner is bad
+    text = ('name = "c"\nhorizon_s = 60.0\n[design.axes]\nz_ref_m = { linspace = [5.0, 50.0, 400] }\n'
+            'e0_m = { linspace = [-3.0, 10.0, 300] }\n')
+    with pytest.raises(ConfigError, match="corner of the grid.*e0_m"):
+        parse(text)
+    parse(text.replace("10.0, 300", "4.0, 300"))

@@ -278,12 +278,18 @@ def cmd_run(args) -> int:
     else:
         use_cpu_devices(args.devices)
     t0 = time.perf_counter()
+    wall0 = time.time()
     try:
         out = run_experiment(exp, force=args.force, progress=not args.no_progress, executor=executor)
     except RunError as exc:
         raise CliError(str(exc)) from None
     dt = time.perf_counter() - t0
-    print(f"dataset: {out} ({len(exp)} runs, {dt:.1f} s)")
+    from . import store
+
+    fresh = [p for p in store.chunk_files(out) if p.stat().st_mtime >= wall0 - 1e-3]
+    computed = sum(min(exp.chunk_size, len(exp) - int(p.name[6:12]) * exp.chunk_size) for p in fresh)
+    kept = "" if computed == len(exp) else f", {len(exp) - computed} already on disk"
+    print(f"dataset: {out} ({len(exp)} runs: {computed} computed in {dt:.1f} s{kept})")
     if not args.no_figure:
         from .maps import overview_figure
 

@@ -263,6 +263,12 @@ def parse(text: str, source: str = "<string>", output: str | Path | None = None)
             vals[k] = _param_value(f"scenarios[{i}].{k}", k, v)
         scenarios.append(Scenario(sname, vals))
 
+    base_table = set(_table("base", doc.get("base", {})))
+    shadowed = set() if blocks else {a.name for a in axes} & base_table
+    if shadowed:  # (a union of grids uses [base] for the blocks that lack an axis: no clash there)
+        k = sorted(shadowed)[0]
+        raise ConfigError(f"design.axes.{k}: also set in [base], where the axis would silently override it; "
+                          "set it in one place")
     overlap = {a.name for a in axes} & (set().union(*(s.values for s in scenarios)) | set(rel))
     if overlap:
         raise ConfigError(f"design.axes.{sorted(overlap)[0]}: also set by a scenario or monte_carlo; set it in one place")
@@ -307,8 +313,37 @@ def _check_memory(chunk_size: int) -> None:
                           f"[1, {limit // BYTES_PER_RUN_IN_FLIGHT}] on this machine (a quarter of its memory)")
 
 
+def _check_grid_corners(design: Design) -> bool:
+    """The cross-parameter checks of a grid (or union of grids) without Monte Carlo, in O(2^axes):
+    every constraint of :func:`check_consistency` is multilinear in each parameter, so it holds on
+    a box of axis values iff it holds at the box's corners, which are grid points themselves.
+    Returns False where this does not apply (sampled designs, Monte Carlo, too many axes)."""
+    import itertools
+
+    if design.mc_relative_std or design._points is not None:
+        return False
+    grids = design._grids or ((),)
+    if any(len(g) > 16 for g in grids):
+        return False
+    for bi, g in enumerate(grids):
+        ends = [(min(a.values), max(a.values)) for a in g]
+        corners = np.array(list(itertools.product(*ends)), dtype=float).reshape(-1, len(g)) if g else np.zeros((1, 0))
+        for sc in design.scenarios:
+            vals = {**design.base, **sc.values}
+            vals.update({a.name: corners[:, j] for j, a in enumerate(g)})
+            try:
+                check_consistency(vals)
+            except ParameterError as exc:
+                where = f"design.blocks[{bi}]" if design.blocks else "design"
+                raise ConfigError(f"{where} (scenario {sc.name!r}, a corner of the grid): {exc}") from None
+    return True
+
+
 def _check_rows(design: Design, chunk_size: int) -> None:
-    """Cross-parameter checks (battery, start depth, stops, ts <= horizon) on every run."""
+    """Cross-parameter checks (battery, start depth, stops, ts <= horizon) on every run: at the
+    corners of a grid, else run by run in chunks."""
+    if _check_grid_corners(design):
+        return
     n = len(design)
     step = max(chunk_size, 65536)
     for start in range(0, n, step):

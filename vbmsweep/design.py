@@ -53,15 +53,63 @@ class Design:
     blocks: tuple[tuple[Axis, ...], ...] = ()  # a union of grids (each block's product, stacked)
 
     def __post_init__(self):
-        object.__setattr__(self, "_points", _points(self))
+        # grids (and unions of grids) are indexed by arithmetic and never materialised; only the
+        # sampled designs (random, LHS, Sobol: n points asked for) hold their points
+        lazy = self.kind == "grid" or bool(self.blocks)
+        object.__setattr__(self, "_points", None if lazy else _points(self))
+
+    @property
+    def _grids(self) -> tuple[tuple[Axis, ...], ...]:
+        return self.blocks if self.blocks else ((self.axes,) if self.axes else ())
 
     @property
     def points(self) -> dict[str, np.ndarray]:
-        return self._points  # type: ignore[attr-defined]
+        """Every design point (materialised: for small designs and tests; use :meth:`point_values`)."""
+        return self.point_values(np.arange(self.n_points, dtype=np.int64)) if self._points is None else self._points
 
     @property
     def n_points(self) -> int:
-        return len(next(iter(self.points.values()))) if self.points else 1
+        if self._points is not None:
+            return len(next(iter(self._points.values()))) if self._points else 1
+        sizes = [int(np.prod([len(a.values) for a in g], dtype=object)) for g in self._grids]
+        return sum(sizes) if sizes else 1
+
+    def point_values(self, point) -> dict[str, np.ndarray]:
+        """Parameter values of the design points ``point`` (an index array): a grid point is decoded
+        from its index (first axis slowest, as ``itertools.product``); a union of grids is offset
+        by block."""
+        point = np.asarray(point, dtype=np.int64)
+        if self._points is not None:
+            return {k: v[point] for k, v in self._points.items()}
+        grids = self._grids
+        if not grids:
+            return {}
+        sizes = np.array([int(np.prod([len(a.values) for a in g])) for g in grids], dtype=np.int64)
+        starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+        block = np.searchsorted(np.cumsum(sizes), point, side="right")
+        names = sorted({a.name for g in grids for a in g})
+        out = {k: np.full(len(point), float(self.base.get(k, np.nan))) for k in names}
+        for b, g in enumerate(grids):
+            sel = block == b
+            if not np.any(sel):
+                continue
+            rem = point[sel] - starts[b]
+            for a in reversed(g):
+                vals = np.asarray(a.values, dtype=float)
+                out[a.name][sel] = vals[rem % len(vals)]
+                rem = rem // len(vals)
+        return out
+
+    def axis_values(self, name: str) -> np.ndarray:
+        """The distinct values ``name`` takes over the design points (empty if no axis sets it)."""
+        if self._points is not None:
+            return np.unique(self._points[name]) if name in self._points else np.zeros(0)
+        vals = []
+        for g in self._grids:
+            hit = [a for a in g if a.name == name]
+            vals += list(hit[0].values) if hit else ([float(self.base[name])] if any(
+                a.name == name for gg in self._grids for a in gg) and name in self.base else [])
+        return np.unique(np.asarray(vals, dtype=float))
 
     def __len__(self) -> int:
         return self.n_points * len(self.scenarios) * self.replicates
@@ -69,7 +117,8 @@ class Design:
     def varying_names(self) -> set[str]:
         """Parameters that take more than one value over the whole design."""
         names = {a.name for a in self.axes} | set(self.mc_relative_std)
-        names |= {k for k, v in self.points.items() if np.unique(v).size > 1}
+        point_names = {a.name for g in self._grids for a in g} if self._points is None else set(self._points)
+        names |= {k for k in point_names if self.axis_values(k).size > 1}
         keys = set().union(*(s.values for s in self.scenarios))
         for k in keys:
             vals = {s.values.get(k, self.base.get(k)) for s in self.scenarios}
@@ -90,8 +139,7 @@ class Design:
         rep = ids % r_count
         cols: dict[str, Any] = {"run_id": ids, "point": point, "replicate": rep,
                                 "scenario": np.array([self.scenarios[j].name for j in scen], dtype=object)}
-        for k, v in self.points.items():
-            cols[k] = v[point]
+        cols.update(self.point_values(point))
         keys = sorted(set().union(*(s.values for s in self.scenarios)))
         for k in keys:
             per = np.array([s.values.get(k, self.base.get(k, np.nan)) for s in self.scenarios], dtype=float)

@@ -37,7 +37,7 @@ def _any_nonzero(exp: Experiment, *names: str) -> bool:
     """Whether any of ``names`` is non-zero anywhere in the design (base, scenarios, points)."""
     d = exp.design
     for k in names:
-        vals = [d.base.get(k, 0.0)] + [s.values.get(k, 0.0) for s in d.scenarios] + list(d.points.get(k, []))
+        vals = [d.base.get(k, 0.0)] + [s.values.get(k, 0.0) for s in d.scenarios] + list(d.axis_values(k))
         if any(float(v) != 0 for v in vals):
             return True
     return False
