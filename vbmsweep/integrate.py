@@ -170,8 +170,7 @@ def _n_run(p: RunParams):
 
 def _account(c: _Carry, k, f_net_k, p: RunParams):
     """Fold period k-1 (from x_prev to x under u_prev) and sample k-1 into the metrics:
-    ``(m, alpha_event, |E|, cycle_events)`` for the events at sample k-1.  ``f_net_k``: the true
-    F_net at t_k."""
+    ``(m, cycle_events)`` with the events at sample k-1.  ``f_net_k``: the true F_net at t_k."""
     _, horizon = _n_run(p)
     t_next = k.astype(p.K2.dtype) * p.ts_s
     e_sample = p.z_ref_m - c.x_prev.z_m
@@ -184,20 +183,20 @@ def _account(c: _Carry, k, f_net_k, p: RunParams):
     power = jnp.where(c.u_prev != 0, mx.motor_power_w(c.u_prev, z_mid, c.released_prev, p), 0.0)
     df = c.x.f_vbm_n - c.x_prev.f_vbm_n  # p dV = rho g Z dF / (rho g) = Z dF
     work_out, work_in = z_mid * jnp.maximum(df, 0.0), z_mid * jnp.maximum(-df, 0.0)
-    m, event = mx.update(
-        c.m, live=c.live_prev, ts_s=p.ts_s, u_prev_v=c.u_prev2, u_v=c.u_prev, e_sample_m=e_sample, a_m=p.a_m,
+    m = mx.update(
+        c.m, live=c.live_prev, ts_s=p.ts_s, u_prev_v=c.u_prev2, u_v=c.u_prev,
         e_next_m=e_next, t_next_s=t_next, in_cycle_window=t_next >= 0.75 * horizon - 1e-9 * horizon,
         diverged_now=diverged_now, power_w=power, work_out_j=work_out, work_in_j=work_in,
         eta=mx.drive_efficiency(p), brake_release_j=p.brake_release_j,
     )
     cy, cev = mx.track_cycle(m.cy, live=c.live_prev, e_m=e_sample, f_net_n=c.f_net_prev, f_net_next_n=f_net_k,
                              u_before_v=c.u_prev2, u_v=c.u_prev, a_m=p.a_m, ts_s=p.ts_s, z_next_m=c.x.z_m)
-    return m._replace(cy=cy), event, jnp.abs(e_sample), cev
+    return m._replace(cy=cy), cev
 
 
 def _period(c: _Carry, k, p: RunParams, setup, cfg: SimConfig):
     """Iteration k of one run: account period k-1, then decide U at t_k and advance to t_{k+1}.
-    Returns ``(carry', (alpha_event, |E|, cycle events) at sample k-1, record of sample k)``."""
+    Returns ``(carry', cycle events at sample k-1, record of sample k)``."""
     mats, obs_setup = setup
     dtype = p.K2.dtype
     n_run, _ = _n_run(p)
@@ -205,7 +204,7 @@ def _period(c: _Carry, k, p: RunParams, setup, cfg: SimConfig):
     t = k.astype(dtype) * p.ts_s
     fd = f_dist_n(t, p, cfg.terms)
     f_net = net_force_n(x, fd, p)
-    m, event, abs_e, cev = _account(c, k, f_net, p)
+    m, cev = _account(c, k, f_net, p)
     y = obsv.measure_depth_m(x.z_m, k, p, cfg.noise, cfg.quant) if (cfg.noise or cfg.quant) else x.z_m
     e = p.z_ref_m - x.z_m
     e_seen = p.z_ref_m - y  # the controller's E comes from the depth sensor
@@ -235,16 +234,16 @@ def _period(c: _Carry, k, p: RunParams, setup, cfg: SimConfig):
         released_prev=released, live_prev=live, f_net_prev=f_net, m=m, pred=jax.tree.map(keep, pred_next, c.pred),
     )
     out = Trajectory(t, x.z_m, x.v_mps, x.f_vbm_n, fd, f_net, u, e, y, fd_seen, f_net_seen) if cfg.record else None
-    return nxt, (event, abs_e, cev), out
+    return nxt, cev, out
 
 
 def _finalize(c: _Carry, p: RunParams, cfg: SimConfig):
-    """Account the last period (alpha event excluded: it is recorded by the caller), then name
+    """Account the last period (its sample events are recorded by the caller), then name
     the metrics."""
     n_run, horizon = _n_run(p)
     k_end = jnp.asarray(cfg.n_periods, dtype=jnp.int32)
     t_end = k_end.astype(p.K2.dtype) * p.ts_s
-    m, event, abs_e, cev = _account(c, k_end, net_force_n(c.x, f_dist_n(t_end, p, cfg.terms), p), p)
+    m, cev = _account(c, k_end, net_force_n(c.x, f_dist_n(t_end, p, cfg.terms), p), p)
     final_e = p.z_ref_m - c.x.z_m
     last = None
     if cfg.record:
@@ -252,7 +251,7 @@ def _finalize(c: _Carry, p: RunParams, cfg: SimConfig):
         fdf = f_dist_n(tf, p, cfg.terms)
         fnf = net_force_n(c.x, fdf, p)
         last = Trajectory(tf, c.x.z_m, c.x.v_mps, c.x.f_vbm_n, fdf, fnf, c.u_prev, final_e, c.x.z_m, fdf, fnf)
-    return m, (event, abs_e, cev), final_e, horizon, last
+    return m, cev, final_e, horizon, last
 
 
 _PLANT_FIELDS = ("ts_s", "A_m2", "K1", "K2", "kz_ku", "T2_s", "psi", "rho", "g", "obs_p1_rad_s", "obs_p2_rad_s",
@@ -263,8 +262,8 @@ def simulate_local(p: RunParams, cfg: SimConfig, axes: RunParams, n: int):
     """A batch of ``n`` runs on one device: ``lax.scan`` over periods of a ``vmap`` over runs.
 
     Leaves whose ``axes`` entry is 0 vary per run, the others are shared constants.  The time loop
-    runs at batch level so that the alpha buffer is written (``lax.cond``) only on steps where some
-    run of this batch has an alpha event.  Returns ``(metrics, trajectory_or_None)``."""
+    runs at batch level so that the event buffers (region-2 exits, turning points, band exits) are
+    written (``lax.cond``) only on steps where some run of this batch has an event.  Returns ``(metrics, trajectory_or_None)``."""
     global TRACE_COUNT
     TRACE_COUNT += 1
     mats_axes = 0 if any(getattr(axes, f) == 0 for f in _PLANT_FIELDS) else None
@@ -272,10 +271,8 @@ def simulate_local(p: RunParams, cfg: SimConfig, axes: RunParams, n: int):
     carry0 = jax.vmap(_init, in_axes=(axes, None), axis_size=n)(p, cfg)
     period = jax.vmap(_period, in_axes=(0, None, axes, mats_axes, None), axis_size=n)
 
-    def with_events(m, events):
-        event, abs_e, cev = events
-        return lax.cond(jnp.any(mx.any_event(event, cev)), lambda m: mx.record_events(m, event, abs_e, cev),
-                        lambda m: m, m)
+    def with_events(m, cev):
+        return lax.cond(jnp.any(mx.any_event(cev)), lambda m: mx.record_events(m, cev), lambda m: m, m)
 
     def body(carry, k):
         carry, events, out = period(carry, k, p, mats, cfg)

@@ -274,17 +274,15 @@ def finalize_cycle(cy: CycleCarry) -> dict[str, Any]:
     }
 
 
-def update(m: MetricsCarry, *, live, ts_s, u_prev_v, u_v, e_sample_m, a_m, e_next_m, t_next_s,
+def update(m: MetricsCarry, *, live, ts_s, u_prev_v, u_v, e_next_m, t_next_s,
            in_cycle_window, diverged_now, power_w, work_out_j, work_in_j, eta, brake_release_j) -> MetricsCarry:
     """Fold one control period into the accumulator (nothing changes where ``live`` is False).
 
-    ``e_sample_m`` is E at the period's sample instant (when U was decided), ``e_next_m`` E at its
-    end; ``diverged_now`` says the end state left the envelope; ``work_out_j``/``work_in_j`` the
-    period's hydraulic work each way, ``eta`` the drive efficiency.  Returns ``(m, alpha_event)``: the
-    alpha buffer is left to :func:`record_alpha`, which the integrator calls only on steps where
-    some run of the batch has an alpha event (writing it every step costs ~30 % of the loop)."""
+    ``e_next_m`` is E at the period's end; ``diverged_now`` says the end state left the envelope;
+    ``work_out_j``/``work_in_j`` the period's hydraulic work each way, ``eta`` the drive efficiency.
+    The per-sample events (the alpha buffer, the cycle points) are :func:`track_cycle`'s and
+    :func:`record_events`'s."""
     abs_next = jnp.abs(e_next_m)
-    alpha_event = live & (u_prev_v != 0) & (u_v == 0) & (jnp.abs(e_sample_m) > a_m)
     on = (u_v != 0)
     release = live & (u_prev_v == 0) & on
     regen = jnp.maximum(jnp.minimum(jnp.maximum(-power_w, 0.0) * ts_s, eta * work_in_j), 0.0)
@@ -306,21 +304,21 @@ def update(m: MetricsCarry, *, live, ts_s, u_prev_v, u_v, e_sample_m, a_m, e_nex
         hydraulic_work_out_j=m.hydraulic_work_out_j + jnp.where(live, work_out_j, 0.0),
         hydraulic_work_in_j=m.hydraulic_work_in_j + jnp.where(live, work_in_j, 0.0),
         cy=m.cy,
-    ), alpha_event
+    )
 
 
-def record_events(m: MetricsCarry, alpha_event, abs_e_m, cycle_events: CycleEvents) -> MetricsCarry:
-    """Fold one sample's rare events of a batch (alpha buffer, cycle points) into ``m``; the
-    integrator calls this only on samples where some run of the batch has an event (writing the
-    buffers every step costs ~30 % of the loop)."""
-    return m._replace(alpha=_scatter(m.alpha, m.n_alpha, alpha_event, abs_e_m),
-                      n_alpha=m.n_alpha + alpha_event.astype(jnp.int32),
-                      cy=record_cycle(m.cy, cycle_events))
+def record_events(m: MetricsCarry, ev: CycleEvents) -> MetricsCarry:
+    """Fold one sample's rare events of a batch into ``m``: |E| of a region-2 exit with |E| > a into
+    the ``alpha_errors_m`` buffer, and the cycle points.  The integrator calls this only on samples
+    where some run of the batch has an event (writing the buffers every step costs ~30 % of the loop)."""
+    return m._replace(alpha=_scatter(m.alpha, m.n_alpha, ev.alpha, jnp.abs(ev.e)),
+                      n_alpha=m.n_alpha + ev.alpha.astype(jnp.int32),
+                      cy=record_cycle(m.cy, ev))
 
 
-def any_event(alpha_event, cycle_events: CycleEvents):
+def any_event(ev: CycleEvents):
     """True where a sample has something for :func:`record_events`."""
-    return alpha_event | cycle_events.alpha | cycle_events.exc_end | cycle_events.exit
+    return ev.alpha | ev.exc_end | ev.exit
 
 
 def diverged(m: MetricsCarry):
