@@ -251,6 +251,40 @@ def _phase(t, z, fn, u, ts, k_in, k_out):
     )
 
 
+def _crossing_columns(row: dict, tag: str, ph: dict, force_measured: dict, force_bound: dict, adm: dict) -> None:
+    """Columns of one region-2 crossing (``tag`` "" for beta -> gamma1, "_eps" for delta -> eps1):
+    what the trajectory shows, and the eq. 93/94 (103/104) time per variant at the achieved rate
+    (crossing force at the measured point) and at the ends of the admissible eta interval (crossing
+    force of the bound)."""
+    row[f"t_cross{tag}_measured_s"] = ph["t_s"]
+    row[f"eta_cross{tag}_mean_n_per_s"] = ph["eta_mean"]
+    row[f"eta_cross{tag}_min_n_per_s"] = ph["eta_min"]
+    row[f"int_z_cross{tag}_m_s"] = ph["int_z"]
+    for var in bounds.VARIANTS:
+        row[f"t_cross{tag}_{var}_s"] = float(crossing_time_s(force_measured[var], ph["eta_mean"]))
+        row[f"t_cross{tag}_{var}_at_eta_min_s"] = float(crossing_time_s(force_bound[var], adm[var].eta_min))
+        row[f"t_cross{tag}_{var}_at_eta_max_s"] = float(crossing_time_s(force_bound[var], adm[var].eta_max))
+
+
+def _sliding_columns(row: dict, names: tuple, arrays: tuple, k1: int, k2: int, s_side: float, e_abs_start: float,
+                     v_away: float, b: float, p: Any) -> None:
+    """Columns of one sliding phase along F_net = +-b, gamma1 -> gamma2 (eqs. 45-55) or eps1 -> eps2
+    (eqs. 66-76): ``names`` = (phase, end point, equation of E at the end, equation of the time);
+    ``s_side`` folds F_net onto +b; the end point's E has the sign -s_side."""
+    phase, end, eq_e, eq_t = names
+    t, e, fn, u = arrays
+    f_slide = _slide_force(fn, s_side, k1, k2)
+    row[f"f_slide_{phase}_n"] = f_slide
+    row[f"e_{end}_measured_m"] = float(e[k2])
+    row[f"e_{end}_eq{eq_e}_m"] = -s_side * float(eq50_abs_e_gamma2_m(e_abs_start, v_away, b, p))
+    row[f"e_{end}_eq{eq_e}_fslide_m"] = -s_side * float(eq50_abs_e_gamma2_m(e_abs_start, v_away, f_slide, p))
+    row[f"t_slide_{phase}_measured_s"] = float(t[k2] - t[k1])
+    row[f"t_slide_{phase}_eq{eq_t}_s"] = float(sliding_time_s(v_away, b, p))
+    row[f"n_on_{phase}"] = float(np.count_nonzero(u[k1:k2] != 0))
+    row[f"delta_e_{phase}_measured_m"] = abs(float(e[k2])) - e_abs_start
+    row[f"delta_e_{phase}_eq50_m"] = float(bounds.delta_e_m(max(v_away, 0.0), b, p)) if v_away >= 0 else 0.0
+
+
 def _slide_force(fn, s_side, k1, k2):
     """Mean of s_side * F_net over the sliding samples [k1, k2] (eq. 45's b)."""
     if k1 is None or k2 is None or k2 < k1:
@@ -297,6 +331,7 @@ def audit_trajectory(traj: Any, p: Any) -> dict[str, float]:
     v = _arr(traj, "v_mps")
     u = _arr(traj, "u_v")
     fn = _arr(traj, "f_net_n")
+    traj_arrays = (t, e, fn, u)
     f = lambda name: float(np.asarray(getattr(p, name)))  # noqa: E731
     a, b, U, ts = f("a_m"), f("b_n"), f("u_switch_v"), f("ts_s")
     psi_rg = f("psi") * f("rho") * f("g")
@@ -349,15 +384,9 @@ def audit_trajectory(traj: Any, p: Any) -> dict[str, float]:
     if pts.gamma1 is None:
         return row
     ph = _phase(t, z, fn, u, ts, pts.beta, pts.gamma1)
-    row["t_cross_measured_s"] = ph["t_s"]
-    row["eta_cross_mean_n_per_s"] = ph["eta_mean"]
-    row["eta_cross_min_n_per_s"] = ph["eta_min"]
-    row["int_z_cross_m_s"] = ph["int_z"]
+    _crossing_columns(row, "", ph, cf, cf, adm)
     row["f_net_gamma1_n"] = float(fn[pts.gamma1])
     for var in bounds.VARIANTS:
-        row[f"t_cross_{var}_s"] = float(crossing_time_s(cf[var], ph["eta_mean"]))
-        row[f"t_cross_{var}_at_eta_min_s"] = float(crossing_time_s(cf[var], adm[var].eta_min))
-        row[f"t_cross_{var}_at_eta_max_s"] = float(crossing_time_s(cf[var], adm[var].eta_max))
         row[f"margin_eq95_{var}_v"] = float(bounds.upper_95_v(ph["eta_mean"], ea, b, a, p, var) - U)
     v_g1 = s * float(v[pts.gamma1])  # speed away from the target on the beta side (V > 0 for s = +1)
     row["v_gamma1_measured_mps"] = v_g1
@@ -367,16 +396,8 @@ def audit_trajectory(traj: Any, p: Any) -> dict[str, float]:
     if pts.gamma2 is None:
         return row
     eg2 = abs(float(e[pts.gamma2]))
-    f_slide = _slide_force(fn, s, pts.gamma1, pts.gamma2)  # beta side: F' = s F_net = +b
-    row["f_slide_gamma_n"] = f_slide
-    row["e_gamma2_measured_m"] = float(e[pts.gamma2])
-    row["e_gamma2_eq50_m"] = -s * float(eq50_abs_e_gamma2_m(eg1, v_g1, b, p))
-    row["e_gamma2_eq50_fslide_m"] = -s * float(eq50_abs_e_gamma2_m(eg1, v_g1, f_slide, p))
-    row["t_slide_gamma_measured_s"] = float(t[pts.gamma2] - t[pts.gamma1])
-    row["t_slide_gamma_eq49_s"] = float(sliding_time_s(v_g1, b, p))
-    row["n_on_gamma"] = float(np.count_nonzero(u[pts.gamma1:pts.gamma2] != 0))
-    row["delta_e_gamma_measured_m"] = eg2 - eg1
-    row["delta_e_gamma_eq50_m"] = float(bounds.delta_e_m(max(v_g1, 0.0), b, p)) if v_g1 >= 0 else 0.0
+    # beta side: F' = s F_net = +b
+    _sliding_columns(row, ("gamma", "gamma2", "50", "49"), traj_arrays, pts.gamma1, pts.gamma2, s, eg1, v_g1, b, p)
     row["cond_i_m"] = eg2 - ea
     # condition (i) as margins in metres (module docstring)
     m_meas = ea - eg2
@@ -402,15 +423,9 @@ def audit_trajectory(traj: Any, p: Any) -> dict[str, float]:
     if pts.eps1 is None:
         return row
     ph2 = _phase(t, z, fn, u, ts, pts.delta, pts.eps1)
-    row["t_cross_eps_measured_s"] = ph2["t_s"]
-    row["eta_cross_eps_mean_n_per_s"] = ph2["eta_mean"]
-    row["eta_cross_eps_min_n_per_s"] = ph2["eta_min"]
-    row["int_z_cross_eps_m_s"] = ph2["int_z"]
     cf2 = {var: float(bounds.crossing_force_n(eg2, b, a, p, var)) for var in bounds.VARIANTS}
+    _crossing_columns(row, "_eps", ph2, cf2, cf, adm)
     for var in bounds.VARIANTS:
-        row[f"t_cross_eps_{var}_s"] = float(crossing_time_s(cf2[var], ph2["eta_mean"]))
-        row[f"t_cross_eps_{var}_at_eta_min_s"] = float(crossing_time_s(cf[var], adm[var].eta_min))
-        row[f"t_cross_eps_{var}_at_eta_max_s"] = float(crossing_time_s(cf[var], adm[var].eta_max))
         row[f"margin_eq107_{var}_v"] = float(bounds.upper_107_v(ph2["eta_mean"], ea, b, a, zmax, p, var) - U)
     v_e1 = -s * float(v[pts.eps1])  # speed away from the target on alpha's side
     row["v_eps1_measured_mps"] = v_e1
@@ -419,16 +434,8 @@ def audit_trajectory(traj: Any, p: Any) -> dict[str, float]:
     if pts.eps2 is None:
         return row
     ee2 = abs(float(e[pts.eps2]))
-    f_slide2 = _slide_force(fn, -s, pts.eps1, pts.eps2)  # alpha's side: F' = s F_net = -b
-    row["f_slide_eps_n"] = f_slide2
-    row["e_eps2_measured_m"] = float(e[pts.eps2])
-    row["e_eps2_eq71_m"] = s * float(eq50_abs_e_gamma2_m(ee1, v_e1, b, p))
-    row["e_eps2_eq71_fslide_m"] = s * float(eq50_abs_e_gamma2_m(ee1, v_e1, f_slide2, p))
-    row["t_slide_eps_measured_s"] = float(t[pts.eps2] - t[pts.eps1])
-    row["t_slide_eps_eq70_s"] = float(sliding_time_s(v_e1, b, p))
-    row["n_on_eps"] = float(np.count_nonzero(u[pts.eps1:pts.eps2] != 0))
-    row["delta_e_eps_measured_m"] = ee2 - ee1
-    row["delta_e_eps_eq50_m"] = float(bounds.delta_e_m(max(v_e1, 0.0), b, p)) if v_e1 >= 0 else 0.0
+    # alpha's side: F' = s F_net = -b
+    _sliding_columns(row, ("eps", "eps2", "71", "70"), traj_arrays, pts.eps1, pts.eps2, -s, ee1, v_e1, b, p)
     row["cond_ii_m"] = ee2 - eg2
     row["outcome_3a_m"] = ee2 - ea
     # condition (ii) as margins in metres: eq. 84 exact, eq. 107 the bound (E(gamma2) -> E_alpha,
