@@ -20,8 +20,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import bounds
-
 
 @dataclass(frozen=True)
 class Thresholds:
@@ -95,25 +93,3 @@ def plant_of(df):
 
     return SimpleNamespace(**{k: (df[k].to_numpy(float) if k in df else PARAMETERS[k].default) for k in PLANT_NAMES},
                            a_m=df["a_m"].to_numpy(float) if "a_m" in df else PARAMETERS["a_m"].default)
-
-
-def mission_depth_m(df) -> np.ndarray:
-    """Z_max of a run's analytic verdict: the deepest point it reached (``z_deepest_m``)."""
-    return df["z_deepest_m"].to_numpy(float)
-
-
-def analytic_verdicts(df) -> dict[str, np.ndarray]:
-    """Admissible per variant at each run's own E_alpha = |E(alpha)| (``alpha_e_m``), b, a and
-    Z_max = ``z_deepest_m`` (NaN where the run has no alpha point, e.g. a start in the dead band)."""
-    e_alpha = np.abs(df["alpha_e_m"].to_numpy(float))
-    a = df["a_m"].to_numpy(float)
-    has = np.isfinite(e_alpha)
-    ea = np.where(has, e_alpha, 1.0)
-    out = {}
-    plant = plant_of(df)
-    for v in bounds.VARIANTS:
-        adm = bounds.admissible(df["u_switch_v"].to_numpy(float), ea, df["b_n"].to_numpy(float), a,
-                                mission_depth_m(df), p=plant, variant=v).admissible
-        out[f"admissible_{v}"] = np.where(has, adm.astype(float), np.nan)
-    out["has_alpha"] = has
-    return out

@@ -10,7 +10,7 @@ import numpy as np
 import pandas as pd
 
 from . import bounds, theorem
-from .classify import Thresholds, analytic_verdicts, classify
+from .classify import Thresholds, classify
 
 COUNTEREXAMPLES_FILE = "counterexamples.parquet"
 
@@ -32,8 +32,6 @@ def evaluate(df: pd.DataFrame, tol: theorem.Tolerances = theorem.Tolerances()) -
     z_deepest_m) and the theorem's verdicts (coverage, broken conclusions, counter-examples)."""
     df = df[theorem.vsc_rows(df)]
     out = classify(df, Thresholds(max_amplitude_m=tol.max_amplitude_m, contract_tol_m=tol.tol_3a_m))
-    for k, v in analytic_verdicts(out).items():
-        out[k] = v
     return out.join(theorem.verdicts(out, tol))
 
 

@@ -18,6 +18,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from .tune import PID_BOX
+
 REFERENCE = {"u_switch_v": 14.0, "a_m": 0.5, "b_n": 0.035}
 CLAIMED_SAVING = 0.22  # Sensors 2024, 24(17), 5771: 22 % less energy than the next best PID
 
@@ -239,7 +241,7 @@ def report(dataset: str | Path, out_dir: str | Path | None = None, reference: di
              f"Reference VSC: {', '.join(f'{k} = {v:g}' for k, v in reference.items())}. Per condition (scenario × drive "
              "efficiency × brake-release energy) the PID is tuned "
              + ("by differential evolution on the batched engine (box: "
-                + ", ".join(f"{k} {lo:g}–{hi:g}" for k, (lo, hi) in _box().items())
+                + ", ".join(f"{k} {lo:g}–{hi:g}" for k, (lo, hi) in PID_BOX.items())
                 + f"; {budget} runs per tuning, started from the best run of the sweep's PID grid where one is feasible)"
                 if tune == "de" else "by the sweep's own PID grid")
              + ": the lowest-energy PID that does not diverge and tracks at least as well (RMS depth error at most the "
@@ -273,12 +275,6 @@ def report(dataset: str | Path, out_dir: str | Path | None = None, reference: di
     path = out_dir / "energy.md"
     path.write_text("\n".join(lines) + "\n")
     return path
-
-
-def _box():
-    from .tune import PID_BOX
-
-    return PID_BOX
 
 
 def _gmean(x) -> float:

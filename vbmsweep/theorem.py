@@ -108,13 +108,17 @@ def broken(df: pd.DataFrame, tol: Tolerances = Tolerances()) -> dict[str, np.nda
 
 
 def verdicts(df: pd.DataFrame, tol: Tolerances = Tolerances(), admissible_fn=None) -> pd.DataFrame:
-    """Columns ``covered_<variant>``, ``broken_<conclusion>`` and ``counterexample_<conclusion>_<variant>``."""
+    """Columns ``has_alpha``, ``admissible_<variant>`` (1.0/0.0, NaN without a point alpha),
+    ``covered_<variant>``, ``broken_<conclusion>`` and ``counterexample_<conclusion>_<variant>``."""
     out = pd.DataFrame(index=df.index)
     br = broken(df, tol)
     for c in CONCLUSIONS:
         out[f"broken_{c}"] = br[c]
     for v in bounds.VARIANTS:
-        cov = coverage(df, v, admissible_fn)["covered"]
+        full = coverage(df, v, admissible_fn)
+        cov = full["covered"]
+        out["has_alpha"] = full["has_alpha"]
+        out[f"admissible_{v}"] = np.where(full["has_alpha"], full["admissible"].astype(float), np.nan)
         out[f"covered_{v}"] = cov
         for c in CONCLUSIONS:
             out[f"counterexample_{c}_{v}"] = cov & br[c]
@@ -283,7 +287,7 @@ def summary(df: pd.DataFrame, tol: Tolerances = Tolerances(), confirm_runs: bool
     for k in ("alpha_e_m", "growth_3a_m", "growth_3b_n", "eta_measured_n_per_s", "z_deepest_m", "diverged",
               "cycle_amplitude_m", "limit_cycle_m"):
         rows[k] = df.loc[mask, k]
-    rows = rows.join(ver.loc[mask])
+    rows = rows.join(ver.loc[mask, [c for c in ver.columns if c.startswith(("broken_", "covered_", "counterexample_"))]])
     if conf is not None:
         rows = rows.join(conf)
         cc = [c for c in conf.columns if c.startswith("confirmed_")]
