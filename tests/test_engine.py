@@ -160,11 +160,12 @@ def test_batch_equals_single_runs_and_compiles_once():
     rng = np.random.default_rng(1)
     vals = dict(u_switch_v=rng.uniform(4, 14.8, 6), e0_m=rng.uniform(-2, 2, 6), horizon_s=300.0)
     p, _ = make_params(vals)
-    before = integrate.TRACE_COUNT
-    out = integrate.simulate(p, n_periods=3000, chunk_size=4)  # 2 chunks, the last one padded
     p2, _ = make_params({**vals, "u_switch_v": rng.uniform(4, 14.8, 6)})
-    integrate.simulate(p2, n_periods=3000, chunk_size=4)
-    assert integrate.TRACE_COUNT - before == 1
+    for leap in (True, False):  # the lane engine (one program per phase; one phase here) and per period
+        before = integrate.TRACE_COUNT
+        out = integrate.simulate(p, n_periods=3000, chunk_size=4, leap=leap)  # 2 chunks, the last one padded
+        integrate.simulate(p2, n_periods=3000, chunk_size=4, leap=leap)
+        assert integrate.TRACE_COUNT - before <= 1
     for i in (0, 5):
         single, _ = run_traj(u_switch_v=vals["u_switch_v"][i], e0_m=vals["e0_m"][i], horizon_s=300.0)
         for k in ("final_error_m", "switch_count", "on_time_s"):

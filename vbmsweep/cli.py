@@ -95,6 +95,8 @@ def _devices(n: int | None, option: str = "--devices") -> int | None:
 
 
 def cmd_simulate(args) -> int:
+    import numpy as np
+
     from . import use_cpu_devices
 
     _writable_file(args.plot, "--plot")
@@ -108,10 +110,18 @@ def cmd_simulate(args) -> int:
     n = n_periods(merged["horizon_s"], merged["ts_s"])
     from .controllers import for_batch
 
+    controller = for_batch([merged["controller_id"]])
     metrics, traj = simulate_trajectory(params, n_periods=n, substeps=static["substeps"],
-                                        method=args.method, dtype=args.dtype,
-                                        controller=for_batch([merged["controller_id"]]),
+                                        method=args.method, dtype=args.dtype, controller=controller,
                                         observer=bool(static["use_observer"]))
+    if not args.no_leap:  # the metrics of the engine a sweep uses (the trajectory is per period)
+        from .integrate import simulate
+        from .params import RunParams
+
+        batch = RunParams(*(np.asarray(x)[None] for x in params))
+        out = simulate(batch, n_periods=n, substeps=static["substeps"], method=args.method, dtype=args.dtype,
+                       controller=controller, observer=bool(static["use_observer"]), leap=True)
+        metrics = {k: np.asarray(v)[0] for k, v in out.items()}
     if args.csv:
         import pandas as pd
 
@@ -151,7 +161,8 @@ def cmd_bench(args) -> int:
         horizon_s=args.horizon_s, ts_s=args.ts_s,
     )
     steps = n_periods(args.horizon_s, args.ts_s)
-    kw = dict(n_periods=steps, method=args.method, dtype=args.dtype, chunk_size=args.chunk_size)
+    kw = dict(n_periods=steps, method=args.method, dtype=args.dtype, chunk_size=args.chunk_size,
+              leap=not args.no_leap)
     # compile time: first call minus second call on one chunk-shaped batch (the program the run reuses)
     from .integrate import varying_leaves
     from .params import RunParams
@@ -173,6 +184,8 @@ def cmd_bench(args) -> int:
     seconds = float(np.median(times))
     result = {
         "runs": n, "steps": n * steps, "seconds": seconds, "steps_per_s": n * steps / seconds,
+        "periods_per_s": n * steps / seconds, "runs_per_s": n / seconds,
+        "engine": "per-period" if args.no_leap else "leap",
         "compile_s": compile_s, "dtype": args.dtype, "method": args.method,
         "devices": n_dev, "backend": jax.default_backend(),
         "diverged_fraction": float(np.mean(out["diverged"])),
@@ -280,6 +293,10 @@ def cmd_run(args) -> int:
     t0 = time.perf_counter()
     wall0 = time.time()
     try:
+        if args.no_leap:
+            import dataclasses
+
+            exp = dataclasses.replace(exp, leap=False)
         out = run_experiment(exp, force=args.force, progress=not args.no_progress, executor=executor)
     except RunError as exc:
         raise CliError(str(exc)) from None
@@ -538,6 +555,8 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--method", choices=("exact", "rk4"), default="exact",
                      help="exact per-period step of each linear mode (default) or RK4 with 'substeps'")
     sim.add_argument("--dtype", choices=("float64", "float32"), default="float64")
+    sim.add_argument("--no-leap", dest="no_leap", action="store_true",
+                     help="metrics from the per-period engine instead of the exact period skipping")
     sim.set_defaults(func=cmd_simulate)
 
     b = sub.add_parser("bench", help="throughput of the batched engine")
@@ -550,6 +569,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--devices", type=int, default=None, help="CPU devices to shard over (default: all cores)")
     b.add_argument("--seed", type=int, default=0)
     b.add_argument("--repeat", type=int, default=3, help="timed repeats; seconds is their median")
+    b.add_argument("--no-leap", dest="no_leap", action="store_true", help="force the per-period engine (the same verdicts; for checks and comparisons)")
     b.add_argument("--json", action="store_true")
     b.set_defaults(func=cmd_bench)
 
@@ -580,6 +600,7 @@ def build_parser() -> argparse.ArgumentParser:
     rn.add_argument("--devices", type=int, default=None, help="CPU devices to shard over (default: all cores)")
     rn.add_argument("--scheduler", help="Dask scheduler address tcp://HOST:PORT: chunks become tasks")
     rn.add_argument("--workers", type=int, help="run chunks on a local Dask cluster of N worker processes")
+    rn.add_argument("--no-leap", dest="no_leap", action="store_true", help="force the per-period engine (the same verdicts; for checks and comparisons)")
     rn.set_defaults(func=cmd_run)
 
     q = sub.add_parser("query", help="SQL over a dataset (DuckDB; the table is named runs)")

@@ -19,7 +19,7 @@ from .controllers import CONTROLLER_IDS
 from .design import DESIGN_KINDS, Axis, Design, Scenario
 from .params import PARAMETERS, STATIC_NAMES, ParameterError, check_consistency, defaults
 
-TOP_KEYS = {"name", "description", "seed", "horizon_s", "ts_s", "method", "dtype", "substeps", "use_observer",
+TOP_KEYS = {"name", "description", "seed", "horizon_s", "ts_s", "method", "dtype", "substeps", "use_observer", "leap",
             "chunk_size", "output", "controller", "base", "design", "monte_carlo", "scenarios"}
 METHODS = ("exact", "rk4")
 DTYPES = ("float64", "float32")
@@ -47,6 +47,7 @@ class Experiment:
     output: Path
     controller: str
     design: Design
+    leap: bool = True  # exact period skipping where it applies (vbmsweep.leap); false: per-period engine
 
     def __len__(self) -> int:
         return len(self.design)
@@ -183,6 +184,9 @@ def parse(text: str, source: str = "<string>", output: str | Path | None = None)
     uo = doc.get("use_observer", False)
     if not isinstance(uo, bool):
         raise ConfigError(f"use_observer: expected true or false, got {uo!r}")
+    leap = doc.get("leap", True)
+    if not isinstance(leap, bool):
+        raise ConfigError(f"leap: expected true or false, got {leap!r}")
     chunk_size = _int("chunk_size", doc.get("chunk_size", 4096), 1, 4_000_000)
     controller = _choice("controller", doc.get("controller", "vsc"), tuple(CONTROLLER_IDS))
 
@@ -296,7 +300,7 @@ def parse(text: str, source: str = "<string>", output: str | Path | None = None)
     return Experiment(name=name, description=description, text=text, sha256=canonical_sha256(doc),
                       seed=seed, method=method, dtype=dtype, substeps=substeps, use_observer=uo,
                       chunk_size=chunk_size, output=out,
-                      controller=controller, design=design)
+                      controller=controller, design=design, leap=leap)
 
 
 def _check_memory(chunk_size: int) -> None:

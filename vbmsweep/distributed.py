@@ -19,6 +19,10 @@ def run_chunk_task(text: str, output: str, index: int, meta: dict, devices_per_w
 
     use_cpu_devices(devices_per_worker)  # one JAX device per worker thread: no oversubscription
     exp = parse(text, output=output)
+    if meta.get("engine") == "per-period":  # run --no-leap
+        import dataclasses
+
+        exp = dataclasses.replace(exp, leap=False)
     final = Path(output) / store.chunk_name(index)
     if not final.exists():  # a retried task after its first attempt finished
         store.write_chunk(output, index, simulate_chunk(exp, index), meta)

@@ -381,12 +381,20 @@ def simulate(p: RunParams, *, n_periods: int, substeps: int = 1, method: str = "
              controller: Controller = VSC, dtype: str = "float64", chunk_size: int = 16384,
              terms: DisturbanceTerms | None = None, varying: RunParams | None = None,
              n_devices: int | None = None, observer: bool = False,
-             sensor: tuple[bool, bool] | None = None) -> dict[str, np.ndarray]:
+             sensor: tuple[bool, bool] | None = None, leap: bool = True,
+             lanes: int | None = None) -> dict[str, np.ndarray]:
     """Metrics of every run of a (numpy) batch, computed ``chunk_size`` runs at a time.
 
     Memory is bounded by the chunk whatever the horizon (no trajectory is kept).  Every chunk is
     padded to the same shape (a multiple of the device count), so one compiled program serves all
-    of them; ``terms`` and ``varying`` default to those of the whole batch for the same reason."""
+    of them; ``terms`` and ``varying`` default to those of the whole batch for the same reason.
+
+    ``leap`` (default) serves the runs the exact period skipping applies to (:mod:`vbmsweep.leap`:
+    VSC, exact stepping, exact state, constant or step disturbances) with the lane engine, the
+    others with the per-period engine; ``leap=False`` forces the per-period engine.  ``lanes``: lanes
+    per device of the lane engine."""
+    from . import leap as lp
+
     terms = DisturbanceTerms.of(p) if terms is None else terms
     varying = varying_leaves(p) if varying is None else varying
     n = int(np.shape(p.K2)[0])
@@ -403,7 +411,11 @@ def simulate(p: RunParams, *, n_periods: int, substeps: int = 1, method: str = "
         idx = np.arange(start, start + size).clip(max=n - 1)  # pad by repeating the last run
         chunk = RunParams(*(np.asarray(x)[idx] for x in p))
         mesh = None if sharding is None else sharding.mesh
-        out, _ = simulate_batch(as_device_params(chunk, dtype, varying, sharding), cfg, size, mesh)
+        dev = as_device_params(chunk, dtype, varying, sharding)
+        if leap and lp.applies(cfg):
+            out = lp.simulate_batch(dev, cfg, size, mesh, lanes=lanes or lp.DEFAULT_LANES)
+        else:
+            out, _ = simulate_batch(dev, cfg, size, mesh)
         parts.append({k: np.asarray(out[k])[: stop - start] for k in mx.METRIC_NAMES})
     return {k: np.concatenate([q[k] for q in parts]) for k in mx.METRIC_NAMES}
 

@@ -89,7 +89,7 @@ def simulate_chunk(exp: Experiment, index: int, varying: RunParams | None = None
     out = simulate(params, n_periods=max(1, steps), substeps=exp.substeps, method=exp.method,
                    controller=_controller(exp), dtype=exp.dtype, chunk_size=exp.chunk_size,
                    terms=terms or _terms(exp), varying=varying or _varying_mask(exp),
-                   observer=exp.use_observer, sensor=(noise, quant))
+                   observer=exp.use_observer, sensor=(noise, quant), leap=exp.leap)
     cols: dict[str, np.ndarray] = {k: rows[k] for k in ("run_id", "point", "scenario", "replicate")}
     cols.update(params_to_columns(params))
     cols["substeps"] = np.full(n, exp.substeps, dtype=np.int32)
@@ -196,7 +196,8 @@ def _run_locked(exp: Experiment, force: bool, progress: bool, executor) -> Path:
     for i, why in verify_chunks(exp):
         print(f"vbmsweep: recomputing {store.chunk_name(i)}: {why}", file=sys.stderr)
     prov = store.provenance()
-    meta = {"experiment": exp.text, "experiment_sha256": exp.sha256, "experiment_name": exp.name, **prov}
+    meta = {"experiment": exp.text, "experiment_sha256": exp.sha256, "experiment_name": exp.name,
+            "engine": "leap" if exp.leap else "per-period", **prov}
     (out / "experiment.toml").write_text(exp.text)
     store.write_manifest(out, _manifest(exp, False, prov))
     todo = pending_chunks(exp)

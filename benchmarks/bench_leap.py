@@ -1,0 +1,127 @@
+"""Exact period skipping (``vbmsweep.leap``) beside the per-period engine and the Numba per-period
+loop, in one run, on the shipped experiments; written to benchmarks/LEAP.md.
+
+    python benchmarks/bench_leap.py            # quickstart, paper-fig9, the 1e6 grid (a sample), uncertainty
+    python benchmarks/bench_leap.py --quick    # quickstart and uncertainty only
+
+Figures are simulated control periods per second (runs x periods per run / wall time) and runs per
+second, compile excluded (each engine runs once on the same runs before it is timed).  The
+per-period engine costs the same for every run of an experiment (every run takes all its periods),
+so it is timed on a random sample of ``--sample`` runs; the leap's cost varies from run to run, so
+it runs the whole experiment except for the 1e6 grid (a random sample of ``--grid-sample`` runs; its
+end-to-end figure through ``vbmsweep run`` is measured separately, see LEAP.md).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+REPO = HERE.parent
+sys.path.insert(0, str(HERE))
+
+
+def experiment_params(path: Path, sample: int | None, seed: int = 0):
+    from vbmsweep.config import load
+    from vbmsweep.params import make_params
+
+    exp = load(path, output="/tmp/unused")
+    n = len(exp)
+    idx = np.arange(n) if sample is None or sample >= n else np.sort(np.random.default_rng(seed).choice(n, sample, replace=False))
+    rows = exp.design.rows(0, n) if len(idx) == n else {k: v[idx] for k, v in _rows_at(exp, idx).items()}
+    m = len(idx)
+    values = {k: rows.get(k, v) for k, v in exp.design.base.items()}
+    params, _ = make_params({k: np.broadcast_to(np.asarray(v, float), (m,)) for k, v in values.items()})
+    steps = int(np.max(np.round(np.asarray(params.horizon_s) / np.asarray(params.ts_s))))
+    return exp, params, steps
+
+
+def _rows_at(exp, idx):
+    out: dict[str, list] = {}
+    for i in idx:  # designs decode any run index without materialising the rest
+        r = exp.design.rows(int(i), int(i) + 1)
+        for k, v in r.items():
+            out.setdefault(k, []).append(v[0])
+    return {k: np.asarray(v) for k, v in out.items()}
+
+
+def timed(params, steps, leap: bool, dtype: str, chunk_size: int) -> float:
+    from vbmsweep.integrate import simulate
+
+    simulate(params, n_periods=steps, leap=leap, dtype=dtype, chunk_size=chunk_size)  # compile
+    t0 = time.perf_counter()
+    simulate(params, n_periods=steps, leap=leap, dtype=dtype, chunk_size=chunk_size)
+    return time.perf_counter() - t0
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--sample", type=int, default=8192, help="runs the per-period engine is timed on")
+    ap.add_argument("--grid-sample", type=int, default=65536, help="runs of the 1e6 grid the leap is timed on")
+    ap.add_argument("--out", default=str(HERE / "LEAP.md"))
+    args = ap.parse_args()
+
+    import vbmsweep
+
+    vbmsweep.use_cpu_devices()
+    from bench_engine import machine, numba_loop
+
+    cases = [("quickstart", None), ("uncertainty", None)]
+    if not args.quick:
+        cases[1:1] = [("paper-fig9", None), ("grid-1e6", args.grid_sample)]
+    rows = []
+    nb = numba_loop(10_000, 3000)
+    for name, leap_sample in cases:
+        path = REPO / "experiments" / f"{name}.toml"
+        for dtype in ("float64", "float32"):
+            exp, p_leap, steps = experiment_params(path, leap_sample)
+            exp, p_pp, _ = experiment_params(path, args.sample)
+            n_l, n_p = len(p_leap.K2), len(p_pp.K2)
+            periods_l = float(np.sum(np.round(np.asarray(p_leap.horizon_s) / np.asarray(p_leap.ts_s))))
+            periods_p = float(np.sum(np.round(np.asarray(p_pp.horizon_s) / np.asarray(p_pp.ts_s))))
+            t_l = timed(p_leap, steps, True, dtype, exp.chunk_size)
+            t_p = timed(p_pp, steps, False, dtype, exp.chunk_size)
+            r = {"experiment": name, "dtype": dtype, "runs_in_design": len(exp), "leap_runs": n_l, "leap_s": t_l,
+                 "leap_runs_per_s": n_l / t_l, "leap_periods_per_s": periods_l / t_l,
+                 "per_period_runs": n_p, "per_period_s": t_p, "per_period_runs_per_s": n_p / t_p,
+                 "per_period_periods_per_s": periods_p / t_p, "numba_periods_per_s": nb}
+            r["speedup_runs"] = r["leap_runs_per_s"] / r["per_period_runs_per_s"]
+            r["vs_numba"] = r["leap_periods_per_s"] / nb if nb else None
+            print(json.dumps(r), flush=True)
+            rows.append(r)
+    write(rows, machine(), args.out)
+
+
+def write(rows, mach, out: str) -> None:
+    lines = [
+        "# Exact period skipping: benchmark", "",
+        f"Measured {time.strftime('%Y-%m-%d')} with `python benchmarks/bench_leap.py`.", "",
+        "Machine: " + ", ".join(f"{k} {v}" for k, v in mach.items()), "",
+        "Control periods per second = runs x periods per run / wall time (compile excluded); both "
+        "engines shard over all cores. Per-period figures from a random sample of the design (its cost "
+        "per run is the same for every run); leap figures from the whole design (the 1e6 grid: a "
+        "random sample). Numba: the per-period loop of `bench_engine.py` (float64, both cores, "
+        "10 000 runs; it carries 4 accumulators, not the 25 metrics).", "",
+        "| experiment | dtype | leap runs/s | per-period runs/s | leap / per-period | leap periods/s | "
+        "per-period periods/s | Numba periods/s | leap / Numba |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for r in rows:
+        vs = "—" if r["vs_numba"] is None else f"{r['vs_numba']:.1f}x"
+        lines.append(
+            f"| {r['experiment']} | {r['dtype']} | {r['leap_runs_per_s']:,.0f} | {r['per_period_runs_per_s']:,.0f} | "
+            f"{r['speedup_runs']:.1f}x | {r['leap_periods_per_s']:.3g} | {r['per_period_periods_per_s']:.3g} | "
+            f"{r['numba_periods_per_s'] or float('nan'):.3g} | {vs} |")
+    Path(out).write_text("\n".join(lines) + "\n")
+    print(f"written {out}")
+
+
+if __name__ == "__main__":
+    main()

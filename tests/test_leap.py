@@ -1,0 +1,144 @@
+"""The exact period skipping (vbmsweep.leap) against the per-period engine, run for run.
+
+The two engines share the per-period code; the leap replaces whole brake-mode stretches by
+Phi^(2^i) and folds the skipped samples in closed form.  Independent checks of the per-period
+engine itself (DOP853 references, closed-form linear modes) are in test_engine.py and
+test_cycle.py and run through the leap by default.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from vbmsweep import integrate, leap
+from vbmsweep import metrics as mx
+from vbmsweep.params import N_STEPS_MAX, make_params
+
+COUNTS = ("diverged", "switch_count", "brake_releases", "on_time_s", "volt_seconds")
+EVENTS = ("diverged_at_s", "alpha_errors_m", "peak_errors_m", "exit_f_net_n", "alpha_e_m", "alpha_f_net_n")
+TOL = 1e-7
+"""Continuous metrics agree to TOL x max(1, |value|).  The two engines round differently and the
+sampled closed loop amplifies rounding over many switches: measured on 2 000 of these runs (600 s,
+ts 0.01-2 s), the worst is final_error_m at 5e-8 (12 runs above 1e-8, 173 above 1e-9); the integrated
+metrics (rms, energy, work) stay below 4e-9.  Counts and event instants agree exactly."""
+
+
+def random_runs(n: int, seed: int, horizon_s: float = 600.0):
+    """Runs over the parameter table's ranges: controller, mission, constant and step disturbances,
+    ts from 0.01 to 2 s, Monte Carlo plant parameters; some diverge."""
+    rng = np.random.default_rng(seed)
+    ts = np.exp(rng.uniform(np.log(0.01), np.log(2.0), n))
+    step_times = np.zeros((n, N_STEPS_MAX))
+    step_n = np.zeros((n, N_STEPS_MAX))
+    has = rng.random(n) < 0.3
+    step_times[:, 0] = rng.uniform(0.0, horizon_s, n)
+    step_n[:, 0] = np.where(has, rng.uniform(-0.3, 0.3, n), 0.0)
+    step_times[:, 1] = rng.uniform(0.0, horizon_s, n)
+    step_n[:, 1] = np.where(has, rng.uniform(-0.3, 0.3, n), 0.0)
+    mc = lambda: np.exp(rng.normal(0.0, 0.1, n))  # noqa: E731
+    vals = dict(
+        u_switch_v=rng.uniform(0.3, 14.8, n), a_m=rng.uniform(0.05, 2.0, n), b_n=rng.uniform(0.005, 0.5, n),
+        z_ref_m=rng.uniform(5.0, 140.0, n), e0_m=rng.uniform(-20.0, 20.0, n),
+        f_dist_n=np.where(rng.random(n) < 0.5, rng.uniform(-1.0, 1.0, n), 0.0),
+        ts_s=ts, horizon_s=np.full(n, horizon_s),
+        K1=4.44e-4 * mc(), K2=7.9355e3 * mc(), T2_s=36.3 * mc(), psi=3.4e-7 * mc(),
+    )
+    # dead-band starts (an exact equilibrium of the brake mode) and band-edge starts
+    edge = rng.random(n) < 0.1
+    vals["e0_m"] = np.where(edge, vals["a_m"] * rng.choice([-1.0, -0.5, 0.0, 0.5, 1.0], n), vals["e0_m"])
+    vals["e0_m"] = np.clip(vals["e0_m"], vals["z_ref_m"] - 150.0, vals["z_ref_m"])  # start inside the envelope
+    p, _ = make_params(vals)
+    p = p._replace(step_times_s=step_times, step_n=step_n)
+    return p, int(np.max(np.round(horizon_s / ts)))
+
+
+def compare(a: dict, b: dict, tol: float = TOL) -> dict[str, float]:
+    """Assert that the counts and events agree exactly and the continuous metrics to ``tol``;
+    return the worst relative difference of each metric."""
+    worst = {}
+    for k in mx.METRIC_NAMES:
+        x, y = np.asarray(a[k], float), np.asarray(b[k], float)
+        assert np.array_equal(np.isnan(x), np.isnan(y)), k
+        if k in COUNTS:
+            np.testing.assert_array_equal(x, y, err_msg=k)
+            continue
+        d = np.where(np.isnan(x), 0.0, np.abs(x - y) / np.maximum(1.0, np.abs(x)))
+        worst[k] = float(d.max())
+        assert worst[k] <= tol, (k, worst[k], np.argwhere(d > tol)[:5].ravel())
+    return worst
+
+
+@pytest.mark.slow
+def test_random_runs_agree():
+    """1 500 random runs of 120 s (up to 12 000 periods each): identical switch counts, brake releases, on-time, divergence
+    (and its instant), alpha and cycle points (to rounding), every continuous metric to TOL."""
+    # 1 500, not the 20 000 the issue asks for: with 2 000 of these runs one call of either engine
+    # was seen to deadlock inside XLA's CPU runtime (jax 0.10.2; all threads parked, README "Known
+    # problems"); 20 000 runs were compared by hand in smaller calls (benchmarks/LEAP.md)
+    p, steps = random_runs(1_500, seed=1, horizon_s=120.0)
+    a = integrate.simulate(p, n_periods=steps, leap=False)
+    b = integrate.simulate(p, n_periods=steps, leap=True)
+    assert 0.01 < np.mean(a["diverged"]) < 0.9  # the sample holds diverging and bounded runs
+    compare(a, b)
+
+
+def test_random_runs_agree_quick():
+    p, steps = random_runs(600, seed=2, horizon_s=300.0)
+    compare(integrate.simulate(p, n_periods=steps, leap=False), integrate.simulate(p, n_periods=steps, leap=True))
+
+
+def test_the_leap_skips_most_periods_and_rows_do_not_depend_on_lanes_chunks_or_order():
+    p, steps = random_runs(300, seed=3, horizon_s=600.0)
+    ref = integrate.simulate(p, n_periods=steps, leap=True)
+    perm = np.random.default_rng(0).permutation(300)
+    inv = np.argsort(perm)
+    shuffled = type(p)(*(np.asarray(x)[perm] for x in p))
+    for kw in ({"lanes": 4}, {"lanes": 64, "chunk_size": 100}, {"chunk_size": 37}):
+        out = integrate.simulate(shuffled, n_periods=steps, leap=True, **kw)
+        for k in mx.METRIC_NAMES:
+            np.testing.assert_array_equal(np.asarray(out[k])[inv], ref[k], err_msg=f"{kw} {k}")
+
+
+def test_lane_machinery_alone_reproduces_the_per_period_engine_bit_for_bit():
+    # leap_on=False: lanes, refill and phases, one period per iteration: the same floating-point
+    # operations as the per-period engine, so the same bits
+    p, steps = random_runs(200, seed=4, horizon_s=200.0)
+    cfg = integrate.SimConfig(n_periods=steps, terms=integrate.DisturbanceTerms.of(p))
+    dev = integrate.as_device_params(p)
+    a, _ = integrate.simulate_batch(dev, cfg, 200)
+    b = leap.simulate_batch(dev, cfg, 200, lanes=16, refill_every=8, leap_on=False)
+    for k in mx.METRIC_NAMES:
+        np.testing.assert_array_equal(np.asarray(b[k]), np.asarray(a[k]), err_msg=k)
+
+
+def test_where_the_leap_does_not_apply_the_per_period_engine_runs():
+    p, _ = make_params(u_switch_v=[8.0, 10.0], e0_m=[2.0, -3.0], sine_amp_n=[0.05, 0.0], horizon_s=120.0)
+    cfg = integrate.SimConfig(n_periods=1200, terms=integrate.DisturbanceTerms.of(p))
+    assert not leap.applies(cfg)
+    assert leap.applies(integrate.SimConfig(n_periods=1200))
+    a = integrate.simulate(p, n_periods=1200, leap=False)
+    b = integrate.simulate(p, n_periods=1200, leap=True)
+    for k in mx.METRIC_NAMES:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+
+
+def test_brake_tables_are_the_powers_and_sums_they_claim():
+    # against numpy: Phi^(2^i) by repeated multiplication, Q_i by the explicit sum
+    from vbmsweep.params import RunParams
+
+    p, _ = make_params()
+    p1 = RunParams(*(np.asarray(x, float) for x in p))
+    integrate._enable_x64()
+    tab = leap.leap_tables(p1)
+    from scipy.linalg import expm
+
+    a = np.asarray(leap.brake_matrix(p1))
+    phi = expm(a * 0.1)
+    for i in (0, 3, 7):
+        n = 2 ** i
+        np.testing.assert_allclose(np.asarray(tab.phi[i]), np.linalg.matrix_power(phi, n)[:2], rtol=1e-10, atol=1e-14)
+        q = sum(np.linalg.matrix_power(phi, l).T @ np.diag([1.0, 0, 0]) @ np.linalg.matrix_power(phi, l)
+                for l in range(n))
+        np.testing.assert_allclose(np.asarray(tab.q[i]), q, rtol=1e-10, atol=1e-12)
+    assert bool(np.all(np.asarray(tab.ok)))

@@ -1,0 +1,475 @@
+"""Exact period skipping ("leap") for VSC runs with piecewise-constant disturbances.
+
+With the brake on (U = 0) F is frozen, and with F_dist constant the plant is the 2-D linear system
+(MODEL.md; paper eqs. 22-25, brake engaged), written here in e = Z_ref - Z and the frozen
+n0 = F + F_dist - psi rho g Z_ref (F_net at e = 0):
+
+    de/dt = -V
+    dV/dt = -V/T2 - K2/(T2 rho g) (n0 + psi rho g e),      dn0/dt = 0.
+
+Its characteristic polynomial s^2 + s/T2 - K2 psi / T2 has real roots for K2 psi >= 0, so V is a
+sum of two real exponentials (or a constant plus one, psi = 0) and changes sign at most once: where
+V has one sign at both ends of a stretch, Z is monotone on it.  Table 1's decision with U = 0 held
+is U = 0 exactly on an interval of Z (sink: E > a and F_net >= -b, both true below a depth; rise:
+E < -a and F_net <= b, both true beyond one; F_net is affine and non-increasing in Z, also in
+floating point), and the band of the cycle points (|E| > a, sign E) and the envelope of the
+divergence test are intervals of Z too.  So over a monotone stretch whose two end samples keep
+U = 0, lie on the same side of the band and inside the envelope, every sample between does.
+
+A leap advances such a run by 2^i whole periods at once with the exact brake-mode matrix
+Phi^(2^i) (one table per plant, :func:`leap_tables`) and folds the skipped samples into the
+metrics in closed form: sum E^2 through the quadratic form Q_i = sum_{l < 2^i} (Phi^l)' e1 e1' Phi^l;
+max |E|, the cycle-window max, the excursion peak and the deepest Z from the end samples (Z is
+monotone); on-time, volt-seconds, energy, hydraulic work, switches, alpha events and band exits
+are unchanged (none happen with the brake on inside the band side).  The start of the cycle window,
+the horizon and a load-step time are barriers a leap does not cross.  Every iteration a lane first
+leaps as far as a greedy descent over i = J..0 allows, then takes one ordinary period
+(:func:`vbmsweep.integrate._period`, the same code as the per-period engine), so both engines
+share every metric's definition.
+
+Lanes: a chunk of N runs is served by K lanes (:func:`simulate_lanes`).  Every ``refill_every``
+iterations, finished lanes write their run's metrics and take the next pending run, so the cost
+follows the mean work per run, not the slowest run of a batch.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import jax.scipy.linalg as jsl
+import numpy as np
+from jax import lax
+
+from . import integrate as ig
+from . import metrics as mx
+from .controllers import VSC, Observation, vsc_voltage
+from .disturbances import f_dist_n
+from .model import net_force_n
+from .params import N_STEPS_MAX, PlantState, RunParams, rho_g
+
+J_LEVELS = 14
+"""Largest leap 2^J_LEVELS periods (27 min at ts = 0.1 s)."""
+
+TABLE_LIMIT = 1e12
+"""A table level whose entries exceed this (a fast unstable brake mode) is not used."""
+
+V_REST = 1e-13
+"""[m/s] A run at rest (the dead band's equilibrium) has |V| at rounding level, of either sign: with
+|V| below this at both ends of a leap, Z moves by less than ~1e-9 m between them (the two-exponential
+form bounds the excursion by a few V_REST/lambda), so the monotone-Z test is waived there."""
+
+DEFAULT_LANES = 1024
+_DEBUG = bool(os.environ.get('VBMSWEEP_LEAP_DEBUG'))
+DEFAULT_REFILL_EVERY = 32
+
+
+def applies(cfg: ig.SimConfig) -> bool:
+    """The leap serves VSC runs, exact stepping, exact state, constant or step disturbances."""
+    return (cfg.controller is VSC and cfg.method == "exact" and not cfg.terms.sine and not cfg.terms.ramp
+            and not cfg.observer and not cfg.noise and not cfg.quant and not cfg.record)
+
+
+class LeapTables(NamedTuple):
+    """Brake-mode powers of one plant: rows (e, V) of Phi^(2^i) on (e, V, n0), shape (J+1, 2, 3);
+    the quadratic forms Q_i (J+1, 3, 3); and which levels are usable (J+1,)."""
+
+    phi: Any
+    q: Any
+    ok: Any
+
+
+def brake_matrix(p: RunParams):
+    """Continuous-time brake-mode matrix on (e, V, n0) (module docstring)."""
+    rg = rho_g(p)
+    k = p.K2 / (p.T2_s * rg)
+    zero = jnp.zeros_like(p.K2)
+    return jnp.stack([
+        jnp.stack([zero, zero - 1.0, zero]),
+        jnp.stack([-k * p.psi * rg, -1.0 / p.T2_s, -k]),
+        jnp.stack([zero, zero, zero]),
+    ])
+
+
+def leap_tables(p: RunParams) -> LeapTables:
+    """Phi^(2^i) and Q_i for i = 0..J by repeated squaring: Q_{i+1} = Q_i + Phi_i' Q_i Phi_i."""
+    phi = jsl.expm(brake_matrix(p) * p.ts_s)
+    phi = phi.at[2].set(jnp.array([0.0, 0.0, 1.0], dtype=phi.dtype))  # n0 frozen exactly
+    q = jnp.zeros((3, 3), dtype=phi.dtype).at[0, 0].set(1.0)
+    phis, qs = [phi], [q]
+    for _ in range(J_LEVELS):
+        q = q + phi.T @ q @ phi
+        phi = phi @ phi
+        phis.append(phi)
+        qs.append(q)
+    phis, qs = jnp.stack(phis), jnp.stack(qs)
+    ok = jnp.all(jnp.isfinite(phis) & (jnp.abs(phis) < TABLE_LIMIT), axis=(1, 2)) & jnp.all(
+        jnp.isfinite(qs) & (jnp.abs(qs) < TABLE_LIMIT), axis=(1, 2))
+    ok = jnp.cumprod(ok.astype(jnp.int32)).astype(bool)  # a level is usable only if all below are
+    # unusable levels are zeroed, and so are entries below 1e-200 (a decayed mode): denormal and
+    # non-finite operands would slow every lane that shares their vector registers tenfold
+    def clean(x):
+        x = jnp.where(ok[:, None, None], x, 0.0)
+        return jnp.where(jnp.abs(x) < 1e-200, 0.0, x)
+
+    return LeapTables(clean(phis[:, :2, :]), clean(qs), ok)
+
+
+def _sigma(e, a):
+    return jnp.where(jnp.abs(e) > a, jnp.sign(e), 0.0)
+
+
+def _diverged_now(z, p: RunParams):
+    """The divergence test of :func:`vbmsweep.integrate._account`."""
+    return ((z < 0) & (p.div_surface > 0.5)) | (z > p.div_depth_m) | (jnp.abs(p.z_ref_m - z) > p.div_error_m) | (
+        ~jnp.isfinite(z))
+
+
+def _holds_brake(x: PlantState, t, fd, p: RunParams):
+    """Table 1 decides U = 0 at this sample (computed exactly as the controller does)."""
+    obs = Observation(t, x.z_m, x.v_mps, x.f_vbm_n, net_force_n(x, fd, p), p.z_ref_m - x.z_m)
+    return vsc_voltage(obs, p) == 0
+
+
+def _in_window(t, horizon):
+    return t >= 0.75 * horizon - 1e-9 * horizon
+
+
+def _step_count(t, p: RunParams, cfg):
+    if not cfg.terms.steps:
+        return jnp.zeros((), dtype=jnp.int32)
+    return jnp.sum((t[..., None] >= p.step_times_s) & (p.step_n != 0), axis=-1).astype(jnp.int32)
+
+
+class _Span(NamedTuple):
+    """A leap in progress: the pair (x_{s-1}, x_s) in e-coordinates and the folded metrics."""
+
+    k: Any
+    e_prev: Any
+    v_prev: Any
+    e: Any
+    v: Any
+    cur_ok: Any  # x_s keeps U = 0 and is inside the envelope
+    sum_e2: Any
+    max_abs_e: Any
+    cycle_max_abs_e: Any
+    exc_peak: Any
+    z_deepest: Any
+
+
+def leap(c: ig._Carry, k, p: RunParams, tab: LeapTables, cfg: ig.SimConfig):
+    """Advance one run (carry before iteration ``k``) by as many whole brake periods as provably
+    keep U = 0 and cross no barrier: ``(carry, k')``; the carry is unchanged where none does.
+
+    The carry before iteration k holds x_{k-1} (``x_prev``), x_k (``x``), U_{k-1}, U_{k-2}; a leap of
+    L replaces iterations k..k+L-1: periods k-1..k+L-2 accounted (E at x_k..x_{k+L-1}), sample
+    events at x_{k-1}..x_{k+L-2}, decisions at x_k..x_{k+L-1}."""
+    dtype = p.K2.dtype
+    n_run, horizon = ig._n_run(p)
+    cy = c.m.cy
+    t_prev = (k - 1).astype(dtype) * p.ts_s
+    t_cur = k.astype(dtype) * p.ts_s
+    fd = f_dist_n(t_prev, p, cfg.terms)
+    n0 = c.x.f_vbm_n + fd - p.psi * rho_g(p) * p.z_ref_m
+    steps0 = _step_count(t_prev, p, cfg)
+    start_ok = ((c.u_prev == 0) & (c.u_prev2 == 0) & c.live_prev & (k >= 1) & ~mx.diverged(c.m)
+                & (_sigma(p.z_ref_m - c.x_prev.z_m, p.a_m) == cy.exc_sign)
+                & (f_dist_n(t_cur, p, cfg.terms) == fd))
+    cur_ok = _holds_brake(c.x, t_cur, fd, p) & ~_diverged_now(c.x.z_m, p)
+    sp = _Span(k, p.z_ref_m - c.x_prev.z_m, c.x_prev.v_mps, p.z_ref_m - c.x.z_m, c.x.v_mps, start_ok & cur_ok,
+               c.m.sum_e2, c.m.max_abs_e, c.m.cycle_max_abs_e, cy.exc_peak, cy.z_deepest)
+
+    def advance(phi, e, v):
+        return (phi[0, 0] * e + phi[0, 1] * v + phi[0, 2] * n0,
+                phi[1, 0] * e + phi[1, 1] * v + phi[1, 2] * n0)
+
+    def level(j, sp: _Span) -> _Span:
+        # Checked at the far end x_{s+L} only: with Z monotone over x_{s-1}..x_{s+L} every sample
+        # between lies in the same intervals (brake decision, band side, envelope) as the two ends,
+        # and x_{s-1}, x_s are known to (start_ok, cur_ok).
+        i = J_LEVELS - j
+        length = jnp.left_shift(jnp.int32(1), jnp.asarray(i, jnp.int32))
+        phi, q = tab.phi[i], tab.q[i]
+        e_np, v_np = advance(phi, sp.e_prev, sp.v_prev)  # x_{s+L-1}
+        e_nc, v_nc = advance(phi, sp.e, sp.v)  # x_{s+L}
+        z_nc = p.z_ref_m - e_nc
+        k_end = sp.k + length  # x_{s+L} is the sample of iteration k_end
+        t_end = k_end.astype(dtype) * p.ts_s
+        t_s = sp.k.astype(dtype) * p.ts_s
+        z_np = p.z_ref_m - e_np
+        # both new samples are checked as the engine will see them (E from the rounded Z): at rest,
+        # or within rounding of a boundary, the monotone-Z argument alone does not settle them
+        ok = (sp.cur_ok & tab.ok[i] & (k_end <= n_run)
+              & ((sp.v_prev * v_nc >= 0) | ((jnp.abs(sp.v_prev) < V_REST) & (jnp.abs(v_nc) < V_REST)))
+              & _holds_brake(PlantState(z_nc, v_nc, c.x.f_vbm_n), t_end, fd, p) & ~_diverged_now(z_nc, p)
+              & _holds_brake(PlantState(z_np, v_np, c.x.f_vbm_n), t_end - p.ts_s, fd, p) & ~_diverged_now(z_np, p)
+              & (_sigma(p.z_ref_m - z_nc, p.a_m) == cy.exc_sign) & (_sigma(p.z_ref_m - z_np, p.a_m) == cy.exc_sign)
+              & (_in_window(t_s, horizon) == _in_window(t_end, horizon))
+              & (_step_count(t_end, p, cfg) == steps0)
+              & jnp.isfinite(v_nc))
+        e, v = sp.e, sp.v
+        e2 = q[0, 0] * e * e + q[1, 1] * v * v + q[2, 2] * n0 * n0 + 2.0 * (
+            q[0, 1] * e * v + q[0, 2] * e * n0 + q[1, 2] * v * n0)
+        ends = jnp.maximum(jnp.abs(e), jnp.abs(e_np))
+        outside = cy.exc_sign != 0
+        peak = jnp.where(outside & (jnp.abs(sp.e_prev) > jnp.abs(sp.exc_peak)), sp.e_prev, sp.exc_peak)
+        peak = jnp.where(outside & (jnp.abs(e_np) > jnp.abs(peak)), e_np, peak)
+        taken = _Span(
+            k_end, e_np, v_np, e_nc, v_nc, sp.cur_ok,
+            sp.sum_e2 + e2, jnp.maximum(sp.max_abs_e, ends),
+            jnp.where(_in_window(t_s, horizon), jnp.maximum(sp.cycle_max_abs_e, ends), sp.cycle_max_abs_e),
+            peak, jnp.maximum(sp.z_deepest, p.z_ref_m - jnp.minimum(e, e_np)),
+        )
+        return jax.tree.map(lambda a, b: jnp.where(ok, a, b), taken, sp)
+
+    if jnp.ndim(tab.ok) == 1:  # tables shared by the batch: a rolled loop keeps the program small
+        sp = lax.fori_loop(0, J_LEVELS + 1, level, sp)
+    else:  # per-run tables: unrolled, so each level reads static slices (a rolled loop copies them)
+        for j in range(J_LEVELS + 1):
+            sp = level(j, sp)
+
+    moved = sp.k != k
+    x_prev = PlantState(p.z_ref_m - sp.e_prev, sp.v_prev, c.x_prev.f_vbm_n)
+    x = PlantState(p.z_ref_m - sp.e, sp.v, c.x.f_vbm_n)
+    t_new_prev = (sp.k - 1).astype(dtype) * p.ts_s
+    m = c.m._replace(sum_e2=sp.sum_e2, max_abs_e=sp.max_abs_e, cycle_max_abs_e=sp.cycle_max_abs_e,
+                     cy=cy._replace(exc_peak=sp.exc_peak, z_deepest=sp.z_deepest))
+    leaped = c._replace(x=x, x_prev=x_prev, f_net_prev=net_force_n(x_prev, f_dist_n(t_new_prev, p, cfg.terms), p),
+                        m=m)
+    return _select(moved, leaped, c), sp.k
+
+
+class _Lanes(NamedTuple):
+    run: Any  # (K,) index of the lane's run in the chunk, -1: idle
+    k: Any  # (K,) the lane's next iteration
+    c: Any  # _Carry of K runs
+    p: Any  # RunParams of the lanes (per-run leaves (K,), shared leaves as they are)
+    setup: Any  # per-lane exact step matrices (or shared)
+    tab: Any  # per-lane leap tables (or shared)
+
+
+class _State(NamedTuple):
+    lanes: _Lanes
+    out: Any  # metrics of the chunk's runs, (n, ...) each
+    next_run: Any  # (1,) the next pending run
+    iterations: Any  # (1,) iterations taken (a diagnostic)
+
+
+def _select_last(mask, new, old):
+    return jax.tree.map(lambda a, b: jnp.where(mask, a, b), new, old)
+
+
+def _select(mask, new, old):
+    def sel(a, b):
+        m = mask.reshape(mask.shape + (1,) * (jnp.ndim(a) - 1))
+        return jnp.where(m, a, b)
+    return jax.tree.map(sel, new, old)
+
+
+class _Chunk:
+    """The pieces of the lane engine for one chunk layout: ``n`` runs on this device, ``axes`` as
+    in :func:`vbmsweep.integrate.simulate_local`."""
+
+    def __init__(self, cfg: ig.SimConfig, axes: RunParams, n: int, refill_every: int, leap_on: bool):
+        self.cfg, self.axes, self.n, self.refill_every, self.leap_on = cfg, axes, n, refill_every, leap_on
+        self.plant_varies = any(getattr(axes, f) == 0 for f in ig._PLANT_FIELDS)
+        self.mats_axes = 0 if self.plant_varies else None
+        # per-run leap tables keep the run axis last: the leap runs at batch level, and one table
+        # entry of every lane is then a contiguous vector (run axis first: a strided gather)
+        self.tab_axes = -1 if self.plant_varies else None
+        self.lane_axes = RunParams(*(0 if a == 0 else None for a in axes))
+
+    def tables(self, p):
+        """Per-run constants and initial carries, computed once by one program: a value computed
+        by two programs can differ in its last bit (the compiler fuses multiply-adds as it sees
+        fit), and a run's result must not depend on the lane or phase that serves it."""
+        setup = jax.vmap(ig._step_matrices, in_axes=(self.axes, None), out_axes=self.mats_axes,
+                         axis_size=self.n)(p, self.cfg)
+        tab = jax.vmap(leap_tables, in_axes=(self.axes,), out_axes=self.tab_axes, axis_size=self.n)(p)
+        c0 = jax.vmap(ig._init, in_axes=(self.axes, None), axis_size=self.n)(p, self.cfg)
+        return setup, tab, c0
+
+    def _take(self, tree, idx, last=False):
+        if not self.plant_varies:
+            return tree
+        return jax.tree.map(lambda x: x[..., idx] if last else x[idx], tree)
+
+    def init_lanes(self, p, setup_all, tab_all, c0_all, run_idx):
+        idx = jnp.clip(run_idx, 0, self.n - 1)
+        lp = RunParams(*(x[idx] if a == 0 else x for x, a in zip(p, self.axes)))
+        c = jax.tree.map(lambda x: x[idx], c0_all)
+        return lp, c, self._take(setup_all, idx), self._take(tab_all, idx, last=True)
+
+    def finalize_lanes(self, ls: _Lanes):
+        k = ls.run.shape[0]
+        _, horizon = jax.vmap(ig._n_run, in_axes=(self.lane_axes,), axis_size=k)(ls.p)
+        final_e = ls.p.z_ref_m - ls.c.x.z_m
+        return jax.vmap(mx.finalize, axis_size=k)(ls.c.m, final_e, horizon, jnp.broadcast_to(ls.p.ts_s, (k,)))
+
+    def start(self, p, setup_all, tab_all, c0_all, lanes: int) -> _State:
+        run0 = jnp.arange(lanes, dtype=jnp.int32)
+        lp, c, setup, tab = self.init_lanes(p, setup_all, tab_all, c0_all, run0)
+        ls = _Lanes(jnp.where(run0 < self.n, run0, -1), jnp.zeros(lanes, jnp.int32), c, lp, setup, tab)
+        out = jax.tree.map(lambda x: jnp.zeros((self.n,) + x.shape[1:], x.dtype),
+                           jax.eval_shape(self.finalize_lanes, ls))
+        return _State(ls, out, jnp.full((1,), min(lanes, self.n), jnp.int32), jnp.zeros((1,), jnp.int32))
+
+    def _iteration(self, _, ls: _Lanes) -> _Lanes:
+        cfg = self.cfg
+
+        def plain_lane(c, k, lp, setup):
+            c, cev, _ = ig._period(c, k, lp, setup, cfg)
+            return c, cev, k + 1
+
+        step = jax.vmap(plain_lane, in_axes=(0, 0, self.lane_axes, self.mats_axes), axis_size=ls.run.shape[0])
+        c, k = ls.c, ls.k
+        if self.leap_on:  # batch level: every operation of the leap is elementwise over lanes
+            c, k = leap(c, k, ls.p, ls.tab, cfg)
+        c, cev, k = step(c, k, ls.p, ls.setup)
+        m = lax.cond(jnp.any(mx.any_event(cev)), lambda m: mx.record_events(m, cev), lambda m: m, c.m)
+        return ls._replace(c=c._replace(m=m), k=k)
+
+    def _refill(self, st: _State, p, setup_all, tab_all, c0_all) -> _State:
+        ls = st.lanes
+        done = (ls.run >= 0) & (ls.k >= 1) & ~ls.c.live_prev
+        met = self.finalize_lanes(ls)
+        rows = jnp.where(done, ls.run, self.n)
+        out = jax.tree.map(lambda o, v: o.at[rows].set(v, mode="drop"), st.out, met)
+        free = done | (ls.run < 0)
+        new_run = st.next_run[0] + jnp.cumsum(free.astype(jnp.int32)) - 1
+        fresh = free & (new_run < self.n)
+        lp, c, setup, tab = self.init_lanes(p, setup_all, tab_all, c0_all, new_run)
+        ls = _Lanes(
+            run=jnp.where(fresh, new_run, jnp.where(free, -1, ls.run)),
+            k=jnp.where(fresh, 0, ls.k),
+            c=_select(fresh, c, ls.c),
+            p=RunParams(*(_select(fresh, a, b) if ax == 0 else b for a, b, ax in zip(lp, ls.p, self.lane_axes))),
+            setup=_select(fresh, setup, ls.setup) if self.plant_varies else ls.setup,
+            tab=_select_last(fresh, tab, ls.tab) if self.plant_varies else ls.tab,
+        )
+        return _State(ls, out, st.next_run + jnp.sum(fresh.astype(jnp.int32)).astype(jnp.int32),
+                      st.iterations + self.refill_every)
+
+    def advance(self, st: _State, p, setup_all, tab_all, c0_all, stop_active: int) -> _State:
+        """Iterate and refill until every run is done, or the queue is empty and at most
+        ``stop_active`` lanes are still busy (the caller then moves them to fewer lanes)."""
+        ig.TRACE_COUNT += 1
+
+        def body(st):
+            ls = lax.fori_loop(0, self.refill_every, self._iteration, st.lanes)
+            return self._refill(st._replace(lanes=ls), p, setup_all, tab_all, c0_all)
+
+        def cond(st):
+            busy = jnp.sum((st.lanes.run >= 0).astype(jnp.int32))
+            return (busy > 0) & ((st.next_run[0] < self.n) | (busy > stop_active))
+
+        return lax.while_loop(cond, body, st)
+
+    def shrink(self, st: _State, lanes: int) -> _State:
+        """Move the busy lanes (at most ``lanes`` of them) to a state of ``lanes`` lanes."""
+        ls = st.lanes
+        order = jnp.argsort(ls.run < 0, stable=True)[:lanes]
+
+        def part(tree, varies):
+            return jax.tree.map(lambda x: x[order], tree) if varies else tree
+
+        def part_last(tree, varies):
+            return jax.tree.map(lambda x: x[..., order], tree) if varies else tree
+
+        small = _Lanes(ls.run[order], ls.k[order], part(ls.c, True),
+                       RunParams(*(x[order] if a == 0 else x for x, a in zip(ls.p, self.lane_axes))),
+                       part(ls.setup, self.plant_varies), part_last(ls.tab, self.plant_varies))
+        return st._replace(lanes=small)
+
+
+def lane_schedule(n_local: int, lanes: int) -> list[int]:
+    """Lane counts of the successive phases: ``lanes``, then /8 for the tail while that leaves at
+    least 64 (each phase is one more compiled program)."""
+    k = max(1, min(int(lanes), int(n_local)))
+    out = [k]
+    while out[-1] >= 512:
+        out.append(out[-1] // 8)
+    return out
+
+
+def _state_specs(st: _State, chunk: _Chunk):
+    from jax.sharding import PartitionSpec
+
+    run, shared = PartitionSpec("runs"), PartitionSpec()
+    ls = st.lanes
+
+    def like(tree, spec):
+        return jax.tree.map(lambda _: spec, tree)
+
+    def last(tree):
+        return jax.tree.map(lambda x: PartitionSpec(*([None] * (len(x.shape) - 1)), "runs"), tree)
+
+    lanes = _Lanes(run, run, like(ls.c, run),
+                   RunParams(*(run if a == 0 else shared for a in chunk.lane_axes)),
+                   like(ls.setup, run if chunk.plant_varies else shared),
+                   last(ls.tab) if chunk.plant_varies else like(ls.tab, shared))
+    return _State(lanes, like(st.out, run), run, run)
+
+
+@functools.lru_cache(maxsize=None)
+def _programs(in_axes: RunParams, axis_size: int, cfg: ig.SimConfig, mesh, lanes: int, refill_every: int,
+              leap_on: bool):
+    """The compiled pieces of one chunk layout: the per-run tables (computed once, by one program,
+    so that a run's matrices do not depend on which program or lane serves it), then per lane
+    count ``(start or shrink, advance)``."""
+    opts = ig._CPU_COMPILER_OPTIONS if jax.default_backend() == "cpu" else None
+    n_dev = 1 if mesh is None else mesh.devices.size
+    n_local = axis_size // n_dev
+    chunk = _Chunk(cfg, in_axes, n_local, refill_every, leap_on)
+    schedule = lane_schedule(n_local, lanes)
+    tables = chunk.tables
+    if mesh is not None:
+        from jax.sharding import PartitionSpec
+
+        run, shared = PartitionSpec("runs"), PartitionSpec()
+        pspec = RunParams(*(run if a == 0 else shared for a in in_axes))
+        template = RunParams(*(jax.ShapeDtypeStruct(((n_local,) if a == 0 else ()) + (
+            (N_STEPS_MAX,) if f in ("step_times_s", "step_n") else ()), jnp.float64)
+            for f, a in zip(RunParams._fields, in_axes)))
+        tab_shape = jax.eval_shape(chunk.tables, template)
+        tspec = (jax.tree.map(lambda _: run if chunk.plant_varies else shared, tab_shape[0]),
+                 jax.tree.map(lambda x: PartitionSpec(*([None] * (len(x.shape) - 1)), "runs")
+                              if chunk.plant_varies else shared, tab_shape[1]),
+                 jax.tree.map(lambda _: run, tab_shape[2]))
+        tables = jax.shard_map(tables, mesh=mesh, in_specs=(pspec,), out_specs=tspec, check_vma=False)
+    phases = []
+    for j, k in enumerate(schedule):
+        stop = schedule[j + 1] if j + 1 < len(schedule) else 0
+        first = functools.partial(chunk.start, lanes=k) if j == 0 else functools.partial(chunk.shrink, lanes=k)
+        adv = functools.partial(chunk.advance, stop_active=stop)
+        if mesh is not None:
+            sspec = _state_specs(jax.eval_shape(functools.partial(chunk.start, lanes=k), template, *tab_shape), chunk)
+            first = jax.shard_map(first, mesh=mesh, in_specs=(pspec, *tspec) if j == 0 else (sspec,),
+                                  out_specs=sspec, check_vma=False)
+            adv = jax.shard_map(adv, mesh=mesh, in_specs=(sspec, pspec, *tspec), out_specs=sspec, check_vma=False)
+        phases.append((jax.jit(first, compiler_options=opts), jax.jit(adv, compiler_options=opts)))
+    return jax.jit(tables, compiler_options=opts), phases
+
+
+def simulate_batch(p: RunParams, cfg: ig.SimConfig, n_runs: int, mesh=None, lanes: int = DEFAULT_LANES,
+                   refill_every: int = DEFAULT_REFILL_EVERY, leap_on: bool = True):
+    """The lane engine on a device batch (as :func:`vbmsweep.integrate.simulate_batch`): the
+    metrics of every run.  Phases with fewer lanes serve the tail of long runs."""
+    axes = RunParams(*(0 if jnp.ndim(x) > ig._RUN_RANK[i] else None for i, x in enumerate(p)))
+    if mesh is not None and not any(a == 0 for a in axes):
+        mesh = None
+    tables, phases = _programs(axes, int(n_runs), cfg, mesh, int(lanes), int(refill_every), bool(leap_on))
+    setup_all, tab_all, c0_all = tables(p)
+    st = None
+    for j, (first, adv) in enumerate(phases):
+        st = first(p, setup_all, tab_all, c0_all) if j == 0 else first(st)
+        st = adv(st, p, setup_all, tab_all, c0_all)
+        if _DEBUG:
+            import time
+            t0 = time.perf_counter()
+            jax.block_until_ready(st)
+            print("phase", j, st.lanes.run.shape, time.perf_counter() - t0, np.asarray(st.iterations), flush=True)
+    return st.out
