@@ -168,6 +168,18 @@ def _n_run(p: RunParams):
     return n_run, n_run.astype(p.K2.dtype) * p.ts_s
 
 
+def diverged_at(z_m, p: RunParams):
+    """The envelope test at a sample: surfaced (where div_surface), beyond div_depth_m, |E| beyond
+    div_error_m, or not finite."""
+    return ((z_m < 0) & (p.div_surface > 0.5)) | (z_m > p.div_depth_m) | (
+        jnp.abs(p.z_ref_m - z_m) > p.div_error_m) | ~jnp.isfinite(z_m)
+
+
+def in_cycle_window(t_s, horizon_s):
+    """The sample lies in the last quarter of the horizon (cycle_amplitude_m's window)."""
+    return t_s >= 0.75 * horizon_s - 1e-9 * horizon_s
+
+
 def _account(c: _Carry, k, f_net_k, p: RunParams):
     """Fold period k-1 (from x_prev to x under u_prev) and sample k-1 into the metrics:
     ``(m, cycle_events)`` with the events at sample k-1.  ``f_net_k``: the true F_net at t_k."""
@@ -175,8 +187,7 @@ def _account(c: _Carry, k, f_net_k, p: RunParams):
     t_next = k.astype(p.K2.dtype) * p.ts_s
     e_sample = p.z_ref_m - c.x_prev.z_m
     e_next = p.z_ref_m - c.x.z_m
-    diverged_now = ((c.x.z_m < 0) & (p.div_surface > 0.5)) | (c.x.z_m > p.div_depth_m) | (
-        jnp.abs(e_next) > p.div_error_m) | ~jnp.isfinite(c.x.z_m)
+    diverged_now = diverged_at(c.x.z_m, p)
     # mean depth over the period (Z is smooth on the 0.1 s scale): power and hydraulic work; above
     # the surface the gauge pressure is 0, not negative (a surfacing run's last period)
     z_mid = jnp.maximum(0.5 * (c.x_prev.z_m + c.x.z_m), 0.0)
@@ -185,7 +196,7 @@ def _account(c: _Carry, k, f_net_k, p: RunParams):
     work_out, work_in = z_mid * jnp.maximum(df, 0.0), z_mid * jnp.maximum(-df, 0.0)
     m = mx.update(
         c.m, live=c.live_prev, ts_s=p.ts_s, u_prev_v=c.u_prev2, u_v=c.u_prev,
-        e_next_m=e_next, t_next_s=t_next, in_cycle_window=t_next >= 0.75 * horizon - 1e-9 * horizon,
+        e_next_m=e_next, t_next_s=t_next, in_cycle_window=in_cycle_window(t_next, horizon),
         diverged_now=diverged_now, power_w=power, work_out_j=work_out, work_in_j=work_in,
         eta=mx.drive_efficiency(p), brake_release_j=p.brake_release_j,
     )

@@ -122,20 +122,10 @@ def _sigma(e, a):
     return jnp.where(jnp.abs(e) > a, jnp.sign(e), 0.0)
 
 
-def _diverged_now(z, p: RunParams):
-    """The divergence test of :func:`vbmsweep.integrate._account`."""
-    return ((z < 0) & (p.div_surface > 0.5)) | (z > p.div_depth_m) | (jnp.abs(p.z_ref_m - z) > p.div_error_m) | (
-        ~jnp.isfinite(z))
-
-
 def _holds_brake(x: PlantState, t, fd, p: RunParams):
     """Table 1 decides U = 0 at this sample (computed exactly as the controller does)."""
     obs = Observation(t, x.z_m, x.v_mps, x.f_vbm_n, net_force_n(x, fd, p), p.z_ref_m - x.z_m)
     return vsc_voltage(obs, p) == 0
-
-
-def _in_window(t, horizon):
-    return t >= 0.75 * horizon - 1e-9 * horizon
 
 
 def _step_count(t, p: RunParams, cfg):
@@ -178,7 +168,7 @@ def leap(c: ig._Carry, k, p: RunParams, tab: LeapTables, cfg: ig.SimConfig):
     start_ok = ((c.u_prev == 0) & (c.u_prev2 == 0) & c.live_prev & (k >= 1) & ~mx.diverged(c.m)
                 & (_sigma(p.z_ref_m - c.x_prev.z_m, p.a_m) == cy.exc_sign)
                 & (f_dist_n(t_cur, p, cfg.terms) == fd))
-    cur_ok = _holds_brake(c.x, t_cur, fd, p) & ~_diverged_now(c.x.z_m, p)
+    cur_ok = _holds_brake(c.x, t_cur, fd, p) & ~ig.diverged_at(c.x.z_m, p)
     sp = _Span(k, p.z_ref_m - c.x_prev.z_m, c.x_prev.v_mps, p.z_ref_m - c.x.z_m, c.x.v_mps, start_ok & cur_ok,
                c.m.sum_e2, c.m.max_abs_e, c.m.cycle_max_abs_e, cy.exc_peak, cy.z_deepest)
 
@@ -204,10 +194,10 @@ def leap(c: ig._Carry, k, p: RunParams, tab: LeapTables, cfg: ig.SimConfig):
         # or within rounding of a boundary, the monotone-Z argument alone does not settle them
         ok = (sp.cur_ok & tab.ok[i] & (k_end <= n_run)
               & ((sp.v_prev * v_nc >= 0) | ((jnp.abs(sp.v_prev) < V_REST) & (jnp.abs(v_nc) < V_REST)))
-              & _holds_brake(PlantState(z_nc, v_nc, c.x.f_vbm_n), t_end, fd, p) & ~_diverged_now(z_nc, p)
-              & _holds_brake(PlantState(z_np, v_np, c.x.f_vbm_n), t_end - p.ts_s, fd, p) & ~_diverged_now(z_np, p)
+              & _holds_brake(PlantState(z_nc, v_nc, c.x.f_vbm_n), t_end, fd, p) & ~ig.diverged_at(z_nc, p)
+              & _holds_brake(PlantState(z_np, v_np, c.x.f_vbm_n), t_end - p.ts_s, fd, p) & ~ig.diverged_at(z_np, p)
               & (_sigma(p.z_ref_m - z_nc, p.a_m) == cy.exc_sign) & (_sigma(p.z_ref_m - z_np, p.a_m) == cy.exc_sign)
-              & (_in_window(t_s, horizon) == _in_window(t_end, horizon))
+              & (ig.in_cycle_window(t_s, horizon) == ig.in_cycle_window(t_end, horizon))
               & (_step_count(t_end, p, cfg) == steps0)
               & jnp.isfinite(v_nc))
         e, v = sp.e, sp.v
@@ -220,7 +210,7 @@ def leap(c: ig._Carry, k, p: RunParams, tab: LeapTables, cfg: ig.SimConfig):
         taken = _Span(
             k_end, e_np, v_np, e_nc, v_nc, sp.cur_ok,
             sp.sum_e2 + e2, jnp.maximum(sp.max_abs_e, ends),
-            jnp.where(_in_window(t_s, horizon), jnp.maximum(sp.cycle_max_abs_e, ends), sp.cycle_max_abs_e),
+            jnp.where(ig.in_cycle_window(t_s, horizon), jnp.maximum(sp.cycle_max_abs_e, ends), sp.cycle_max_abs_e),
             peak, jnp.maximum(sp.z_deepest, p.z_ref_m - jnp.minimum(e, e_np)),
         )
         return jax.tree.map(lambda a, b: jnp.where(ok, a, b), taken, sp)
