@@ -240,3 +240,42 @@ def test_rk4_with_a_wave_matches_scipy():
     for k, u in enumerate(tr.u_v[:-1]):
         x = solve_ivp(rhs, (k * 0.1, (k + 1) * 0.1), x, args=(u,), method="DOP853", rtol=1e-11, atol=1e-13).y[:, -1]
     assert abs(x[0] - tr.z_m[-1]) < 1e-9
+
+
+def test_expm_matches_scipy_on_both_modes_and_on_random_matrices():
+    from vbmsweep.model import expm, mode_matrices
+    from vbmsweep.params import RunParams
+
+    p, _ = make_params()
+    p = RunParams(*(np.asarray(x, float) for x in p))
+    for released in (True, False):
+        a, b = (np.asarray(m) for m in mode_matrices(p, released))
+        aug = np.zeros((5, 5))
+        aug[:3, :3], aug[:3, 3:] = a, b
+        for ts in (0.01, 0.1, 2.0, 60.0):
+            ref = scipy.linalg.expm(aug * ts)
+            np.testing.assert_allclose(np.asarray(expm(aug * ts)), ref, rtol=1e-13, atol=1e-15 * np.abs(ref).max())
+    rng = np.random.default_rng(0)
+    for scale in (1e-8, 1e-2, 0.3, 3.0):
+        m = rng.normal(size=(4, 4)) * scale
+        ref = scipy.linalg.expm(m)
+        np.testing.assert_allclose(np.asarray(expm(m)), ref, rtol=0, atol=1e-12 * np.abs(ref).max())
+    assert np.array_equal(np.asarray(expm(np.zeros((3, 3)))), np.eye(3))
+
+
+def test_no_program_calls_lapack():
+    # a vmapped batch of LAPACK calls (jax.scipy.linalg.expm, jnp.linalg.solve) deadlocked XLA's
+    # CPU thread pool with a few thousand per-run plants (model.expm); the per-run constants of
+    # every engine, the observer's included, are plain array arithmetic
+    import jax
+
+    from vbmsweep import leap
+    from vbmsweep.params import RunParams
+
+    p, _ = make_params({"K2": np.linspace(7000.0, 9000.0, 8), "ts_s": np.linspace(0.05, 0.5, 8)})
+    p = RunParams(*(np.asarray(x) for x in p))
+    for cfg in (integrate.SimConfig(n_periods=10), integrate.SimConfig(n_periods=10, observer=True)):
+        axes = RunParams(*(0 if np.ndim(x) > integrate._RUN_RANK[i] else None for i, x in enumerate(p)))
+        chunk = leap._Chunk(cfg, axes, 8, 4, True)
+        hlo = jax.jit(chunk.tables).lower(p).as_text()
+        assert "lapack" not in hlo.lower() and "custom_call" not in hlo, cfg

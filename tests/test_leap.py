@@ -19,9 +19,10 @@ COUNTS = ("diverged", "switch_count", "brake_releases", "on_time_s", "volt_secon
 EVENTS = ("diverged_at_s", "alpha_errors_m", "peak_errors_m", "exit_f_net_n", "alpha_e_m", "alpha_f_net_n")
 TOL = 1e-7
 """Continuous metrics agree to TOL x max(1, |value|).  The two engines round differently and the
-sampled closed loop amplifies rounding over many switches: measured on 2 000 of these runs (600 s,
-ts 0.01-2 s), the worst is final_error_m at 5e-8 (12 runs above 1e-8, 173 above 1e-9); the integrated
-metrics (rms, energy, work) stay below 4e-9.  Counts and event instants agree exactly."""
+sampled closed loop amplifies rounding (the brake mode has an unstable real root for psi > 0).
+Measured on 20 000 of these runs (seed 1): over 300 s the worst is 1.3e-9 (3 runs above 1e-9); over
+600 s final_error_m reaches 2.3e-7 (1 146 runs above 1e-9).  TOL leaves room for another CPU's
+rounding; counts and event instants agree exactly."""
 
 
 def random_runs(n: int, seed: int, horizon_s: float = 600.0):
@@ -71,25 +72,24 @@ def compare(a: dict, b: dict, tol: float = TOL) -> dict[str, float]:
 
 @pytest.mark.slow
 def test_random_runs_agree():
-    """1 500 random runs of 120 s (up to 12 000 periods each): identical switch counts, brake releases, on-time, divergence
-    (and its instant), alpha and cycle points (to rounding), every continuous metric to TOL."""
-    # 1 500, not the 20 000 the issue asks for: with 2 000 of these runs one call of either engine
-    # was seen to deadlock inside XLA's CPU runtime (jax 0.10.2; all threads parked, README "Known
-    # problems"); 20 000 runs were compared by hand in smaller calls (benchmarks/LEAP.md)
-    p, steps = random_runs(1_500, seed=1, horizon_s=120.0)
+    """20 000 random runs of 300 s (up to 30 000 periods each): identical switch counts, brake
+    releases, on-time, divergence (and its instant), alpha and cycle points, every continuous
+    metric to TOL."""
+    p, steps = random_runs(20_000, seed=1, horizon_s=300.0)
     a = integrate.simulate(p, n_periods=steps, leap=False)
     b = integrate.simulate(p, n_periods=steps, leap=True)
     assert 0.01 < np.mean(a["diverged"]) < 0.9  # the sample holds diverging and bounded runs
     compare(a, b)
 
 
-def test_random_runs_agree_quick():
-    p, steps = random_runs(600, seed=2, horizon_s=300.0)
-    compare(integrate.simulate(p, n_periods=steps, leap=False), integrate.simulate(p, n_periods=steps, leap=True))
-
-
-def test_the_leap_skips_most_periods_and_rows_do_not_depend_on_lanes_chunks_or_order():
+def test_rows_do_not_depend_on_lanes_chunks_or_order():
+    # one plant and one ts for the batch (shared tables: these four layouts compile in seconds);
+    # the per-run-table path of the refill is exercised by test_random_runs_agree (20 000 runs
+    # over lanes of 1 024, compared with the per-period engine)
     p, steps = random_runs(300, seed=3, horizon_s=600.0)
+    p = p._replace(ts_s=np.full(300, 0.2), K1=np.full(300, 4.44e-4), K2=np.full(300, 7.9355e3),
+                   T2_s=np.full(300, 36.3), psi=np.full(300, 3.4e-7))
+    steps = 3000
     ref = integrate.simulate(p, n_periods=steps, leap=True)
     perm = np.random.default_rng(0).permutation(300)
     inv = np.argsort(perm)

@@ -307,7 +307,7 @@ _RUN_RANK = tuple(1 if f in ("step_times_s", "step_n") else 0 for f in RunParams
 """Rank of each leaf for one run (the step-disturbance leaves hold N_STEPS_MAX slots)."""
 
 
-@functools.lru_cache(maxsize=None)
+@functools.lru_cache(maxsize=8)  # compiled programs: bounded, a long-lived worker sees many layouts
 def _batched(in_axes: RunParams, axis_size: int, cfg: SimConfig, mesh):
     opts = _CPU_COMPILER_OPTIONS if jax.default_backend() == "cpu" else None
     if mesh is None:

@@ -40,7 +40,6 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
-import jax.scipy.linalg as jsl
 import numpy as np
 from jax import lax
 
@@ -48,7 +47,7 @@ from . import integrate as ig
 from . import metrics as mx
 from .controllers import VSC, Observation, vsc_voltage
 from .disturbances import f_dist_n
-from .model import net_force_n
+from .model import expm, net_force_n
 from .params import N_STEPS_MAX, PlantState, RunParams, rho_g
 
 J_LEVELS = 14
@@ -65,6 +64,7 @@ form bounds the excursion by a few V_REST/lambda), so the monotone-Z test is wai
 DEFAULT_LANES = 1024
 _DEBUG = bool(os.environ.get('VBMSWEEP_LEAP_DEBUG'))
 DEFAULT_REFILL_EVERY = 32
+_ROLL = bool(os.environ.get('VBMSWEEP_ROLL'))
 
 
 def applies(cfg: ig.SimConfig) -> bool:
@@ -96,7 +96,7 @@ def brake_matrix(p: RunParams):
 
 def leap_tables(p: RunParams) -> LeapTables:
     """Phi^(2^i) and Q_i for i = 0..J by repeated squaring: Q_{i+1} = Q_i + Phi_i' Q_i Phi_i."""
-    phi = jsl.expm(brake_matrix(p) * p.ts_s)
+    phi = expm(brake_matrix(p) * p.ts_s)
     phi = phi.at[2].set(jnp.array([0.0, 0.0, 1.0], dtype=phi.dtype))  # n0 frozen exactly
     q = jnp.zeros((3, 3), dtype=phi.dtype).at[0, 0].set(1.0)
     phis, qs = [phi], [q]
@@ -215,7 +215,7 @@ def leap(c: ig._Carry, k, p: RunParams, tab: LeapTables, cfg: ig.SimConfig):
         )
         return jax.tree.map(lambda a, b: jnp.where(ok, a, b), taken, sp)
 
-    if jnp.ndim(tab.ok) == 1:  # tables shared by the batch: a rolled loop keeps the program small
+    if jnp.ndim(tab.ok) == 1 or _ROLL:  # tables shared by the batch: a rolled loop keeps the program small
         sp = lax.fori_loop(0, J_LEVELS + 1, level, sp)
     else:  # per-run tables: unrolled, so each level reads static slices (a rolled loop copies them)
         for j in range(J_LEVELS + 1):
@@ -263,8 +263,10 @@ class _Chunk:
     """The pieces of the lane engine for one chunk layout: ``n`` runs on this device, ``axes`` as
     in :func:`vbmsweep.integrate.simulate_local`."""
 
-    def __init__(self, cfg: ig.SimConfig, axes: RunParams, n: int, refill_every: int, leap_on: bool):
+    def __init__(self, cfg: ig.SimConfig, axes: RunParams, n: int, refill_every: int, leap_on: bool,
+                 final_state: bool = False):
         self.cfg, self.axes, self.n, self.refill_every, self.leap_on = cfg, axes, n, refill_every, leap_on
+        self.final_state = final_state
         self.plant_varies = any(getattr(axes, f) == 0 for f in ig._PLANT_FIELDS)
         self.mats_axes = 0 if self.plant_varies else None
         # per-run leap tables keep the run axis last: the leap runs at batch level, and one table
@@ -297,7 +299,10 @@ class _Chunk:
         k = ls.run.shape[0]
         _, horizon = jax.vmap(ig._n_run, in_axes=(self.lane_axes,), axis_size=k)(ls.p)
         final_e = ls.p.z_ref_m - ls.c.x.z_m
-        return jax.vmap(mx.finalize, axis_size=k)(ls.c.m, final_e, horizon, jnp.broadcast_to(ls.p.ts_s, (k,)))
+        met = jax.vmap(mx.finalize, axis_size=k)(ls.c.m, final_e, horizon, jnp.broadcast_to(ls.p.ts_s, (k,)))
+        if self.final_state:
+            met = {**met, "final_z_m": ls.c.x.z_m, "final_v_mps": ls.c.x.v_mps, "final_f_vbm_n": ls.c.x.f_vbm_n}
+        return met
 
     def start(self, p, setup_all, tab_all, c0_all, lanes: int) -> _State:
         run0 = jnp.arange(lanes, dtype=jnp.int32)
@@ -404,16 +409,16 @@ def _state_specs(st: _State, chunk: _Chunk):
     return _State(lanes, like(st.out, run), run, run)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.lru_cache(maxsize=8)  # compiled programs: bounded, a long-lived worker sees many layouts
 def _programs(in_axes: RunParams, axis_size: int, cfg: ig.SimConfig, mesh, lanes: int, refill_every: int,
-              leap_on: bool):
+              leap_on: bool, final_state: bool = False):
     """The compiled pieces of one chunk layout: the per-run tables (computed once, by one program,
     so that a run's matrices do not depend on which program or lane serves it), then per lane
     count ``(start or shrink, advance)``."""
     opts = ig._CPU_COMPILER_OPTIONS if jax.default_backend() == "cpu" else None
     n_dev = 1 if mesh is None else mesh.devices.size
     n_local = axis_size // n_dev
-    chunk = _Chunk(cfg, in_axes, n_local, refill_every, leap_on)
+    chunk = _Chunk(cfg, in_axes, n_local, refill_every, leap_on, final_state)
     schedule = lane_schedule(n_local, lanes)
     tables = chunk.tables
     if mesh is not None:
@@ -445,13 +450,16 @@ def _programs(in_axes: RunParams, axis_size: int, cfg: ig.SimConfig, mesh, lanes
 
 
 def simulate_batch(p: RunParams, cfg: ig.SimConfig, n_runs: int, mesh=None, lanes: int = DEFAULT_LANES,
-                   refill_every: int = DEFAULT_REFILL_EVERY, leap_on: bool = True):
+                   refill_every: int = DEFAULT_REFILL_EVERY, leap_on: bool = True, final_state: bool = False):
     """The lane engine on a device batch (as :func:`vbmsweep.integrate.simulate_batch`): the
-    metrics of every run.  Phases with fewer lanes serve the tail of long runs."""
+    metrics of every run.  Phases with fewer lanes serve the tail of long runs.  ``final_state``
+    adds each run's state at its last sample (``final_z_m``, ``final_v_mps``, ``final_f_vbm_n``;
+    for analyses such as benchmarks/leap_flips.py)."""
     axes = RunParams(*(0 if jnp.ndim(x) > ig._RUN_RANK[i] else None for i, x in enumerate(p)))
     if mesh is not None and not any(a == 0 for a in axes):
         mesh = None
-    tables, phases = _programs(axes, int(n_runs), cfg, mesh, int(lanes), int(refill_every), bool(leap_on))
+    tables, phases = _programs(axes, int(n_runs), cfg, mesh, int(lanes), int(refill_every), bool(leap_on),
+                               bool(final_state))
     setup_all, tab_all, c0_all = tables(p)
     st = None
     for j, (first, adv) in enumerate(phases):

@@ -12,7 +12,7 @@ State x = (Z, V, F) (MODEL.md; paper eqs. 1, 4, 22-25):
 from __future__ import annotations
 
 import jax.numpy as jnp
-import jax.scipy.linalg as jsl
+from jax import lax
 
 from .params import PlantState, RunParams, f_vbm_limit_n, rho_g
 
@@ -71,6 +71,31 @@ def mode_matrices(p: RunParams, released: bool):
     return a, b
 
 
+EXPM_TAYLOR_DEGREE = 18
+EXPM_MAX_SQUARINGS = 64
+
+
+def expm(a):
+    """exp(a) of one small square matrix: scaling and squaring with a degree-18 Taylor polynomial.
+
+    Written in array arithmetic on purpose: ``jax.scipy.linalg.expm`` solves with LAPACK's getrf,
+    and a vmapped batch of those (one plant per run, a few thousand runs) splits over XLA's CPU
+    thread pool from inside that pool and deadlocks there (jaxlib 0.10.2, 2 threads: every thread
+    waits in ParallelBatchMap).  With ||a / 2^s||_1 <= 1/2 the truncation error is below
+    0.5^19/19! ~ 2e-23 relative, so the result is exp(a) to rounding (tests/test_engine.py checks
+    it against scipy)."""
+    n = a.shape[-1]
+    eye = jnp.eye(n, dtype=a.dtype)
+    norm = jnp.max(jnp.sum(jnp.abs(a), axis=-2), axis=-1)
+    s = jnp.clip(jnp.ceil(jnp.log2(norm / 0.5)), 0, EXPM_MAX_SQUARINGS)
+    s = jnp.where(jnp.isfinite(s), s, EXPM_MAX_SQUARINGS).astype(jnp.int32)
+    x = a * jnp.exp2(-s.astype(a.dtype))  # a power of two: exact
+    p = eye
+    for k in range(EXPM_TAYLOR_DEGREE, 0, -1):
+        p = eye + (x @ p) / k
+    return lax.fori_loop(0, EXPM_MAX_SQUARINGS, lambda i, p: jnp.where(i < s, p @ p, p), p)
+
+
 def exact_step_matrices(p: RunParams, released: bool, dt_s):
     """Exact zero-order-hold discretisation over ``dt_s`` of one linear mode.
 
@@ -79,5 +104,5 @@ def exact_step_matrices(p: RunParams, released: bool, dt_s):
     a, b = mode_matrices(p, released)
     aug = jnp.zeros((5, 5), dtype=a.dtype)
     aug = aug.at[:3, :3].set(a).at[:3, 3:].set(b)
-    e = jsl.expm(aug * dt_s)
+    e = expm(aug * dt_s)
     return e[:3, :3], e[:3, 3:]

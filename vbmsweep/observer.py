@@ -54,7 +54,9 @@ def gain(p: RunParams):
     zs = jnp.exp(-jnp.stack([p.obs_p1_rad_s, p.obs_p2_rad_s, p.obs_p3_rad_s]) * p.ts_s)
     eye = jnp.eye(3, dtype=a.dtype)
     phi_a = (a - zs[0] * eye) @ (a - zs[1] * eye) @ (a - zs[2] * eye)
-    return phi_a @ jnp.linalg.solve(obs, jnp.array([0.0, 0.0, 1.0], dtype=a.dtype))
+    # obs x = e3 solved as x = (h x hA) / (hA^2 . (h x hA)): no LAPACK call (model.expm says why)
+    w = jnp.cross(obs[0], obs[1])
+    return phi_a @ (w / jnp.dot(obs[2], w))
 
 
 def measure_depth_m(z_m, k, p: RunParams, noise: bool, quant: bool):
