@@ -64,7 +64,6 @@ form bounds the excursion by a few V_REST/lambda), so the monotone-Z test is wai
 DEFAULT_LANES = 1024
 _DEBUG = bool(os.environ.get('VBMSWEEP_LEAP_DEBUG'))
 DEFAULT_REFILL_EVERY = 32
-_ROLL = bool(os.environ.get('VBMSWEEP_ROLL'))
 
 
 def applies(cfg: ig.SimConfig) -> bool:
@@ -215,7 +214,7 @@ def leap(c: ig._Carry, k, p: RunParams, tab: LeapTables, cfg: ig.SimConfig):
         )
         return jax.tree.map(lambda a, b: jnp.where(ok, a, b), taken, sp)
 
-    if jnp.ndim(tab.ok) == 1 or _ROLL:  # tables shared by the batch: a rolled loop keeps the program small
+    if jnp.ndim(tab.ok) == 1:  # tables shared by the batch: a rolled loop keeps the program small
         sp = lax.fori_loop(0, J_LEVELS + 1, level, sp)
     else:  # per-run tables: unrolled, so each level reads static slices (a rolled loop copies them)
         for j in range(J_LEVELS + 1):
