@@ -34,21 +34,12 @@ def experiment_params(path: Path, sample: int | None, seed: int = 0):
     exp = load(path, output="/tmp/unused")
     n = len(exp)
     idx = np.arange(n) if sample is None or sample >= n else np.sort(np.random.default_rng(seed).choice(n, sample, replace=False))
-    rows = exp.design.rows(0, n) if len(idx) == n else {k: v[idx] for k, v in _rows_at(exp, idx).items()}
+    rows = {k: np.asarray(v)[idx] for k, v in exp.design.rows(0, n).items()}
     m = len(idx)
     values = {k: rows.get(k, v) for k, v in exp.design.base.items()}
     params, _ = make_params({k: np.broadcast_to(np.asarray(v, float), (m,)) for k, v in values.items()})
     steps = int(np.max(np.round(np.asarray(params.horizon_s) / np.asarray(params.ts_s))))
     return exp, params, steps
-
-
-def _rows_at(exp, idx):
-    out: dict[str, list] = {}
-    for i in idx:  # designs decode any run index without materialising the rest
-        r = exp.design.rows(int(i), int(i) + 1)
-        for k, v in r.items():
-            out.setdefault(k, []).append(v[0])
-    return {k: np.asarray(v) for k, v in out.items()}
 
 
 def timed(params, steps, leap: bool, dtype: str, chunk_size: int) -> float:

@@ -166,3 +166,17 @@ def test_refine_runs_the_experiments_own_observer_and_sensor(monkeypatch):
     exp = parse('name = "r"\nhorizon_s = 60.0\nts_s = 0.1\nuse_observer = true\n[base]\ndepth_noise_m = 0.002\n')
     rf.critical_u_switch({"z_ref_m": np.array([50.0]), "e0_m": np.array([2.0])}, exp, tol_v=1.0)
     assert seen["observer"] is True and seen["sensor"] == (True, False)
+
+
+@pytest.mark.parametrize("metric", ["alpha_errors_m", "peak_errors_m", "exit_f_net_n"])
+def test_map_refuses_a_list_metric_and_names_scalar_ones(metric, tmp_path, capsys):
+    from vbmsweep.cli import main
+    from vbmsweep.maps import SCALAR_ALTERNATIVES
+
+    from vbmsweep.metrics import LIST_METRICS
+
+    assert set(SCALAR_ALTERNATIVES) == set(LIST_METRICS)
+    assert main(["map", str(tmp_path), "--x", "u_switch_v", "--y", "e0_m", "--metric", metric,
+                 "--out", str(tmp_path / "m.png")]) != 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and metric in err[0] and SCALAR_ALTERNATIVES[metric] in err[0]

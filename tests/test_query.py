@@ -73,3 +73,23 @@ def test_refusal_through_the_installed_cli_has_no_traceback(dataset):
     r = subprocess.run([str(exe), "query", str(dataset), "COPY runs TO 'x.csv'"], capture_output=True, text=True,
                        env={**os.environ, "JAX_PLATFORMS": "cpu"})
     assert r.returncode == 2 and "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1
+
+
+def test_csv_writes_list_columns_as_json_arrays_and_load_takes_one_name(dataset, capsys):
+    import csv
+    import io
+    import json
+
+    import numpy as np
+
+    from vbmsweep.store import load
+
+    assert main(["query", str(dataset), "SELECT run_id, alpha_errors_m FROM runs ORDER BY run_id", "--csv"]) == 0
+    rows = list(csv.DictReader(io.StringIO(capsys.readouterr().out)))
+    ref = load(dataset, columns="alpha_errors_m")  # one name, not a list of its letters
+    assert list(ref.columns) == ["alpha_errors_m"] and len(rows) == len(ref) == 6
+    for row, want in zip(rows, ref["alpha_errors_m"]):
+        got = json.loads(row["alpha_errors_m"])  # one JSON array per cell, on one line
+        want = np.asarray(want, dtype=float)
+        assert len(got) == len(want)
+        np.testing.assert_array_equal(np.array([np.nan if v is None else v for v in got], float), want)

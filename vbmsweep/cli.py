@@ -316,6 +316,25 @@ def cmd_run(args) -> int:
     return 0
 
 
+def _csv_text(df) -> str:
+    """CSV with list cells (alpha_errors_m, ...) as JSON arrays, one line per row."""
+    import json
+
+    import numpy as np
+
+    def cell(x):
+        if isinstance(x, (list, tuple, np.ndarray)):
+            return json.dumps([None if v is None or (isinstance(v, float) and v != v) else float(v)
+                               for v in np.asarray(x, dtype=float).tolist()])
+        return x
+
+    out = df.copy()
+    for c in out.columns:
+        if out[c].dtype == object:
+            out[c] = out[c].map(cell)
+    return out.to_csv(index=False)
+
+
 def cmd_query(args) -> int:
     from .query import query
 
@@ -331,7 +350,7 @@ def cmd_query(args) -> int:
     if args.json:
         print(df.to_json(orient="records"))
     elif args.csv:
-        print(df.to_csv(index=False), end="")
+        print(_csv_text(df), end="")
     else:
         import pandas as pd
 

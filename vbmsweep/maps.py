@@ -76,6 +76,14 @@ def _edges(c: np.ndarray) -> np.ndarray:
 AGGREGATES = ("mean", "max", "min", "median", "any", "all")
 
 
+SCALAR_ALTERNATIVES = {
+    "alpha_errors_m": "alpha_e_m (E at the first alpha point), growth_3a_m, cycle_amplitude_m or limit_cycle_m",
+    "peak_errors_m": "max_abs_error_m, cycle_amplitude_m or growth_3a_m",
+    "exit_f_net_n": "alpha_f_net_n or growth_3b_n",
+}
+"""Scalar metrics that summarise each list metric (MODEL.md's empirical notions)."""
+
+
 def map_figure(dataset, x: str, y: str, out, facet: str | None = None, metric: str = "stable",
                agg: str | None = None, where: dict[str, float] | None = None, df=None, th=None,
                z_max_m: float | None = None):
@@ -87,6 +95,11 @@ def map_figure(dataset, x: str, y: str, out, facet: str | None = None, metric: s
     from .classify import Thresholds, classify
     from .store import load
 
+    from .metrics import LIST_METRICS
+
+    if metric in LIST_METRICS:
+        raise ValueError(f"metric '{metric}' is a list per run and has no one value to map; map a scalar "
+                         f"instead: {SCALAR_ALTERNATIVES[metric]}")
     if agg is not None and agg not in AGGREGATES:
         raise ValueError(f"agg must be one of {', '.join(AGGREGATES)}")
     if df is None:

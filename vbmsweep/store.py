@@ -225,8 +225,9 @@ def read_metadata(path: str | Path) -> dict[str, str]:
     return {k.decode()[len(META_PREFIX):]: v.decode() for k, v in meta.items() if k.decode().startswith(META_PREFIX)}
 
 
-def load(path: str | Path, filters=None, columns: Sequence[str] | None = None):
-    """The rows of a dataset as a pandas DataFrame, sorted by ``run_id``.
+def load(path: str | Path, filters=None, columns: Sequence[str] | str | None = None):
+    """The rows of a dataset as a pandas DataFrame, sorted by ``run_id``; ``columns`` is one
+    column name or a sequence of them.
 
     Reads through ``pyarrow.dataset`` so that only the needed columns are read and ``filters``
     (a pyarrow expression or DNF list such as ``[("u_switch_v", ">", 10)]``) prune row groups."""
@@ -238,6 +239,8 @@ def load(path: str | Path, filters=None, columns: Sequence[str] | None = None):
         raise FileNotFoundError(f"no chunk files under {str(path)!r}")
     warn_if_incomplete(path)
     expr = pq.filters_to_expression(filters) if isinstance(filters, list) else filters
+    if isinstance(columns, str):
+        columns = [columns]
     cols = None if columns is None else list(dict.fromkeys(["run_id", *columns]))
     try:
         table = ds.dataset(files, format="parquet").to_table(columns=cols, filter=expr)
