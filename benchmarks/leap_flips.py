@@ -8,10 +8,11 @@ random 1 h run (tests/test_leap.py::random_runs: the parameter table's ranges, t
 Carlo plants, load steps, diverging runs) whose counts differ between the engines, this finds the
 first sample k whose decision differs and checks that the flip is a near-tie:
 
-* the leap's state is read at every candidate sample by running copies of the run with
-  horizon_s = h ts (``leap.simulate_batch(..., final_state=True)``), against the per-period
-  trajectory; the first h whose states differ by more than ``--rel`` (1e-6 relative) is the first
-  sample after the flip, so the decision at k = h - 1 differs;
+* both engines run copies of the run stopped at candidate horizons h (horizon_s = h ts); the
+  first h at which their on-time or volt-seconds differ (equal bit for bit until then: the same
+  held voltages summed in the same order, and a leap adds only U = 0 periods) gives the first
+  differing decision, at sample k = h - 1; the leap's state there comes from
+  ``leap.simulate_batch(..., final_state=True)``, the per-period one from its trajectory;
 * at k, the per-period run's margin to the threshold that flipped (| |E| - a | for the E test,
   |F_net -+ b| for the F_net test; Table 1, MODEL.md) must be at most ``C`` = 4 times the
   difference of that quantity between the two engines at k.  A leap that skipped a decision it
@@ -46,40 +47,46 @@ def _copies(p, i: int, horizons: np.ndarray):
     return out._replace(horizon_s=h * np.asarray(p.ts_s)[i])
 
 
-def leap_states(p, i: int, horizons: np.ndarray, n_periods: int):
-    """The leap engine's state (z, v, f) at sample h of run i, for each h in ``horizons``."""
+def at_horizons(p, i: int, horizons: np.ndarray, n_periods: int, leap_on: bool):
+    """Copies of run i stopped at each horizon h (in periods): the engine's on-time and
+    volt-seconds over periods 0..h-1, and (leap) its state at sample h."""
     from vbmsweep import integrate as ig
     from vbmsweep import leap
 
     h = np.concatenate([horizons, np.full(COPIES - len(horizons), horizons[-1])])
     cp = _copies(p, i, h)
     cfg = ig.SimConfig(n_periods=n_periods, terms=ig.DisturbanceTerms.of(cp))
-    varying = type(cp)(*(True for _ in cp))
-    out = leap.simulate_batch(ig.as_device_params(cp, "float64", varying), cfg, COPIES, final_state=True)
+    dev = ig.as_device_params(cp, "float64", type(cp)(*(True for _ in cp)))
+    if leap_on:
+        out = leap.simulate_batch(dev, cfg, COPIES, final_state=True)
+    else:
+        out, _ = ig.simulate_batch(dev, cfg, COPIES)
     k = len(horizons)
-    return tuple(np.asarray(out[f])[:k] for f in ("final_z_m", "final_v_mps", "final_f_vbm_n"))
+    return {f: np.asarray(out[f])[:k] for f in ("on_time_s", "volt_seconds", "final_z_m", "final_v_mps",
+                                                  "final_f_vbm_n") if f in out}
 
 
-def first_flip(p, i: int, n_i: int, n_periods: int, traj, rel: float):
-    """First sample h whose leap state differs from the per-period trajectory by more than rel."""
+def first_flip(p, i: int, n_i: int, n_periods: int):
+    """First sample k whose Table 1 decision differs between the engines, found as the first
+    horizon h = k + 1 at which the on-time or the volt-seconds differ (both sum the same held
+    voltages in the same order, and a leap adds only U = 0 periods, so they are equal bit for bit
+    until a decision differs).  Returns (k, the leap's state at k) or None."""
     def differs(hs):
-        z, v, f = leap_states(p, i, hs, n_periods)
-        d = np.maximum.reduce([np.abs(z - traj.z_m[hs]) / np.maximum(1.0, np.abs(traj.z_m[hs])),
-                               np.abs(v - traj.v_mps[hs]) / np.maximum(1e-3, np.abs(traj.v_mps[hs])),
-                               np.abs(f - traj.f_vbm_n[hs]) / np.maximum(1.0, np.abs(traj.f_vbm_n[hs]))])
-        return d > rel, (z, v, f)
+        a = at_horizons(p, i, hs, n_periods, True)
+        b = at_horizons(p, i, hs, n_periods, False)
+        return (a["on_time_s"] != b["on_time_s"]) | (a["volt_seconds"] != b["volt_seconds"])
 
-    lo, hi = 0, n_i  # states agree at lo, differ at hi (at the horizon the counts differ)
+    lo, hi = 0, n_i  # equal at lo, different at hi (the counts differ at the horizon)
     while hi - lo > 1:
         hs = np.unique(np.linspace(lo + 1, hi, min(COPIES, hi - lo)).round().astype(int))
-        bad, _ = differs(hs)
+        bad = differs(hs)
         if not bad.any():
             return None
         j = int(np.argmax(bad))
         hi = int(hs[j])
         lo = int(hs[j - 1]) if j > 0 else lo
-    _, (z, v, f) = differs(np.array([hi - 1]))  # the leap's state at k = hi - 1
-    return hi - 1, (float(z[0]), float(v[0]), float(f[0]))
+    st = at_horizons(p, i, np.array([hi - 1]), n_periods, True)
+    return hi - 1, (float(st["final_z_m"][0]), float(st["final_v_mps"][0]), float(st["final_f_vbm_n"][0]))
 
 
 def explain(p, i: int, k: int, leap_state, traj):
@@ -103,7 +110,6 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--runs", type=int, default=1000)
     ap.add_argument("--seed", type=int, default=11)
-    ap.add_argument("--rel", type=float, default=1e-6)
     ap.add_argument("--out", default=str(HERE / "LEAP_FLIPS.md"))
     args = ap.parse_args()
 
@@ -124,7 +130,7 @@ def main() -> None:
     for i in np.flatnonzero(differ):
         one = RunParams(*(np.asarray(x)[i] for x in p))
         _, traj = integrate.simulate_trajectory(one, n_periods=steps)
-        got = first_flip(p, int(i), int(n_run[i]), steps, traj, args.rel)
+        got = first_flip(p, int(i), int(n_run[i]), steps)
         if got is None:
             rows.append(dict(run=int(i), k=None, test="—", margin=np.nan, difference=np.nan, explained=False))
             continue

@@ -63,7 +63,11 @@ form bounds the excursion by a few V_REST/lambda), so the monotone-Z test is wai
 
 DEFAULT_LANES = 1024
 _DEBUG = bool(os.environ.get('VBMSWEEP_LEAP_DEBUG'))
-DEFAULT_REFILL_EVERY = 32
+DEFAULT_REFILL_EVERY = 8
+PERIODS_PER_LEAP = 16
+"""Ordinary periods after each leap attempt (:meth:`_Chunk._iteration`).  The descent over the 15
+levels costs tens of periods, and a lane whose motor runs cannot leap; measured on an 8 192-run
+paper-fig9 sample (2 cores): 1 -> 1 800 runs/s, 8 -> 4 200, 16 -> 5 300, 32 -> 4 300, 64 -> 2 900."""
 
 
 def applies(cfg: ig.SimConfig) -> bool:
@@ -263,9 +267,9 @@ class _Chunk:
     in :func:`vbmsweep.integrate.simulate_local`."""
 
     def __init__(self, cfg: ig.SimConfig, axes: RunParams, n: int, refill_every: int, leap_on: bool,
-                 final_state: bool = False):
+                 final_state: bool = False, periods_per_leap: int = 1):
         self.cfg, self.axes, self.n, self.refill_every, self.leap_on = cfg, axes, n, refill_every, leap_on
-        self.final_state = final_state
+        self.final_state, self.periods_per_leap = final_state, periods_per_leap
         self.plant_varies = any(getattr(axes, f) == 0 for f in ig._PLANT_FIELDS)
         self.mats_axes = 0 if self.plant_varies else None
         # per-run leap tables keep the run axis last: the leap runs at batch level, and one table
@@ -312,6 +316,8 @@ class _Chunk:
         return _State(ls, out, jnp.full((1,), min(lanes, self.n), jnp.int32), jnp.zeros((1,), jnp.int32))
 
     def _iteration(self, _, ls: _Lanes) -> _Lanes:
+        """One leap attempt, then ``periods_per_leap`` ordinary periods: a lane whose motor runs
+        (no leap possible) advances that many periods for one descent over the levels."""
         cfg = self.cfg
 
         def plain_lane(c, k, lp, setup):
@@ -319,12 +325,18 @@ class _Chunk:
             return c, cev, k + 1
 
         step = jax.vmap(plain_lane, in_axes=(0, 0, self.lane_axes, self.mats_axes), axis_size=ls.run.shape[0])
+
+        def period(_, ck):
+            c, k = ck
+            c, cev, k = step(c, k, ls.p, ls.setup)
+            m = lax.cond(jnp.any(mx.any_event(cev)), lambda m: mx.record_events(m, cev), lambda m: m, c.m)
+            return c._replace(m=m), k
+
         c, k = ls.c, ls.k
         if self.leap_on:  # batch level: every operation of the leap is elementwise over lanes
             c, k = leap(c, k, ls.p, ls.tab, cfg)
-        c, cev, k = step(c, k, ls.p, ls.setup)
-        m = lax.cond(jnp.any(mx.any_event(cev)), lambda m: mx.record_events(m, cev), lambda m: m, c.m)
-        return ls._replace(c=c._replace(m=m), k=k)
+        c, k = lax.fori_loop(0, self.periods_per_leap, period, (c, k))
+        return ls._replace(c=c, k=k)
 
     def _refill(self, st: _State, p, setup_all, tab_all, c0_all) -> _State:
         ls = st.lanes
@@ -410,14 +422,14 @@ def _state_specs(st: _State, chunk: _Chunk):
 
 @functools.lru_cache(maxsize=8)  # compiled programs: bounded, a long-lived worker sees many layouts
 def _programs(in_axes: RunParams, axis_size: int, cfg: ig.SimConfig, mesh, lanes: int, refill_every: int,
-              leap_on: bool, final_state: bool = False):
+              leap_on: bool, final_state: bool = False, periods_per_leap: int = 1):
     """The compiled pieces of one chunk layout: the per-run tables (computed once, by one program,
     so that a run's matrices do not depend on which program or lane serves it), then per lane
     count ``(start or shrink, advance)``."""
     opts = ig._CPU_COMPILER_OPTIONS if jax.default_backend() == "cpu" else None
     n_dev = 1 if mesh is None else mesh.devices.size
     n_local = axis_size // n_dev
-    chunk = _Chunk(cfg, in_axes, n_local, refill_every, leap_on, final_state)
+    chunk = _Chunk(cfg, in_axes, n_local, refill_every, leap_on, final_state, periods_per_leap)
     schedule = lane_schedule(n_local, lanes)
     tables = chunk.tables
     if mesh is not None:
@@ -449,7 +461,8 @@ def _programs(in_axes: RunParams, axis_size: int, cfg: ig.SimConfig, mesh, lanes
 
 
 def simulate_batch(p: RunParams, cfg: ig.SimConfig, n_runs: int, mesh=None, lanes: int = DEFAULT_LANES,
-                   refill_every: int = DEFAULT_REFILL_EVERY, leap_on: bool = True, final_state: bool = False):
+                   refill_every: int = DEFAULT_REFILL_EVERY, leap_on: bool = True, final_state: bool = False,
+                   periods_per_leap: int | None = None):
     """The lane engine on a device batch (as :func:`vbmsweep.integrate.simulate_batch`): the
     metrics of every run.  Phases with fewer lanes serve the tail of long runs.  ``final_state``
     adds each run's state at its last sample (``final_z_m``, ``final_v_mps``, ``final_f_vbm_n``;
@@ -457,8 +470,9 @@ def simulate_batch(p: RunParams, cfg: ig.SimConfig, n_runs: int, mesh=None, lane
     axes = RunParams(*(0 if jnp.ndim(x) > ig._RUN_RANK[i] else None for i, x in enumerate(p)))
     if mesh is not None and not any(a == 0 for a in axes):
         mesh = None
+    ppl = PERIODS_PER_LEAP if periods_per_leap is None else int(periods_per_leap)
     tables, phases = _programs(axes, int(n_runs), cfg, mesh, int(lanes), int(refill_every), bool(leap_on),
-                               bool(final_state))
+                               bool(final_state), ppl)
     setup_all, tab_all, c0_all = tables(p)
     st = None
     for j, (first, adv) in enumerate(phases):
