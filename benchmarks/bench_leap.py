@@ -71,12 +71,12 @@ def main() -> None:
     nb = numba_loop(10_000, 3000)
     for name, leap_sample in cases:
         path = REPO / "experiments" / f"{name}.toml"
+        exp, p_leap, steps = experiment_params(path, leap_sample)
+        exp, p_pp, _ = experiment_params(path, args.sample)
+        n_l, n_p = len(p_leap.K2), len(p_pp.K2)
+        periods_l = float(np.sum(np.round(np.asarray(p_leap.horizon_s) / np.asarray(p_leap.ts_s))))
+        periods_p = float(np.sum(np.round(np.asarray(p_pp.horizon_s) / np.asarray(p_pp.ts_s))))
         for dtype in ("float64", "float32"):
-            exp, p_leap, steps = experiment_params(path, leap_sample)
-            exp, p_pp, _ = experiment_params(path, args.sample)
-            n_l, n_p = len(p_leap.K2), len(p_pp.K2)
-            periods_l = float(np.sum(np.round(np.asarray(p_leap.horizon_s) / np.asarray(p_leap.ts_s))))
-            periods_p = float(np.sum(np.round(np.asarray(p_pp.horizon_s) / np.asarray(p_pp.ts_s))))
             t_l = timed(p_leap, steps, True, dtype, exp.chunk_size)
             t_p = timed(p_pp, steps, False, dtype, exp.chunk_size)
             r = {"experiment": name, "dtype": dtype, "runs_in_design": len(exp), "leap_runs": n_l, "leap_s": t_l,

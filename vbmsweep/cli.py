@@ -324,8 +324,7 @@ def _csv_text(df) -> str:
 
     def cell(x):
         if isinstance(x, (list, tuple, np.ndarray)):
-            return json.dumps([None if v is None or (isinstance(v, float) and v != v) else float(v)
-                               for v in np.asarray(x, dtype=float).tolist()])
+            return json.dumps([None if v != v else v for v in np.asarray(x, dtype=float).tolist()])  # NaN: null
         return x
 
     out = df.copy()

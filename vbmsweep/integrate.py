@@ -282,18 +282,15 @@ def simulate_local(p: RunParams, cfg: SimConfig, axes: RunParams, n: int):
     carry0 = jax.vmap(_init, in_axes=(axes, None), axis_size=n)(p, cfg)
     period = jax.vmap(_period, in_axes=(0, None, axes, mats_axes, None), axis_size=n)
 
-    def with_events(m, cev):
-        return lax.cond(jnp.any(mx.any_event(cev)), lambda m: mx.record_events(m, cev), lambda m: m, m)
-
     def body(carry, k):
         carry, events, out = period(carry, k, p, mats, cfg)
-        return carry._replace(m=with_events(carry.m, events)), out
+        return carry._replace(m=mx.record_batch_events(carry.m, events)), out
 
     ks = jnp.arange(cfg.n_periods, dtype=jnp.int32)
     carry_f, traj = lax.scan(body, carry0, ks)
     m, events, final_e, horizon, last = jax.vmap(_finalize, in_axes=(0, axes, None), axis_size=n)(
         carry_f, p, cfg)
-    m = with_events(m, events)
+    m = mx.record_batch_events(m, events)
     metrics = jax.vmap(mx.finalize, axis_size=n)(m, final_e, horizon, jnp.broadcast_to(p.ts_s, (n,)))
     if cfg.record:  # scan stacks time first: (T, N) -> (N, T + 1) with the final state appended
         traj = Trajectory(*(jnp.concatenate([a.T, b[:, None]], axis=1) for a, b in zip(traj, last)))

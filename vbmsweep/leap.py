@@ -267,7 +267,7 @@ class _Chunk:
     in :func:`vbmsweep.integrate.simulate_local`."""
 
     def __init__(self, cfg: ig.SimConfig, axes: RunParams, n: int, refill_every: int, leap_on: bool,
-                 final_state: bool = False, periods_per_leap: int = 1):
+                 final_state: bool, periods_per_leap: int):
         self.cfg, self.axes, self.n, self.refill_every, self.leap_on = cfg, axes, n, refill_every, leap_on
         self.final_state, self.periods_per_leap = final_state, periods_per_leap
         self.plant_varies = any(getattr(axes, f) == 0 for f in ig._PLANT_FIELDS)
@@ -329,8 +329,7 @@ class _Chunk:
         def period(_, ck):
             c, k = ck
             c, cev, k = step(c, k, ls.p, ls.setup)
-            m = lax.cond(jnp.any(mx.any_event(cev)), lambda m: mx.record_events(m, cev), lambda m: m, c.m)
-            return c._replace(m=m), k
+            return c._replace(m=mx.record_batch_events(c.m, cev)), k
 
         c, k = ls.c, ls.k
         if self.leap_on:  # batch level: every operation of the leap is elementwise over lanes
@@ -422,7 +421,7 @@ def _state_specs(st: _State, chunk: _Chunk):
 
 @functools.lru_cache(maxsize=8)  # compiled programs: bounded, a long-lived worker sees many layouts
 def _programs(in_axes: RunParams, axis_size: int, cfg: ig.SimConfig, mesh, lanes: int, refill_every: int,
-              leap_on: bool, final_state: bool = False, periods_per_leap: int = 1):
+              leap_on: bool, final_state: bool, periods_per_leap: int):
     """The compiled pieces of one chunk layout: the per-run tables (computed once, by one program,
     so that a run's matrices do not depend on which program or lane serves it), then per lane
     count ``(start or shrink, advance)``."""
@@ -462,7 +461,7 @@ def _programs(in_axes: RunParams, axis_size: int, cfg: ig.SimConfig, mesh, lanes
 
 def simulate_batch(p: RunParams, cfg: ig.SimConfig, n_runs: int, mesh=None, lanes: int = DEFAULT_LANES,
                    refill_every: int = DEFAULT_REFILL_EVERY, leap_on: bool = True, final_state: bool = False,
-                   periods_per_leap: int | None = None):
+                   periods_per_leap: int = PERIODS_PER_LEAP):
     """The lane engine on a device batch (as :func:`vbmsweep.integrate.simulate_batch`): the
     metrics of every run.  Phases with fewer lanes serve the tail of long runs.  ``final_state``
     adds each run's state at its last sample (``final_z_m``, ``final_v_mps``, ``final_f_vbm_n``;
@@ -470,9 +469,8 @@ def simulate_batch(p: RunParams, cfg: ig.SimConfig, n_runs: int, mesh=None, lane
     axes = RunParams(*(0 if jnp.ndim(x) > ig._RUN_RANK[i] else None for i, x in enumerate(p)))
     if mesh is not None and not any(a == 0 for a in axes):
         mesh = None
-    ppl = PERIODS_PER_LEAP if periods_per_leap is None else int(periods_per_leap)
     tables, phases = _programs(axes, int(n_runs), cfg, mesh, int(lanes), int(refill_every), bool(leap_on),
-                               bool(final_state), ppl)
+                               bool(final_state), int(periods_per_leap))
     setup_all, tab_all, c0_all = tables(p)
     st = None
     for j, (first, adv) in enumerate(phases):

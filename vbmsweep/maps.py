@@ -93,9 +93,8 @@ def map_figure(dataset, x: str, y: str, out, facet: str | None = None, metric: s
     admissible U_switch (both variants; E_alpha = |y| when ``y`` is ``e0_m``, else 1 m), the battery
     line, and the empirical stable/unstable boundary (the 0.5 contour of the stable fraction)."""
     from .classify import Thresholds, classify
-    from .store import load
-
     from .metrics import LIST_METRICS
+    from .store import load
 
     if metric in LIST_METRICS:
         raise ValueError(f"metric '{metric}' is a list per run and has no one value to map; map a scalar "

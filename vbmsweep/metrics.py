@@ -62,6 +62,7 @@ from __future__ import annotations
 from typing import Any, NamedTuple
 
 import jax.numpy as jnp
+from jax import lax
 
 N_ALPHA = 8
 N_CYCLE = 16
@@ -319,6 +320,12 @@ def record_events(m: MetricsCarry, ev: CycleEvents) -> MetricsCarry:
 def any_event(ev: CycleEvents):
     """True where a sample has something for :func:`record_events`."""
     return ev.alpha | ev.exc_end | ev.exit
+
+
+def record_batch_events(m: MetricsCarry, ev: CycleEvents) -> MetricsCarry:
+    """:func:`record_events` of a batch, under a ``lax.cond``: skipped on the (most) samples where
+    no run of the batch has an event."""
+    return lax.cond(jnp.any(any_event(ev)), lambda m: record_events(m, ev), lambda m: m, m)
 
 
 def diverged(m: MetricsCarry):
