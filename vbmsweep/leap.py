@@ -23,7 +23,7 @@ max |E|, the cycle-window max, the excursion peak and the deepest Z from the end
 monotone); on-time, volt-seconds, energy, hydraulic work, switches, alpha events and band exits
 are unchanged (none happen with the brake on inside the band side).  The start of the cycle window,
 the horizon and a load-step time are barriers a leap does not cross.  Every iteration a lane first
-leaps as far as a greedy descent over i = J..0 allows, then takes one ordinary period
+leaps as far as a greedy descent over i = J..0 allows, then takes ``PERIODS_PER_LEAP`` ordinary periods
 (:func:`vbmsweep.integrate._period`, the same code as the per-period engine), so both engines
 share every metric's definition.
 
@@ -64,10 +64,11 @@ form bounds the excursion by a few V_REST/lambda), so the monotone-Z test is wai
 DEFAULT_LANES = 1024
 _DEBUG = bool(os.environ.get('VBMSWEEP_LEAP_DEBUG'))
 DEFAULT_REFILL_EVERY = 8
-PERIODS_PER_LEAP = 16
+PERIODS_PER_LEAP = 8
 """Ordinary periods after each leap attempt (:meth:`_Chunk._iteration`).  The descent over the 15
-levels costs tens of periods, and a lane whose motor runs cannot leap; measured on an 8 192-run
-paper-fig9 sample (2 cores): 1 -> 1 800 runs/s, 8 -> 4 200, 16 -> 5 300, 32 -> 4 300, 64 -> 2 900."""
+levels costs about as much as 7 periods, and a lane whose motor runs cannot leap; measured (2 cores,
+runs/s): paper-fig9 8 192-run sample 4 -> 14 800, 8 -> 19 300, 16 -> 18 500; 1e6-grid 65 536-run
+sample 8 -> 28 600, 12 -> 27 700, 16 -> 24 900."""
 
 
 def applies(cfg: ig.SimConfig) -> bool:
@@ -179,7 +180,7 @@ def leap(c: ig._Carry, k, p: RunParams, tab: LeapTables, cfg: ig.SimConfig):
         return (phi[0, 0] * e + phi[0, 1] * v + phi[0, 2] * n0,
                 phi[1, 0] * e + phi[1, 1] * v + phi[1, 2] * n0)
 
-    def level(j, sp: _Span) -> _Span:
+    def propose(j, sp: _Span):
         # Checked at the far end x_{s+L} only: with Z monotone over x_{s-1}..x_{s+L} every sample
         # between lies in the same intervals (brake decision, band side, envelope) as the two ends,
         # and x_{s-1}, x_s are known to (start_ok, cur_ok).
@@ -216,13 +217,21 @@ def leap(c: ig._Carry, k, p: RunParams, tab: LeapTables, cfg: ig.SimConfig):
             jnp.where(ig.in_cycle_window(t_s, horizon), jnp.maximum(sp.cycle_max_abs_e, ends), sp.cycle_max_abs_e),
             peak, jnp.maximum(sp.z_deepest, p.z_ref_m - jnp.minimum(e, e_np)),
         )
+        return ok, taken
+
+    def accept(ok, taken: _Span, sp: _Span) -> _Span:
         return jax.tree.map(lambda a, b: jnp.where(ok, a, b), taken, sp)
 
-    if jnp.ndim(tab.ok) == 1:  # tables shared by the batch: a rolled loop keeps the program small
-        sp = lax.fori_loop(0, J_LEVELS + 1, level, sp)
-    else:  # per-run tables: unrolled, so each level reads static slices (a rolled loop copies them)
-        for j in range(J_LEVELS + 1):
-            sp = level(j, sp)
+    # A level's verdict ``ok`` feeds a select of every field of the span.  Applied in the same loop
+    # body, the compiler fuses the whole verdict into each of those selects (recomputing it a dozen
+    # times); carried to the next iteration, it is computed once and read from memory.
+    def level(j, carry):
+        sp = accept(*carry)
+        ok, taken = propose(j, sp)
+        return ok, taken, sp
+
+    # rolled for shared and per-run tables alike: unrolled per-run levels measured 25 % slower
+    sp = accept(*lax.fori_loop(0, J_LEVELS + 1, level, (jnp.zeros_like(sp.cur_ok), sp, sp)))
 
     moved = sp.k != k
     x_prev = PlantState(p.z_ref_m - sp.e_prev, sp.v_prev, c.x_prev.f_vbm_n)
