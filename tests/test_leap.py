@@ -100,6 +100,31 @@ def test_rows_do_not_depend_on_lanes_chunks_or_order():
             np.testing.assert_array_equal(np.asarray(out[k])[inv], ref[k], err_msg=f"{kw} {k}")
 
 
+def test_chunk_slots_spread_the_real_runs_evenly_and_in_order():
+    for start, stop, size, n_dev in [(0, 10, 10, 1), (0, 7, 8, 2), (8, 9, 8, 2), (0, 5, 8, 2), (16, 19, 16, 4),
+                                     (0, 8191, 8192, 2), (3, 1700, 8192, 2)]:
+        idx, real, n_real = integrate.chunk_slots(start, stop, size, n_dev)
+        assert idx.shape == real.shape == (size,)
+        np.testing.assert_array_equal(idx[real], np.arange(start, stop))
+        assert np.all(idx[~real] == stop - 1)
+        share = real.reshape(n_dev, size // n_dev)
+        np.testing.assert_array_equal(share.sum(axis=1), n_real)
+        for d in range(n_dev):  # each device's real runs are a prefix of its share
+            assert not np.any(share[d, n_real[d]:])
+        assert n_real.max() - n_real.min() <= 1 and n_real.sum() == stop - start
+
+
+def test_padding_runs_are_not_simulated():
+    p, steps = random_runs(40, seed=6, horizon_s=120.0)
+    cfg = integrate.SimConfig(n_periods=steps, terms=integrate.DisturbanceTerms.of(p))
+    dev = integrate.as_device_params(p)
+    full = leap.simulate_batch(dev, cfg, 40, lanes=8)
+    part = leap.simulate_batch(dev, cfg, 40, lanes=8, n_real=[25])
+    for k in mx.METRIC_NAMES:
+        np.testing.assert_array_equal(np.asarray(part[k])[:25], np.asarray(full[k])[:25], err_msg=k)
+    assert np.all(np.asarray(part["rms_error_m"])[25:] == 0) and np.all(np.asarray(full["rms_error_m"])[25:] > 0)
+
+
 def test_lane_machinery_alone_reproduces_the_per_period_engine_bit_for_bit():
     # leap_on=False: lanes, refill and phases, one period per iteration: the same floating-point
     # operations as the per-period engine, so the same bits

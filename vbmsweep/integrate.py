@@ -415,17 +415,32 @@ def simulate(p: RunParams, *, n_periods: int, substeps: int = 1, method: str = "
                     controller=controller, terms=terms, observer=bool(observer), noise=noise, quant=quant)
     parts: list[dict[str, np.ndarray]] = []
     for start in range(0, n, size):
-        stop = min(n, start + size)
-        idx = np.arange(start, start + size).clip(max=n - 1)  # pad by repeating the last run
+        idx, real, n_real = chunk_slots(start, min(n, start + size), size, n_dev)
         chunk = RunParams(*(np.asarray(x)[idx] for x in p))
         mesh = None if sharding is None else sharding.mesh
         dev = as_device_params(chunk, dtype, varying, sharding)
         if leap and lp.applies(cfg):
-            out = lp.simulate_batch(dev, cfg, size, mesh, lanes=lanes or lp.DEFAULT_LANES)
+            out = lp.simulate_batch(dev, cfg, size, mesh, lanes=lanes or lp.DEFAULT_LANES, n_real=n_real)
         else:
             out, _ = simulate_batch(dev, cfg, size, mesh)
-        parts.append({k: np.asarray(out[k])[: stop - start] for k in mx.METRIC_NAMES})
+        parts.append({k: np.asarray(out[k])[real] for k in mx.METRIC_NAMES})
     return {k: np.concatenate([q[k] for q in parts]) for k in mx.METRIC_NAMES}
+
+
+def chunk_slots(start: int, stop: int, size: int, n_dev: int):
+    """Where runs ``start..stop-1`` sit in a chunk of ``size`` slots split evenly over ``n_dev``
+    devices: ``(idx, real, n_real)``.  Slot s holds run ``idx[s]``; the real runs are spread evenly
+    over the devices, each device's share first (the lane engine never simulates the padding
+    after it, so a short last chunk costs what its runs cost, on every device); padding slots
+    repeat run ``stop - 1``.  ``real`` marks the real slots, in run order; ``n_real`` counts them
+    per device."""
+    m, local = stop - start, size // n_dev
+    q = -(-m // n_dev)  # real runs per device (the last devices may have fewer)
+    dev, j = np.divmod(np.arange(size), local)
+    real = (j < q) & (dev * q + j < m)
+    idx = np.where(real, start + dev * q + j, stop - 1)
+    n_real = np.clip(m - np.arange(n_dev) * q, 0, q).astype(np.int32)
+    return idx, real, n_real
 
 
 def simulate_trajectory(p: RunParams, *, n_periods: int, substeps: int = 1, method: str = "exact",

@@ -257,6 +257,7 @@ class _State(NamedTuple):
     lanes: _Lanes
     out: Any  # metrics of the chunk's runs, (n, ...) each
     next_run: Any  # (1,) the next pending run
+    n_real: Any  # (1,) runs 0..n_real-1 of this device are real; the rest pad the chunk and are never run
     iterations: Any  # (1,) iterations taken (a diagnostic)
 
 
@@ -316,13 +317,14 @@ class _Chunk:
             met = {**met, "final_z_m": ls.c.x.z_m, "final_v_mps": ls.c.x.v_mps, "final_f_vbm_n": ls.c.x.f_vbm_n}
         return met
 
-    def start(self, p, setup_all, tab_all, c0_all, lanes: int) -> _State:
+    def start(self, p, setup_all, tab_all, c0_all, n_real, lanes: int) -> _State:
         run0 = jnp.arange(lanes, dtype=jnp.int32)
+        n_real = jnp.clip(n_real.astype(jnp.int32), 0, self.n)
         lp, c, setup, tab = self.init_lanes(p, setup_all, tab_all, c0_all, run0)
-        ls = _Lanes(jnp.where(run0 < self.n, run0, -1), jnp.zeros(lanes, jnp.int32), c, lp, setup, tab)
+        ls = _Lanes(jnp.where(run0 < n_real[0], run0, -1), jnp.zeros(lanes, jnp.int32), c, lp, setup, tab)
         out = jax.tree.map(lambda x: jnp.zeros((self.n,) + x.shape[1:], x.dtype),
                            jax.eval_shape(self.finalize_lanes, ls))
-        return _State(ls, out, jnp.full((1,), min(lanes, self.n), jnp.int32), jnp.zeros((1,), jnp.int32))
+        return _State(ls, out, jnp.minimum(lanes, n_real), n_real, jnp.zeros((1,), jnp.int32))
 
     def _iteration(self, _, ls: _Lanes) -> _Lanes:
         """One leap attempt, then ``periods_per_leap`` ordinary periods: a lane whose motor runs
@@ -354,7 +356,7 @@ class _Chunk:
         out = jax.tree.map(lambda o, v: o.at[rows].set(v, mode="drop"), st.out, met)
         free = done | (ls.run < 0)
         new_run = st.next_run[0] + jnp.cumsum(free.astype(jnp.int32)) - 1
-        fresh = free & (new_run < self.n)
+        fresh = free & (new_run < st.n_real[0])
         lp, c, setup, tab = self.init_lanes(p, setup_all, tab_all, c0_all, new_run)
         ls = _Lanes(
             run=jnp.where(fresh, new_run, jnp.where(free, -1, ls.run)),
@@ -364,7 +366,7 @@ class _Chunk:
             setup=_select(fresh, setup, ls.setup) if self.plant_varies else ls.setup,
             tab=_select_last(fresh, tab, ls.tab) if self.plant_varies else ls.tab,
         )
-        return _State(ls, out, st.next_run + jnp.sum(fresh.astype(jnp.int32)).astype(jnp.int32),
+        return _State(ls, out, st.next_run + jnp.sum(fresh.astype(jnp.int32)).astype(jnp.int32), st.n_real,
                       st.iterations + self.refill_every)
 
     def advance(self, st: _State, p, setup_all, tab_all, c0_all, stop_active: int) -> _State:
@@ -378,7 +380,7 @@ class _Chunk:
 
         def cond(st):
             busy = jnp.sum((st.lanes.run >= 0).astype(jnp.int32))
-            return (busy > 0) & ((st.next_run[0] < self.n) | (busy > stop_active))
+            return (busy > 0) & ((st.next_run[0] < st.n_real[0]) | (busy > stop_active))
 
         return lax.while_loop(cond, body, st)
 
@@ -425,7 +427,7 @@ def _state_specs(st: _State, chunk: _Chunk):
                    RunParams(*(run if a == 0 else shared for a in chunk.lane_axes)),
                    like(ls.setup, run if chunk.plant_varies else shared),
                    last(ls.tab) if chunk.plant_varies else like(ls.tab, shared))
-    return _State(lanes, like(st.out, run), run, run)
+    return _State(lanes, like(st.out, run), run, run, run)
 
 
 @functools.lru_cache(maxsize=8)  # compiled programs: bounded, a long-lived worker sees many layouts
@@ -460,8 +462,10 @@ def _programs(in_axes: RunParams, axis_size: int, cfg: ig.SimConfig, mesh, lanes
         first = functools.partial(chunk.start, lanes=k) if j == 0 else functools.partial(chunk.shrink, lanes=k)
         adv = functools.partial(chunk.advance, stop_active=stop)
         if mesh is not None:
-            sspec = _state_specs(jax.eval_shape(functools.partial(chunk.start, lanes=k), template, *tab_shape), chunk)
-            first = jax.shard_map(first, mesh=mesh, in_specs=(pspec, *tspec) if j == 0 else (sspec,),
+            real_shape = jax.ShapeDtypeStruct((1,), jnp.int32)
+            sspec = _state_specs(jax.eval_shape(functools.partial(chunk.start, lanes=k), template, *tab_shape,
+                                                real_shape), chunk)
+            first = jax.shard_map(first, mesh=mesh, in_specs=(pspec, *tspec, run) if j == 0 else (sspec,),
                                   out_specs=sspec, check_vma=False)
             adv = jax.shard_map(adv, mesh=mesh, in_specs=(sspec, pspec, *tspec), out_specs=sspec, check_vma=False)
         phases.append((jax.jit(first, compiler_options=opts), jax.jit(adv, compiler_options=opts)))
@@ -470,20 +474,27 @@ def _programs(in_axes: RunParams, axis_size: int, cfg: ig.SimConfig, mesh, lanes
 
 def simulate_batch(p: RunParams, cfg: ig.SimConfig, n_runs: int, mesh=None, lanes: int = DEFAULT_LANES,
                    refill_every: int = DEFAULT_REFILL_EVERY, leap_on: bool = True, final_state: bool = False,
-                   periods_per_leap: int = PERIODS_PER_LEAP):
+                   periods_per_leap: int = PERIODS_PER_LEAP, n_real=None):
     """The lane engine on a device batch (as :func:`vbmsweep.integrate.simulate_batch`): the
     metrics of every run.  Phases with fewer lanes serve the tail of long runs.  ``final_state``
     adds each run's state at its last sample (``final_z_m``, ``final_v_mps``, ``final_f_vbm_n``;
-    for analyses such as benchmarks/leap_flips.py)."""
+    for analyses such as benchmarks/leap_flips.py).  ``n_real``: per device, how many of its runs
+    (a prefix of its share of the batch) are real; the others pad the chunk to the compiled shape,
+    are never simulated and come back as zeros (default: all are real)."""
     axes = RunParams(*(0 if jnp.ndim(x) > ig._RUN_RANK[i] else None for i, x in enumerate(p)))
+    n_dev = 1 if mesh is None else mesh.devices.size
     if mesh is not None and not any(a == 0 for a in axes):
-        mesh = None
+        mesh = None  # one device serves the batch: the per-device prefixes no longer apply
+        n_real = None
+    n_local = int(n_runs) // (1 if mesh is None else n_dev)
+    n_real = np.full((1 if mesh is None else n_dev,), n_local, np.int32) if n_real is None else \
+        np.asarray(n_real, np.int32).reshape(-1)
     tables, phases = _programs(axes, int(n_runs), cfg, mesh, int(lanes), int(refill_every), bool(leap_on),
                                bool(final_state), int(periods_per_leap))
     setup_all, tab_all, c0_all = tables(p)
     st = None
     for j, (first, adv) in enumerate(phases):
-        st = first(p, setup_all, tab_all, c0_all) if j == 0 else first(st)
+        st = first(p, setup_all, tab_all, c0_all, n_real) if j == 0 else first(st)
         st = adv(st, p, setup_all, tab_all, c0_all)
         if _DEBUG:
             import time
