@@ -15,7 +15,7 @@ import pytest
 import vbmsweep
 from vbmsweep import store
 from vbmsweep.cli import main
-from vbmsweep.config import ConfigError, parse
+from vbmsweep.config import ConfigError, load, parse
 from vbmsweep.metrics import LIST_METRICS
 from vbmsweep.runner import RunError, run_experiment
 
@@ -230,6 +230,32 @@ def test_sigkill_then_resume_gives_the_uninterrupted_rows(tmp_path):
     assert_same_rows(resumed, clean)
     assert store.read_manifest(out)["complete"]
     assert not list(out.glob(".chunk-*"))
+
+
+def test_an_interrupt_lands_the_chunk_being_written_and_resume_completes(tmp_path, monkeypatch):
+    # chunk files are written by a second thread while the next chunk computes: an interruption
+    # during chunk 2's computation must still leave chunks 0 and 1 complete on disk
+    from vbmsweep import runner
+
+    real = runner.simulate_chunk
+
+    def interrupted_at_2(exp, i, *a, **k):
+        if i == 2:
+            raise KeyboardInterrupt
+        return real(exp, i, *a, **k)
+
+    monkeypatch.setattr(runner, "simulate_chunk", interrupted_at_2)
+    exp_file = tmp_path / "kill.toml"
+    exp_file.write_text(KILL)
+    exp = load(exp_file, output=tmp_path / "cut")
+    with pytest.raises(KeyboardInterrupt):
+        runner.run_experiment(exp, progress=False)
+    assert sorted(store.done_chunks(exp.output)) == [0, 1]
+    assert not store.read_manifest(exp.output)["complete"]
+    monkeypatch.setattr(runner, "simulate_chunk", real)
+    runner.run_experiment(exp, progress=False)
+    ref_out, _ = _run(KILL, tmp_path / "clean")
+    assert_same_rows(vbmsweep.load(exp.output), vbmsweep.load(ref_out))
 
 
 def test_query_equals_pandas(tmp_path, capsys):

@@ -390,7 +390,7 @@ def simulate(p: RunParams, *, n_periods: int, substeps: int = 1, method: str = "
              terms: DisturbanceTerms | None = None, varying: RunParams | None = None,
              n_devices: int | None = None, observer: bool = False,
              sensor: tuple[bool, bool] | None = None, leap: bool = True,
-             lanes: int | None = None) -> dict[str, np.ndarray]:
+             lanes: int | None = None, pad_to: int | None = None) -> dict[str, np.ndarray]:
     """Metrics of every run of a (numpy) batch, computed ``chunk_size`` runs at a time.
 
     Memory is bounded by the chunk whatever the horizon (no trajectory is kept).  Every chunk is
@@ -400,7 +400,9 @@ def simulate(p: RunParams, *, n_periods: int, substeps: int = 1, method: str = "
     ``leap`` (default) serves the runs the exact period skipping applies to (:mod:`vbmsweep.leap`:
     VSC, exact stepping, exact state, constant or step disturbances) with the lane engine, the
     others with the per-period engine; ``leap=False`` forces the per-period engine.  ``lanes``: lanes
-    per device of the lane engine."""
+    per device of the lane engine.  ``pad_to``: on the lane engine, a batch smaller than this is
+    padded up to it (padding is never simulated there), so a sweep's short last chunk reuses the
+    program compiled for the others instead of compiling its own."""
     from . import leap as lp
 
     terms = DisturbanceTerms.of(p) if terms is None else terms
@@ -413,6 +415,8 @@ def simulate(p: RunParams, *, n_periods: int, substeps: int = 1, method: str = "
     noise, quant = sensor_flags(p) if sensor is None else sensor
     cfg = SimConfig(n_periods=int(n_periods), substeps=int(substeps), method=method,
                     controller=controller, terms=terms, observer=bool(observer), noise=noise, quant=quant)
+    if pad_to and leap and lp.applies(cfg):
+        size = max(size, -(-min(int(pad_to), int(chunk_size)) // n_dev) * n_dev)
     parts: list[dict[str, np.ndarray]] = []
     for start in range(0, n, size):
         idx, real, n_real = chunk_slots(start, min(n, start + size), size, n_dev)

@@ -89,7 +89,7 @@ def simulate_chunk(exp: Experiment, index: int, varying: RunParams | None = None
     out = simulate(params, n_periods=max(1, steps), substeps=exp.substeps, method=exp.method,
                    controller=_controller(exp), dtype=exp.dtype, chunk_size=exp.chunk_size,
                    terms=terms or _terms(exp), varying=varying or _varying_mask(exp),
-                   observer=exp.use_observer, sensor=(noise, quant), leap=exp.leap)
+                   observer=exp.use_observer, sensor=(noise, quant), leap=exp.leap, pad_to=exp.chunk_size)
     cols: dict[str, np.ndarray] = {k: rows[k] for k in ("run_id", "point", "scenario", "replicate")}
     cols.update(params_to_columns(params))
     cols["substeps"] = np.full(n, exp.substeps, dtype=np.int32)
@@ -214,10 +214,33 @@ def _run_locked(exp: Experiment, force: bool, progress: bool, executor) -> Path:
 
 
 def run_local(exp: Experiment, todo: list[int], meta: dict) -> Iterable[int]:
+    """Simulate the chunks in order; each chunk's Parquet file is written by a second thread while
+    the next chunk computes (pyarrow releases the GIL), and a chunk counts as finished once its
+    file is in place.  Writes are atomic, and an interruption waits for the write in flight."""
+    from concurrent.futures import ThreadPoolExecutor
+
     varying, terms = _varying_mask(exp), _terms(exp)
-    for i in todo:
-        store.write_chunk(exp.output, i, simulate_chunk(exp, i, varying, terms), meta)
-        yield i
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="vbmsweep-write") as writer:
+        pending = None  # (index, future) of the chunk being written
+
+        def landed():
+            nonlocal pending
+            i_done, fut = pending
+            pending = None
+            fut.result()
+            return i_done
+
+        try:
+            for i in todo:
+                cols = simulate_chunk(exp, i, varying, terms)
+                if pending is not None:
+                    yield landed()
+                pending = (i, writer.submit(store.write_chunk, exp.output, i, cols, meta))
+            if pending is not None:
+                yield landed()
+        finally:
+            if pending is not None:  # interrupted: the chunk already computed still lands
+                landed()
 
 
 def _progress(total: int, initial: int, name: str, enabled: bool):
