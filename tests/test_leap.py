@@ -102,7 +102,7 @@ def test_rows_do_not_depend_on_lanes_chunks_or_order():
 
 def test_chunk_slots_spread_the_real_runs_evenly_and_in_order():
     for start, stop, size, n_dev in [(0, 10, 10, 1), (0, 7, 8, 2), (8, 9, 8, 2), (0, 5, 8, 2), (16, 19, 16, 4),
-                                     (0, 8191, 8192, 2), (3, 1700, 8192, 2)]:
+                                     (0, 8191, 8192, 2), (3, 1700, 8192, 2), (0, 5, 8, 4), (0, 6, 12, 3)]:
         idx, real, n_real = integrate.chunk_slots(start, stop, size, n_dev)
         assert idx.shape == real.shape == (size,)
         np.testing.assert_array_equal(idx[real], np.arange(start, stop))

@@ -180,3 +180,90 @@ def test_map_refuses_a_list_metric_and_names_scalar_ones(metric, tmp_path, capsy
                  "--out", str(tmp_path / "m.png")]) != 0
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and metric in err[0] and SCALAR_ALTERNATIVES[metric] in err[0]
+
+
+DESIGNS = {
+    "grid-100-facets": """
+[design.axes]
+u_switch_v = { linspace = [2.0, 14.8, 3] }
+e0_m = [-3.0, 3.0]
+z_ref_m = { linspace = [10.0, 95.0, 100] }
+""",
+    "random-5-axes-40": """
+[design]
+kind = "random"
+n = 40
+[design.axes]
+u_switch_v = { low = 1.0, high = 14.8 }
+z_ref_m = { low = 10.0, high = 95.0 }
+e0_m = { low = -10.0, high = 10.0 }
+b_n = { low = 0.01, high = 0.1 }
+a_m = { low = 0.2, high = 1.0 }
+""",
+    "lhs-5-axes-3000": """
+[design]
+kind = "lhs"
+n = 3000
+[design.axes]
+u_switch_v = { low = 1.0, high = 14.8 }
+z_ref_m = { low = 10.0, high = 95.0 }
+e0_m = { low = -10.0, high = 10.0 }
+b_n = { low = 0.01, high = 0.1 }
+a_m = { low = 0.2, high = 1.0 }
+""",
+    "sobol-256": """
+[design]
+kind = "sobol"
+n = 256
+[design.axes]
+u_switch_v = { low = 1.0, high = 14.8 }
+e0_m = { low = -10.0, high = 10.0 }
+""",
+    "monte-carlo": """
+[design.axes]
+u_switch_v = { linspace = [2.0, 14.8, 4] }
+e0_m = [-3.0, 3.0]
+[monte_carlo]
+replicates = 8
+relative_std = { K1 = 0.1, psi = 0.1 }
+""",
+}
+
+
+@pytest.mark.parametrize("kind", sorted(DESIGNS))
+def test_overview_figure_fits_every_design_kind(kind, tmp_path):
+    # the issue's cases: 100 facet values made a 42 120 px wide image; a 40-run random design
+    # crashed; 3 000 runs took minutes and gigabytes.  Budget: bounded size, seconds, < 1 GB.
+    import resource
+    import time
+
+    from PIL import Image
+
+    from vbmsweep.maps import MAX_FACETS, overview_figure
+
+    exp = parse(f'name = "{kind}"\nseed = 3\nhorizon_s = 120.0\nts_s = 0.5\nchunk_size = 4096\n' + DESIGNS[kind],
+                output=tmp_path / kind)
+    out = run_experiment(exp, progress=False)
+    rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    t0 = time.perf_counter()
+    fig = overview_figure(out, tmp_path / "overview.png")
+    assert time.perf_counter() - t0 < 60
+    assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss0 < 1_000_000  # kB
+    w, h = Image.open(fig).size
+    assert w <= 1800 and h <= 1200, (w, h)
+    assert MAX_FACETS <= 12
+
+
+def test_overview_facets_are_capped_and_chosen_evenly():
+    from vbmsweep.maps import _facet_groups
+
+    z = np.repeat(np.linspace(10.0, 95.0, 100), 5)  # a grid axis: every value repeats
+    groups = _facet_groups(z, 12, "z_ref_m")
+    assert len(groups) == 12
+    chosen = [float(t.split("= ")[1].split(" m")[0]) for t, _ in groups]
+    assert chosen[0] == 10.0 and chosen[-1] == 95.0
+    assert all(m.sum() == 5 for _, m in groups)
+    cont = np.random.default_rng(0).uniform(0.0, 1.0, 300)  # continuous: quantile bins covering every row
+    groups = _facet_groups(cont, 4, "b_n")
+    assert len(groups) == 4 and sum(m.sum() for _, m in groups) == 300
+    assert all(60 <= m.sum() <= 90 for _, m in groups)

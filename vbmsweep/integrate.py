@@ -439,11 +439,11 @@ def chunk_slots(start: int, stop: int, size: int, n_dev: int):
     repeat run ``stop - 1``.  ``real`` marks the real slots, in run order; ``n_real`` counts them
     per device."""
     m, local = stop - start, size // n_dev
-    q = -(-m // n_dev)  # real runs per device (the last devices may have fewer)
+    n_real = (m // n_dev + (np.arange(n_dev) < m % n_dev)).astype(np.int32)  # differ by at most one
+    first = np.concatenate([[0], np.cumsum(n_real)[:-1]])
     dev, j = np.divmod(np.arange(size), local)
-    real = (j < q) & (dev * q + j < m)
-    idx = np.where(real, start + dev * q + j, stop - 1)
-    n_real = np.clip(m - np.arange(n_dev) * q, 0, q).astype(np.int32)
+    real = j < n_real[dev]
+    idx = np.where(real, start + first[dev] + j, stop - 1)
     return idx, real, n_real
 
 

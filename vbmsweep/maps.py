@@ -15,54 +15,155 @@ def _levels(df, name):
     return np.sort(df[name].unique()) if name in df else np.array([np.nan])
 
 
+MAX_FACETS = 12
+"""The automatic figure shows at most this many panels (an even choice of values, or bins)."""
+FACET_COLUMNS = 4
+MAX_CELLS = 60
+"""Cells per axis of a panel: an axis with more distinct values (a continuous design) is binned."""
+SYMBOLS = {"u_switch_v": "U_switch", "e0_m": "E0", "z_ref_m": "Z_ref", "b_n": "b", "a_m": "a",
+           "f_dist_n": "F_dist", "ts_s": "ts", "horizon_s": "horizon"}
+COLOURS = {"diverged": "#d62728", "dead_band": "#bdbdbd", "bound": "white", "battery": "#e377c2"}
+
+
+def axis_label(name: str) -> str:
+    """Axis label with symbol and unit from the parameter table, e.g. ``U_switch [V]``."""
+    from .params import PARAMETERS
+
+    spec = PARAMETERS.get(name)
+    sym = SYMBOLS.get(name, name)
+    return f"{sym} [{spec.unit}]" if spec is not None and spec.unit else sym
+
+
+def _cells(values: np.ndarray, n_bins: int = MAX_CELLS):
+    """``(centres, edges, index of each value)``: one cell per distinct value where there are at
+    most :data:`MAX_CELLS` (a grid axis), else ``n_bins`` equal bins over the range."""
+    u = np.unique(values)
+    if len(u) <= MAX_CELLS:
+        return u, _edges(u), np.searchsorted(u, values)
+    max_cells = n_bins
+    edges = np.linspace(u[0], u[-1], max_cells + 1)
+    idx = np.clip(np.searchsorted(edges, values, side="right") - 1, 0, max_cells - 1)
+    return 0.5 * (edges[1:] + edges[:-1]), edges, idx
+
+
+def _facet_groups(values: np.ndarray, k: int, name: str) -> list[tuple[str, np.ndarray]]:
+    """At most ``k`` panels of one input: ``(title, row mask)`` each.  Every value when there are
+    at most k; an even choice of k values on a grid (rows repeat each value); k quantile bins when
+    the values are continuous (random, LHS, Sobol and Monte Carlo designs)."""
+    u = np.unique(values)
+    sym, unit = SYMBOLS.get(name, name), axis_label(name).partition("[")[2].rstrip("]")
+    unit = f" {unit}" if unit else ""
+    if len(u) <= k:
+        return [(f"{sym} = {v:.4g}{unit}", values == v) for v in u]
+    if len(u) * 4 <= len(values):
+        chosen = u[np.unique(np.round(np.linspace(0, len(u) - 1, k)).astype(int))]
+        return [(f"{sym} = {v:.3g}{unit} ({len(chosen)} of {len(u)})", values == v) for v in chosen]
+    edges = np.unique(np.quantile(values, np.linspace(0.0, 1.0, k + 1)))
+    idx = np.clip(np.searchsorted(edges, values, side="right") - 1, 0, len(edges) - 2)
+    return [(f"{sym} in [{edges[g]:.3g}, {edges[g + 1]:.3g}]{unit}", idx == g) for g in range(len(edges) - 1)]
+
+
 def overview_figure(dataset: str | Path, path: str | Path):
-    """Cycle amplitude over (U_switch, E0), one panel per (b, Z_ref), diverged runs in black, with
-    the paper's lowest admissible U_switch at E_alpha = |E0| (paper variant; the consistent variant
-    admits nothing below the battery) and the battery line.  Returns the path, or None when the
-    dataset does not sweep both u_switch_v and e0_m."""
-    from .store import load
+    """The automatic figure of ``vbmsweep run``: cycle amplitude over (U_switch, E0) for the VSC
+    runs, at most :data:`MAX_FACETS` panels over (b, Z_ref) wrapped in rows of
+    :data:`FACET_COLUMNS`, each cell the worst run over the other inputs (largest amplitude;
+    diverged if any run diverged).  Diverged cells and dead-band starts (|E0| <= a: the run never
+    leaves the band, so it says nothing about stability) have colours of their own.  The white
+    line bounds the cells where the paper's condition admits U_switch, computed per run as
+    ``compare`` does (eqs. 95, 107, 113 at E_alpha = |E(alpha)|, Z_max = z_deepest_m; the 0.5
+    contour of the admitted fraction).  Works on every design kind: continuous inputs are binned.
+    Returns the path, or None when the dataset does not vary both u_switch_v and e0_m."""
+    from matplotlib import patheffects
+    from matplotlib.colors import LogNorm, Normalize
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
 
-    cols = ["u_switch_v", "e0_m", "z_ref_m", "b_n", "a_m", "diverged", "cycle_amplitude_m"]
-    df = load(dataset, columns=cols)
-    if df["u_switch_v"].nunique() < 2 or df["e0_m"].nunique() < 2:
+    from . import theorem
+    from .classify import PLANT_NAMES
+    from .store import column_names, load
+
+    wanted = ["u_switch_v", "e0_m", "z_ref_m", "b_n", "a_m", "diverged", "cycle_amplitude_m", "alpha_e_m",
+              "z_deepest_m", "controller_id", *PLANT_NAMES]
+    names = set(column_names(dataset))
+    df = load(dataset, columns=[c for c in wanted if c in names])
+    df = df[theorem.vsc_rows(df)]
+    if len(df) == 0 or df["u_switch_v"].nunique() < 2 or df["e0_m"].nunique() < 2:
         return None
+    df = df.assign(_adm=theorem.coverage(df, "paper")["admissible"].astype(float),
+                   _dead=np.abs(df["e0_m"].to_numpy(float)) <= theorem._col(df, "a_m"))
     plt = _pyplot()
-    from matplotlib.colors import LogNorm
+    b_groups = _facet_groups(theorem._col(df, "b_n"), 3, "b_n")
+    z_groups = _facet_groups(theorem._col(df, "z_ref_m"), max(1, MAX_FACETS // len(b_groups)), "z_ref_m")
+    panels = [(f"{tb}, {tz}", mb & mz) for tb, mb in b_groups for tz, mz in z_groups]
+    panels = [(t, m) for t, m in panels if m.any()][:MAX_FACETS]
+    ncol = min(FACET_COLUMNS, int(np.ceil(np.sqrt(len(panels)))))
+    nrow = -(-len(panels) // ncol)
+    fig, axes = plt.subplots(nrow, ncol, figsize=(4.0 * ncol + 1.6, 3.3 * nrow + 1.4), squeeze=False,
+                             constrained_layout=True)
+    for ax in axes.ravel()[len(panels):]:
+        ax.set_visible(False)
+    # continuous inputs: about 3 runs per cell of a panel, so that cells are filled
+    n_bins = int(np.clip(np.sqrt(len(df) / len(panels) / 3.0), 6, MAX_CELLS))
+    us, u_edges, iu = _cells(df["u_switch_v"].to_numpy(float), n_bins)
+    es, e_edges, ie = _cells(df["e0_m"].to_numpy(float), n_bins)
+    contour_drawn = False
+    df = df.assign(_iu=iu, _ie=ie)
+    bounded = df.loc[~df["diverged"].astype(bool) & ~df["_dead"], "cycle_amplitude_m"]
+    lo, hi = (float(np.nanpercentile(bounded, 1)), float(np.nanmax(bounded))) if bounded.notna().any() else (0.01, 1.0)
+    lo, hi = max(lo, 1e-3), max(hi, lo * 1.01, 1e-3 * 1.01)
+    norm = LogNorm(vmin=lo, vmax=hi) if hi / lo > 20 else Normalize(vmin=lo, vmax=hi)
+    cmap = plt.get_cmap("YlGnBu")
+    outline = [patheffects.withStroke(linewidth=3.2, foreground="black")]
+    for ax, (title, mask) in zip(axes.ravel(), panels):
+        g = df[mask].groupby(["_ie", "_iu"]).agg(amp=("cycle_amplitude_m", "max"), div=("diverged", "any"),
+                                                 dead=("_dead", "all"), adm=("_adm", "mean"))
+        shape = (len(es), len(us))
 
-    bs, zs = _levels(df, "b_n"), _levels(df, "z_ref_m")
-    fig, axes = plt.subplots(len(bs), len(zs), figsize=(4.2 * len(zs) + 1.2, 3.4 * len(bs) + 0.8),
-                             squeeze=False, constrained_layout=True)
-    us, es = np.sort(df["u_switch_v"].unique()), np.sort(df["e0_m"].unique())
-    bounded = df.loc[~df["diverged"], "cycle_amplitude_m"]
-    norm = LogNorm(vmin=1e-2, vmax=max(1.0, float(bounded.max()) if len(bounded) else 1.0))
-    im = None
-    for i, b in enumerate(bs):
-        for j, z in enumerate(zs):
-            ax = axes[i, j]
-            sub = df[(df["b_n"] == b) & (df["z_ref_m"] == z)]
-            # aggregate over any other inputs: the worst (largest) amplitude, diverged if any run diverged
-            g = sub.groupby(["e0_m", "u_switch_v"]).agg(amp=("cycle_amplitude_m", "max"), div=("diverged", "any"))
-            amp = g["amp"].unstack().reindex(index=es, columns=us).to_numpy()
-            div = g["div"].unstack().reindex(index=es, columns=us).to_numpy().astype(bool)
-            shown = np.where(div, np.nan, np.clip(amp, 1e-2, None))
-            im = ax.pcolormesh(_edges(us), _edges(es), shown, norm=norm, cmap="viridis", shading="flat")
-            ax.pcolormesh(_edges(us), _edges(es), np.where(div, 1.0, np.nan), cmap="gray_r", vmin=0, vmax=1,
-                          shading="flat")
-            e_abs = np.linspace(max(1e-3, np.min(np.abs(es[es != 0])) if np.any(es != 0) else 0.1), np.max(np.abs(es)), 100)
-            u_min = bounds.min_admissible_u_switch_v(e_abs, b, float(sub["a_m"].iloc[0]), z_max_m=100.0)
-            for sgn in (1, -1):
-                ax.plot(u_min, sgn * e_abs, color="w", lw=1.6, ls="--")
-            ax.axvline(BATTERY_V, color="m", lw=1.2)
-            ax.set_title(f"b = {b:g} N, Z_ref = {z:g} m", fontsize=9)
-            ax.set_xlabel("U_switch [V]")
-            ax.set_ylabel("E0 [m]")
-    fig.colorbar(im, ax=axes, label="cycle amplitude [m] (black: diverged)")
-    fig.suptitle("Empirical stability: cycle amplitude over (U_switch, E0); white dashed: paper's lowest "
-                 "admissible U_switch at E_α = |E0| (Z_max = 100 m); magenta: battery", fontsize=10)
+        def grid(col, fill):
+            out = np.full(shape, fill, dtype=float)
+            out[g.index.get_level_values(0), g.index.get_level_values(1)] = g[col].to_numpy(float)
+            return out
+
+        amp, div, dead, adm = grid("amp", np.nan), grid("div", 0.0) > 0, grid("dead", 0.0) > 0, grid("adm", 0.0)
+        ax.pcolormesh(u_edges, e_edges, np.where(~div & ~dead, np.clip(amp, lo, None), np.nan), norm=norm,
+                      cmap=cmap, shading="flat")
+        ax.pcolormesh(u_edges, e_edges, np.where(div, 1.0, np.nan), cmap=_solid(COLOURS["diverged"]), vmin=0, vmax=1,
+                      shading="flat")
+        ax.pcolormesh(u_edges, e_edges, np.where(dead & ~div, 1.0, np.nan), cmap=_solid(COLOURS["dead_band"]),
+                      vmin=0, vmax=1, shading="flat")
+        filled = np.isfinite(amp) | div | dead
+        if len(us) > 1 and len(es) > 1 and np.nanmax(adm) > 0.5 and filled.mean() >= 0.9:
+            contour_drawn = True
+            # dead-band starts have no alpha point (nothing to admit), empty cells no runs: left out
+            cs = ax.contour(us, es, np.ma.masked_where(dead | ~filled, adm), levels=[0.5], colors=COLOURS["bound"], linewidths=1.6, linestyles="--")
+            for c in getattr(cs, "collections", [cs]):
+                c.set_path_effects(outline)
+        ax.axvline(BATTERY_V, color=COLOURS["battery"], lw=1.4)
+        ax.set_xlim(u_edges[0], max(u_edges[-1], BATTERY_V + 0.4))
+        ax.set_ylim(e_edges[0], e_edges[-1])
+        ax.set_title(title, fontsize=9)
+        ax.set_xlabel(axis_label("u_switch_v"))
+        ax.set_ylabel(axis_label("e0_m"))
+    sm = plt.cm.ScalarMappable(norm=norm, cmap=cmap)
+    fig.colorbar(sm, ax=axes, label="cycle amplitude [m] (worst run of the cell)", shrink=0.9)
+    handles = [Patch(color=COLOURS["diverged"], label="diverged"),
+               Patch(color=COLOURS["dead_band"], label="dead-band start (|E0| ≤ a)"),
+               Line2D([], [], color=COLOURS["bound"], ls="--", lw=1.6, path_effects=outline,
+                      label="paper's condition admits U_switch (right of the line; as compare)" if contour_drawn
+                      else "paper's condition: not drawn (cells too sparse; see compare)"),
+               Line2D([], [], color=COLOURS["battery"], lw=1.4, label="battery 14.8 V")]
+    fig.legend(handles=handles, loc="outside lower center", ncol=4, fontsize=8, frameon=False)
+    fig.suptitle(f"Empirical stability of {len(df):,} VSC runs: cycle amplitude over (U_switch, E0)", fontsize=10)
     path = Path(path)
     fig.savefig(path, dpi=100)
     plt.close(fig)
     return path
+
+
+def _solid(colour):
+    from matplotlib.colors import ListedColormap
+
+    return ListedColormap([colour])
 
 
 def _edges(c: np.ndarray) -> np.ndarray:

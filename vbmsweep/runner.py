@@ -89,7 +89,8 @@ def simulate_chunk(exp: Experiment, index: int, varying: RunParams | None = None
     out = simulate(params, n_periods=max(1, steps), substeps=exp.substeps, method=exp.method,
                    controller=_controller(exp), dtype=exp.dtype, chunk_size=exp.chunk_size,
                    terms=terms or _terms(exp), varying=varying or _varying_mask(exp),
-                   observer=exp.use_observer, sensor=(noise, quant), leap=exp.leap, pad_to=exp.chunk_size)
+                   observer=exp.use_observer, sensor=(noise, quant), leap=exp.leap,
+                   pad_to=exp.chunk_size if n_chunks(exp) > 1 else None)  # one program for every chunk
     cols: dict[str, np.ndarray] = {k: rows[k] for k in ("run_id", "point", "scenario", "replicate")}
     cols.update(params_to_columns(params))
     cols["substeps"] = np.full(n, exp.substeps, dtype=np.int32)

@@ -225,6 +225,13 @@ def read_metadata(path: str | Path) -> dict[str, str]:
     return {k.decode()[len(META_PREFIX):]: v.decode() for k, v in meta.items() if k.decode().startswith(META_PREFIX)}
 
 
+def column_names(path: str | Path) -> list[str]:
+    """The columns of a dataset (from its first chunk file's schema)."""
+    import pyarrow.parquet as pq
+
+    return list(pq.read_schema(chunk_files(path)[0]).names)
+
+
 def load(path: str | Path, filters=None, columns: Sequence[str] | str | None = None):
     """The rows of a dataset as a pandas DataFrame, sorted by ``run_id``; ``columns`` is one
     column name or a sequence of them.
