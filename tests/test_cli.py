@@ -88,3 +88,24 @@ def test_figures_paper_writes_six_pngs(tmp_path, capsys):
     names = sorted(p.name for p in tmp_path.glob("*.png"))
     assert names == sorted(f"fig{n}_{v}.png" for n in (8, 9, 10) for v in ("paper", "consistent"))
     assert all((tmp_path / n).stat().st_size > 20_000 for n in names)
+
+
+def test_every_command_and_option_has_help_and_the_top_level_lists_every_command(capsys):
+    import argparse
+
+    from vbmsweep.cli import build_parser
+
+    ap = build_parser()
+    sub = next(a for a in ap._actions if isinstance(a, argparse._SubParsersAction))
+    listed = {c.dest: c.help for c in sub._choices_actions}
+    assert set(listed) == set(sub.choices) and all(h and h.strip() for h in listed.values())
+    missing = [(name, a.option_strings or a.dest) for name, p in sub.choices.items() for a in p._actions
+               if not isinstance(a, argparse._HelpAction) and not (a.help and a.help.strip())]
+    assert not missing, missing
+    with pytest.raises(SystemExit):
+        main(["--help"])
+    top = capsys.readouterr().out
+    assert all(name in top for name in sub.choices)
+    with pytest.raises(SystemExit):
+        main(["bounds", "--help"])
+    assert "required" in capsys.readouterr().out

@@ -1,4 +1,5 @@
-"""Command line: ``simulate`` (one run), ``bench`` (throughput), ``bounds`` and ``figures`` (paper bounds)."""
+"""vbmsweep: stability and energy of a buoyancy vehicle's switching depth controller, by simulation
+beside the paper's analytic bounds.  'vbmsweep COMMAND --help' shows each command's options."""
 
 from __future__ import annotations
 
@@ -560,7 +561,7 @@ def _add_thresholds(p) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="vbmsweep", description=__doc__)
-    sub = ap.add_subparsers(dest="command", required=True)
+    sub = ap.add_subparsers(dest="command", required=True, title="commands", metavar="COMMAND")
 
     sim = sub.add_parser("simulate", help="simulate one run of the plant + VSC",
                          description="Simulate one run. Parameters: " + ", ".join(
@@ -572,28 +573,31 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--csv", metavar="FILE", help="write the trajectory as CSV")
     sim.add_argument("--method", choices=("exact", "rk4"), default="exact",
                      help="exact per-period step of each linear mode (default) or RK4 with 'substeps'")
-    sim.add_argument("--dtype", choices=("float64", "float32"), default="float64")
+    sim.add_argument("--dtype", choices=("float64", "float32"), default="float64",
+                     help="floating-point precision of the simulation (float64)")
     sim.add_argument("--no-leap", dest="no_leap", action="store_true",
                      help="metrics from the per-period engine instead of the exact period skipping")
     sim.set_defaults(func=cmd_simulate)
 
     b = sub.add_parser("bench", help="throughput of the batched engine")
-    b.add_argument("--runs", type=int, default=10_000)
-    b.add_argument("--horizon-s", dest="horizon_s", type=float, default=3600.0)
-    b.add_argument("--ts-s", dest="ts_s", type=float, default=0.1)
-    b.add_argument("--dtype", choices=("float64", "float32"), default="float64")
-    b.add_argument("--method", choices=("exact", "rk4"), default="exact")
-    b.add_argument("--chunk-size", dest="chunk_size", type=int, default=16384)
+    b.add_argument("--runs", type=int, default=10_000, help="random runs in the batch (10000)")
+    b.add_argument("--horizon-s", dest="horizon_s", type=float, default=3600.0, help="simulated time per run [s] (3600)")
+    b.add_argument("--ts-s", dest="ts_s", type=float, default=0.1, help="control period [s] (0.1)")
+    b.add_argument("--dtype", choices=("float64", "float32"), default="float64", help="precision (float64)")
+    b.add_argument("--method", choices=("exact", "rk4"), default="exact", help="integration method (exact)")
+    b.add_argument("--chunk-size", dest="chunk_size", type=int, default=16384,
+                   help="runs per compiled batch (16384)")
     b.add_argument("--devices", type=int, default=None, help="CPU devices to shard over (default: all cores)")
-    b.add_argument("--seed", type=int, default=0)
+    b.add_argument("--seed", type=int, default=0, help="seed of the random parameter sets (0)")
     b.add_argument("--repeat", type=int, default=3, help="timed repeats; seconds is their median")
     b.add_argument("--no-leap", dest="no_leap", action="store_true", help="force the per-period engine (the same verdicts; for checks and comparisons)")
-    b.add_argument("--json", action="store_true")
+    b.add_argument("--json", action="store_true", help="print the figures as one JSON object")
     b.set_defaults(func=cmd_bench)
 
     bd = sub.add_parser("bounds", help="the paper's bounds on U_switch (eqs. 95, 107, 113)")
-    bd.add_argument("--b-n", dest="b_n", type=float, help="force band b [N], (0, 3.5]")
-    bd.add_argument("--e-alpha-m", dest="e_alpha_m", type=float, help="|E| at point alpha [m], (0, 1000]")
+    req = bd.add_argument_group("required")
+    req.add_argument("--b-n", dest="b_n", type=float, help="force band b [N], (0, 3.5] (required)")
+    req.add_argument("--e-alpha-m", dest="e_alpha_m", type=float, help="|E| at point alpha [m], (0, 1000] (required)")
     bd.add_argument("--eta", type=float, help="F_net rate eta [N/s]: print the three bounds")
     bd.add_argument("--u-switch-v", dest="u_switch_v", type=float,
                     help="U_switch [V]: print whether some eta > 0 admits it, and the eta interval")
@@ -601,20 +605,20 @@ def build_parser() -> argparse.ArgumentParser:
     bd.add_argument("--a-m", dest="a_m", type=float, default=0.5, help="dead band a [m] (0.5)")
     bd.add_argument("--variant", choices=("paper", "consistent"), default="paper",
                     help="region-2 crossing time to F_net = 0 (paper) or to +-b (consistent)")
-    bd.add_argument("--json", action="store_true")
+    bd.add_argument("--json", action="store_true", help="print the result as one JSON object")
     bd.set_defaults(func=cmd_bounds)
 
     fg = sub.add_parser("figures", help="write figure sets: 'paper' = Figs. 8-10 for both variants")
-    fg.add_argument("which", choices=("paper",))
-    fg.add_argument("--out-dir", dest="out_dir", default="results/figures")
+    fg.add_argument("which", choices=("paper",), help="figure set: paper = Figs. 8-10, both variants")
+    fg.add_argument("--out-dir", dest="out_dir", default="results/figures", help="output folder (results/figures)")
     fg.set_defaults(func=cmd_figures)
 
     rn = sub.add_parser("run", help="run a sweep from an experiment file into a Parquet dataset")
     rn.add_argument("experiment", nargs="?", help=f"experiment TOML (default {DEFAULT_EXPERIMENT})")
     rn.add_argument("--out", help="dataset folder (default: the file's 'output', else results/<name>)")
     rn.add_argument("--force", action="store_true", help="replace a dataset of a different experiment")
-    rn.add_argument("--no-progress", action="store_true")
-    rn.add_argument("--no-figure", action="store_true")
+    rn.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    rn.add_argument("--no-figure", action="store_true", help="do not write the stability figure (stability.png)")
     rn.add_argument("--devices", type=int, default=None, help="CPU devices to shard over (default: all cores)")
     rn.add_argument("--scheduler", help="Dask scheduler address tcp://HOST:PORT: chunks become tasks")
     rn.add_argument("--workers", type=int, help="run chunks on a local Dask cluster of N worker processes")
@@ -622,32 +626,32 @@ def build_parser() -> argparse.ArgumentParser:
     rn.set_defaults(func=cmd_run)
 
     q = sub.add_parser("query", help="SQL over a dataset (DuckDB; the table is named runs)")
-    q.add_argument("dataset")
-    q.add_argument("sql")
+    q.add_argument("dataset", help="dataset folder (a vbmsweep run's output)")
+    q.add_argument("sql", help="the query; the table is named runs, e.g. 'SELECT count(*) FROM runs'")
     fmt = q.add_mutually_exclusive_group()
-    fmt.add_argument("--csv", action="store_true")
-    fmt.add_argument("--json", action="store_true")
+    fmt.add_argument("--csv", action="store_true", help="print CSV (list columns as JSON arrays)")
+    fmt.add_argument("--json", action="store_true", help="print JSON records (typed)")
     q.add_argument("--max-rows", type=int, default=200,
                    help="print at most this many rows in the table view (200; --csv and --json print all)")
     q.set_defaults(func=cmd_query)
 
     mp = sub.add_parser("map", help="heatmap of a metric over two inputs, with the analytic bounds")
-    mp.add_argument("dataset")
-    mp.add_argument("--x", required=True)
-    mp.add_argument("--y", required=True)
-    mp.add_argument("--facet")
+    mp.add_argument("dataset", help="dataset folder")
+    mp.add_argument("--x", required=True, help="input column on the x axis, e.g. u_switch_v (required)")
+    mp.add_argument("--y", required=True, help="input column on the y axis, e.g. e0_m (required)")
+    mp.add_argument("--facet", help="input column with one panel per value (default: one panel)")
     mp.add_argument("--metric", default="stable", help="stable, bounded, contracting, diverged or any metric column")
     mp.add_argument("--agg", choices=("mean", "max", "min", "median", "any", "all"),
                     help="how runs sharing an (x, y) cell combine (default mean: the stable fraction)")
     mp.add_argument("--where", action="append", metavar="NAME=VALUE", help="keep rows with this input value")
     mp.add_argument("--z-max-m", type=float, help="Z_max for the bound overlay (default: deepest Z_ref + a)")
-    mp.add_argument("--out", required=True)
+    mp.add_argument("--out", required=True, help="output PNG (required)")
     _add_thresholds(mp)
     mp.set_defaults(func=cmd_map)
 
     cp = sub.add_parser("compare", help="the theorem against a dataset: coverage, counter-examples (confirmed at "
                                         "ts/10 and ts/100), Clopper-Pearson rates; Markdown report")
-    cp.add_argument("dataset")
+    cp.add_argument("dataset", help="dataset folder")
     cp.add_argument("--out-dir", help="default: DATASET/compare")
     cp.add_argument("--json", action="store_true", help="print the summary and the counter-examples as one JSON object")
     cp.add_argument("--tol-3a-m", type=float, default=0.01,
@@ -698,16 +702,16 @@ def build_parser() -> argparse.ArgumentParser:
     rf = sub.add_parser("refine", help="locate the critical U_switch by vectorised bisection")
     rf.add_argument("experiment", help="experiment TOML; its design over everything but u_switch_v")
     rf.add_argument("--out", help="dataset folder (default results/<name>-critical)")
-    rf.add_argument("--tol-v", type=float, default=0.01)
+    rf.add_argument("--tol-v", type=float, default=0.01, help="bisection stops at this width [V] (0.01)")
     rf.add_argument("--criterion", choices=("stable", "bounded"), default="bounded",
                     help="bounded (default): the divergence boundary; stable: bounded and 3(a) on the sampled "
                          "turning points (fails on most runs at ts = 0.1 s, see README)")
-    rf.add_argument("--devices", type=int, default=None)
+    rf.add_argument("--devices", type=int, default=None, help="CPU devices to shard over (default: all cores)")
     _add_thresholds(rf)
     rf.set_defaults(func=cmd_refine)
 
     er = sub.add_parser("energy-report", help="VSC against tuned PID baselines (needs both in one dataset)")
-    er.add_argument("dataset")
+    er.add_argument("dataset", help="dataset folder with VSC and PID runs")
     er.add_argument("--out-dir", help="default: DATASET/energy")
     er.add_argument("--reference", action="append", metavar="NAME=VALUE",
                     help="reference VSC setting (u_switch_v, a_m, b_n; default 14, 0.5, 0.035)")
