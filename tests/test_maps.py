@@ -267,3 +267,20 @@ def test_overview_facets_are_capped_and_chosen_evenly():
     groups = _facet_groups(cont, 4, "b_n")
     assert len(groups) == 4 and sum(m.sum() for _, m in groups) == 300
     assert all(60 <= m.sum() <= 90 for _, m in groups)
+
+
+def test_report_links_existing_images_and_names_the_sweep(tmp_path, capsys):
+    exp = parse('name = "rep"\nhorizon_s = 600.0\nts_s = 0.1\n[design.axes]\nu_switch_v = { linspace = [1.0, 14.8, 8] }\n'
+                'e0_m = [-3.0, 3.0]\nz_ref_m = [20.0, 80.0]\n', output=tmp_path / "rep")
+    out = run_experiment(exp, progress=False)
+    assert main(["report", str(out)]) == 0
+    path = Path(out) / "report.md"
+    assert str(path) in capsys.readouterr().out
+    text = path.read_text()
+    links = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", text) + re.findall(r"\]\(([^)]+\.md)\)", text)
+    assert links and all((Path(out) / l).exists() for l in links), links
+    assert "| u_switch_v | 8 | 1 | 14.8 |" in text and "| z_ref_m | 2 | 20 | 80 |" in text
+    for v in ("paper", "consistent"):
+        assert f"| {v} |" in text
+    assert main(["report", str(tmp_path / "nothing")]) == 2
+    assert "not a dataset folder" in capsys.readouterr().err

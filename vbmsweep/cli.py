@@ -310,10 +310,29 @@ def cmd_run(args) -> int:
     print(f"dataset: {out} ({len(exp)} runs: {computed} computed in {dt:.1f} s{kept})")
     if not args.no_figure:
         from .maps import overview_figure
+        from .report import AUTO_REPORT_MAX_RUNS, write_report
 
-        fig = overview_figure(out, Path(out) / "stability.png")
-        if fig is not None:
-            print(f"stability figure: {fig}")
+        if len(exp) <= AUTO_REPORT_MAX_RUNS:  # the report draws the stability figure too
+            rep = write_report(out)
+            print(f"stability figure: {Path(out) / 'stability.png'}")
+            print(f"report: {rep}")
+        else:
+            fig = overview_figure(out, Path(out) / "stability.png")
+            if fig is not None:
+                print(f"stability figure: {fig}")
+            print(f"report: not written for {len(exp):,} runs (about 3 min per 10^6); write it with "
+                  f"'vbmsweep report {out}'")
+    return 0
+
+
+def cmd_report(args) -> int:
+    from .report import write_report
+    from .store import chunk_files
+
+    if not Path(args.dataset).is_dir() or not chunk_files(args.dataset):
+        raise CliError(f"report: {args.dataset!r} is not a dataset folder (no chunk files); "
+                       "make one with 'vbmsweep run'")
+    print(f"report: {write_report(args.dataset, confirm=args.confirm, max_confirm=args.max_confirm)}")
     return 0
 
 
@@ -709,6 +728,15 @@ def build_parser() -> argparse.ArgumentParser:
     rf.add_argument("--devices", type=int, default=None, help="CPU devices to shard over (default: all cores)")
     _add_thresholds(rf)
     rf.set_defaults(func=cmd_refine)
+
+    rp = sub.add_parser("report", help="write DATASET/report.md: what was swept, the theorem per variant, the worst "
+                                       "counter-examples with reproduce lines, energy, and the maps")
+    rp.add_argument("dataset", help="dataset folder")
+    rp.add_argument("--confirm", action="store_true",
+                    help="re-simulate counter-examples at ts/10 and ts/100 (default: report them as seen at ts)")
+    rp.add_argument("--max-confirm", type=int, default=None,
+                    help="with --confirm, re-simulate at most this many, a seeded random sample (default: all)")
+    rp.set_defaults(func=cmd_report)
 
     er = sub.add_parser("energy-report", help="VSC against tuned PID baselines (needs both in one dataset)")
     er.add_argument("dataset", help="dataset folder with VSC and PID runs")

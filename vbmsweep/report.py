@@ -1,0 +1,92 @@
+"""``vbmsweep report PATH``: one Markdown page per dataset (``PATH/report.md``) with what was swept,
+the theorem's headline per variant of the bounds, the worst counter-examples with the line that
+reproduces each, an energy summary where the dataset has one, and the maps as relative links."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from . import bounds
+
+REPORT_FILE = "report.md"
+AUTO_REPORT_MAX_RUNS = 100_000
+"""``vbmsweep run`` writes the report itself up to this many runs (the analysis takes ~3 min per 10^6)."""
+INPUTS = ("u_switch_v", "e0_m", "z_ref_m", "b_n", "a_m", "f_dist_n", "ts_s", "horizon_s", "controller_id")
+
+
+def swept_inputs(df: pd.DataFrame) -> list[tuple[str, int, float, float]]:
+    """``(name, distinct values, min, max)`` of each input that varies in the dataset."""
+    out = []
+    for name in INPUTS:
+        if name in df and df[name].nunique() > 1:
+            x = df[name].to_numpy(float)
+            out.append((name, int(df[name].nunique()), float(np.nanmin(x)), float(np.nanmax(x))))
+    return out
+
+
+def _energy_lines(df: pd.DataFrame) -> list[str]:
+    if "energy_j" not in df:
+        return []
+    names = {0: "VSC", 1: "PID", 2: "PID + F_net feedback"}
+    ctrl = df["controller_id"] if "controller_id" in df else pd.Series(0, index=df.index)
+    lines = ["## Energy", "", "Per controller, over the runs that did not diverge (the drive model of the README):", "",
+             "| controller | runs | energy_j median | energy_j mean | on_time_s median | rms_error_m median |",
+             "|---|---:|---:|---:|---:|---:|"]
+    for cid, g in df[~df["diverged"].astype(bool)].groupby(ctrl):
+        lines.append(f"| {names.get(int(cid), int(cid))} | {len(g)} | {g['energy_j'].median():.1f} | "
+                     f"{g['energy_j'].mean():.1f} | {g['on_time_s'].median():.1f} | {g['rms_error_m'].median():.3f} |")
+    return lines + [""]
+
+
+def write_report(dataset: str | Path, confirm: bool = False, max_confirm: int | None = None) -> Path:
+    """Write ``DATASET/report.md`` (and the figures it links: ``stability.png`` and ``compare/``).
+    ``confirm`` re-simulates counter-examples at ts/10 and ts/100 (:func:`vbmsweep.compare.report`);
+    without it every counter-example is reported as seen at the dataset's ts."""
+    from . import compare
+    from .maps import overview_figure
+    from .store import column_names, load, read_manifest, read_metadata
+
+    dataset = Path(dataset)
+    scalar = INPUTS + ("diverged", "energy_j", "on_time_s", "rms_error_m", "cycle_amplitude_m")
+    cols = set(column_names(dataset))
+    df = load(dataset, columns=[c for c in scalar if c in cols])
+    manifest = read_manifest(dataset) or {}
+    meta = read_metadata(dataset)
+    name = meta.get("experiment_name", dataset.name)
+    lines = [f"# `{name}`: stability and energy of the VSC", "",
+             f"{len(df):,} runs; vbmsweep {meta.get('version', '?')}, code revision "
+             f"`{meta.get('git_revision', '?')}`; dataset {'complete' if manifest.get('complete') else 'INCOMPLETE'}.", "",
+             "## What was swept", "", "| input | values | from | to |", "|---|---:|---:|---:|"]
+    lines += [f"| {n} | {k} | {lo:g} | {hi:g} |" for n, k, lo, hi in swept_inputs(df)]
+    lines += ["", f"Diverged: {int(df['diverged'].sum()):,} runs ({df['diverged'].mean():.1%}).", ""]
+    fig = overview_figure(dataset, dataset / "stability.png")
+    if fig is not None:
+        lines += ["![stability](stability.png)", ""]
+    path_c, rep, cex = compare.report(dataset, dataset / "compare", confirm=confirm, max_confirm=max_confirm)
+    lines += ["## The theorem against the runs", "",
+              "A run is covered when the paper's conditions admit it (eqs. 95, 107, 113 at its own |E(α)| and deepest "
+              "point, an admissible η at most the F_net rate it measured). "
+              + ("Counter-examples were re-simulated at ts/10 and ts/100." if confirm else
+                 "Counter-examples are as seen at the dataset's ts, **not re-simulated**: "
+                 f"`vbmsweep compare {dataset}` confirms them at ts/10 and ts/100."), "",
+              "| variant | covered | 3(a) broken | 3(b) broken | unbounded | confirmed |", "|---|---:|---:|---:|---:|---:|"]
+    for v in bounds.VARIANTS:
+        r = rep[v]
+        lines.append(f"| {v} | {r['covered']} | {r['counterexamples_3a']} | {r['counterexamples_3b']} | "
+                     f"{r['unbounded']} | {r.get('confirmed', '–')} |")
+    lines += ["", f"Details, confusion tables and maps: [compare/compare.md](compare/{path_c.name}).", ""]
+    if len(cex):
+        worst = cex.sort_values("growth_3a_m", ascending=False, na_position="last").head(5)
+        lines += ["Largest 3(a) growths, with the line that reproduces each:", "", "```bash",
+                  *[f"{r}   # growth_3a_m = {g:.3g} m" for r, g in zip(worst["reproduce"], worst["growth_3a_m"])],
+                  "```", ""]
+    lines += _energy_lines(df)
+    images = sorted(p.name for p in (dataset / "compare").glob("*.png"))
+    if images:
+        lines += ["## Maps", ""] + [f"![{Path(n).stem}](compare/{n})" for n in images] + [""]
+    path = dataset / REPORT_FILE
+    path.write_text("\n".join(lines) + "\n")
+    return path
