@@ -182,6 +182,14 @@ def test_map_refuses_a_list_metric_and_names_scalar_ones(metric, tmp_path, capsy
     assert len(err) == 1 and metric in err[0] and SCALAR_ALTERNATIVES[metric] in err[0]
 
 
+FIVE_UNIFORM_AXES = """
+[design.axes]
+u_switch_v = { low = 1.0, high = 14.8 }
+z_ref_m = { low = 10.0, high = 95.0 }
+e0_m = { low = -10.0, high = 10.0 }
+b_n = { low = 0.01, high = 0.1 }
+a_m = { low = 0.2, high = 1.0 }
+"""
 DESIGNS = {
     "grid-100-facets": """
 [design.axes]
@@ -189,28 +197,8 @@ u_switch_v = { linspace = [2.0, 14.8, 3] }
 e0_m = [-3.0, 3.0]
 z_ref_m = { linspace = [10.0, 95.0, 100] }
 """,
-    "random-5-axes-40": """
-[design]
-kind = "random"
-n = 40
-[design.axes]
-u_switch_v = { low = 1.0, high = 14.8 }
-z_ref_m = { low = 10.0, high = 95.0 }
-e0_m = { low = -10.0, high = 10.0 }
-b_n = { low = 0.01, high = 0.1 }
-a_m = { low = 0.2, high = 1.0 }
-""",
-    "lhs-5-axes-3000": """
-[design]
-kind = "lhs"
-n = 3000
-[design.axes]
-u_switch_v = { low = 1.0, high = 14.8 }
-z_ref_m = { low = 10.0, high = 95.0 }
-e0_m = { low = -10.0, high = 10.0 }
-b_n = { low = 0.01, high = 0.1 }
-a_m = { low = 0.2, high = 1.0 }
-""",
+    "random-5-axes-40": '[design]\nkind = "random"\nn = 40\n' + FIVE_UNIFORM_AXES,
+    "lhs-5-axes-3000": '[design]\nkind = "lhs"\nn = 3000\n' + FIVE_UNIFORM_AXES,
     "sobol-256": """
 [design]
 kind = "sobol"
