@@ -90,9 +90,10 @@ def test_a_damaged_or_lost_manifest_is_rebuilt_from_the_chunks(workdir, damage):
 
 
 def test_ctrl_c_exits_130_with_one_line(tmp_path):
-    (tmp_path / "slow.toml").write_text(OK.replace("horizon_s = 30.0", "horizon_s = 36000.0")
+    # slow on purpose (100 h per run, per-period engine): the run must still be simulating at the signal
+    (tmp_path / "slow.toml").write_text(OK.replace("horizon_s = 30.0", "horizon_s = 360000.0")
                                         .replace("[10.0, 14.0, 12.0]", "[10.0, 14.0, 12.0, 11.0, 13.0, 9.0]"))
-    p = subprocess.Popen([EXE, "run", "slow.toml", "--out", "d", "--no-progress", "--no-figure"], cwd=tmp_path,
+    p = subprocess.Popen([EXE, "run", "slow.toml", "--out", "d", "--no-progress", "--no-figure", "--no-leap"], cwd=tmp_path,
                          stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
                          env={**os.environ, "JAX_PLATFORMS": "cpu"})
     for _ in range(600):  # interrupt once the run holds its lock, i.e. is simulating
