@@ -90,19 +90,20 @@ def test_a_damaged_or_lost_manifest_is_rebuilt_from_the_chunks(workdir, damage):
 
 
 def test_ctrl_c_exits_130_with_one_line(tmp_path):
-    # slow on purpose (100 h per run, per-period engine): the run must still be simulating at the signal
-    (tmp_path / "slow.toml").write_text(OK.replace("horizon_s = 30.0", "horizon_s = 360000.0")
+    # slow on purpose (~280 h per run, per-period engine, 3 chunks of ~10 s each): the signal comes once the
+    # first chunk is on disk, so the run is still simulating the second
+    (tmp_path / "slow.toml").write_text(OK.replace("horizon_s = 30.0", "horizon_s = 1000000.0")
                                         .replace("[10.0, 14.0, 12.0]", "[10.0, 14.0, 12.0, 11.0, 13.0, 9.0]"))
     p = subprocess.Popen([EXE, "run", "slow.toml", "--out", "d", "--no-progress", "--no-figure", "--no-leap"], cwd=tmp_path,
                          stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
                          env={**os.environ, "JAX_PLATFORMS": "cpu"})
-    for _ in range(600):  # interrupt once the run holds its lock, i.e. is simulating
-        if (tmp_path / "d" / ".lock").exists() and (tmp_path / "d" / ".lock").read_text().strip():
+    for _ in range(3000):
+        if list((tmp_path / "d").glob("chunk-*.parquet")):
             break
-        time.sleep(0.1)
-    time.sleep(1.0)
+        time.sleep(0.05)
     p.send_signal(signal.SIGINT)
     err = p.communicate(timeout=300)[1]
     assert p.returncode == 130 and "Traceback" not in err
     assert err.strip().splitlines()[-1].endswith("interrupted; re-run to resume (finished chunks are kept)")
     assert not list((tmp_path / "d").glob("chunk-*.tmp*"))
+    assert 1 <= len(list((tmp_path / "d").glob("chunk-*.parquet"))) < 3  # interrupted mid-way
