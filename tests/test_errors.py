@@ -96,7 +96,10 @@ def test_ctrl_c_exits_130_with_one_line(tmp_path):
                                         .replace("[10.0, 14.0, 12.0]", "[10.0, 14.0, 12.0, 11.0, 13.0, 9.0]"))
     p = subprocess.Popen([EXE, "run", "slow.toml", "--out", "d", "--no-progress", "--no-figure", "--no-leap"], cwd=tmp_path,
                          stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-                         env={**os.environ, "JAX_PLATFORMS": "cpu"})
+                         env={**os.environ, "JAX_PLATFORMS": "cpu"},
+                         # a suite started in the background (`cmd &` without job control) ignores SIGINT,
+                         # and the child would inherit that: give it the default disposition, as in a terminal
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     for _ in range(3000):
         if list((tmp_path / "d").glob("chunk-*.parquet")):
             break
