@@ -94,12 +94,13 @@ def test_ctrl_c_exits_130_with_one_line(tmp_path):
     # first chunk is on disk, so the run is still simulating the second
     (tmp_path / "slow.toml").write_text(OK.replace("horizon_s = 30.0", "horizon_s = 1000000.0")
                                         .replace("[10.0, 14.0, 12.0]", "[10.0, 14.0, 12.0, 11.0, 13.0, 9.0]"))
-    p = subprocess.Popen([EXE, "run", "slow.toml", "--out", "d", "--no-progress", "--no-figure", "--no-leap"], cwd=tmp_path,
-                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-                         env={**os.environ, "JAX_PLATFORMS": "cpu"},
-                         # a suite started in the background (`cmd &` without job control) ignores SIGINT,
-                         # and the child would inherit that: give it the default disposition, as in a terminal
-                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    # the installed command's entry point, with the default SIGINT handler first: a suite started in the
+    # background (`cmd &` without job control) ignores SIGINT, and its children would inherit that
+    entry = ("import signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
+             "from vbmsweep.cli import console; sys.argv[0] = 'vbmsweep'; console()")
+    p = subprocess.Popen([sys.executable, "-c", entry, "run", "slow.toml", "--out", "d", "--no-progress", "--no-figure",
+                          "--no-leap"], cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                         env={**os.environ, "JAX_PLATFORMS": "cpu"})
     for _ in range(3000):
         if list((tmp_path / "d").glob("chunk-*.parquet")):
             break
