@@ -482,12 +482,11 @@ def simulate_batch(p: RunParams, cfg: ig.SimConfig, n_runs: int, mesh=None, lane
     (a prefix of its share of the batch) are real; the others pad the chunk to the compiled shape,
     are never simulated and come back as zeros (default: all are real)."""
     axes = RunParams(*(0 if jnp.ndim(x) > ig._RUN_RANK[i] else None for i, x in enumerate(p)))
-    n_dev = 1 if mesh is None else mesh.devices.size
     if mesh is not None and not any(a == 0 for a in axes):
         mesh = None  # one device serves the batch: the per-device prefixes no longer apply
         n_real = None
-    n_local = int(n_runs) // (1 if mesh is None else n_dev)
-    n_real = np.full((1 if mesh is None else n_dev,), n_local, np.int32) if n_real is None else \
+    n_dev = 1 if mesh is None else mesh.devices.size
+    n_real = np.full((n_dev,), int(n_runs) // n_dev, np.int32) if n_real is None else \
         np.asarray(n_real, np.int32).reshape(-1)
     tables, phases = _programs(axes, int(n_runs), cfg, mesh, int(lanes), int(refill_every), bool(leap_on),
                                bool(final_state), int(periods_per_leap))

@@ -11,10 +11,6 @@ from .params import BATTERY_V
 from .plots import _pyplot
 
 
-def _levels(df, name):
-    return np.sort(df[name].unique()) if name in df else np.array([np.nan])
-
-
 MAX_FACETS = 12
 """The automatic figure shows at most this many panels (an even choice of values, or bins)."""
 FACET_COLUMNS = 4
@@ -25,13 +21,17 @@ SYMBOLS = {"u_switch_v": "U_switch", "e0_m": "E0", "z_ref_m": "Z_ref", "b_n": "b
 COLOURS = {"diverged": "#d62728", "dead_band": "#bdbdbd", "bound": "white", "battery": "#e377c2"}
 
 
-def axis_label(name: str) -> str:
-    """Axis label with symbol and unit from the parameter table, e.g. ``U_switch [V]``."""
+def _unit(name: str) -> str:
     from .params import PARAMETERS
 
     spec = PARAMETERS.get(name)
-    sym = SYMBOLS.get(name, name)
-    return f"{sym} [{spec.unit}]" if spec is not None and spec.unit else sym
+    return spec.unit if spec is not None else ""
+
+
+def axis_label(name: str) -> str:
+    """Axis label with symbol and unit from the parameter table, e.g. ``U_switch [V]``."""
+    sym, unit = SYMBOLS.get(name, name), _unit(name)
+    return f"{sym} [{unit}]" if unit else sym
 
 
 def _cells(values: np.ndarray, n_bins: int = MAX_CELLS):
@@ -40,9 +40,8 @@ def _cells(values: np.ndarray, n_bins: int = MAX_CELLS):
     u = np.unique(values)
     if len(u) <= MAX_CELLS:
         return u, _edges(u), np.searchsorted(u, values)
-    max_cells = n_bins
-    edges = np.linspace(u[0], u[-1], max_cells + 1)
-    idx = np.clip(np.searchsorted(edges, values, side="right") - 1, 0, max_cells - 1)
+    edges = np.linspace(u[0], u[-1], n_bins + 1)
+    idx = np.clip(np.searchsorted(edges, values, side="right") - 1, 0, n_bins - 1)
     return 0.5 * (edges[1:] + edges[:-1]), edges, idx
 
 
@@ -51,8 +50,7 @@ def _facet_groups(values: np.ndarray, k: int, name: str) -> list[tuple[str, np.n
     at most k; an even choice of k values on a grid (rows repeat each value); k quantile bins when
     the values are continuous (random, LHS, Sobol and Monte Carlo designs)."""
     u = np.unique(values)
-    sym, unit = SYMBOLS.get(name, name), axis_label(name).partition("[")[2].rstrip("]")
-    unit = f" {unit}" if unit else ""
+    sym, unit = SYMBOLS.get(name, name), f" {_unit(name)}" if _unit(name) else ""
     if len(u) <= k:
         return [(f"{sym} = {v:.4g}{unit}", values == v) for v in u]
     if len(u) * 4 <= len(values):
