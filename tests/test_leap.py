@@ -21,7 +21,8 @@ TOL = 1e-7
 """Continuous metrics agree to TOL x max(1, |value|).  The two engines round differently and the
 sampled closed loop amplifies rounding (the brake mode has an unstable real root for psi > 0).
 Measured on 20 000 of these runs (seed 1): over 300 s the worst is 1.3e-9 (3 runs above 1e-9); over
-600 s final_error_m reaches 2.3e-7 (1 146 runs above 1e-9).  TOL leaves room for another CPU's
+600 s final_error_m reaches 2.3e-7 (1 076 runs above 1e-9; benchmarks/leap_600s.py, where one ulp
+of E0 alone changes a count of the per-period engine in 305 of the 20 000 runs).  TOL leaves room for another CPU's
 rounding; counts and event instants agree exactly."""
 
 
