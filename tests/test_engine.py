@@ -135,6 +135,20 @@ def test_diverged_runs_are_frozen_and_finite():
     assert np.isfinite(m["diverged_at_s"]) and m["z_deepest_m"] > DIVERGING["div_depth_m"]
 
 
+def test_a_single_run_without_trajectory_reports_progress_and_the_same_metrics():
+    p, _ = make_params(STABLE)
+    n = n_periods(STABLE["horizon_s"], 0.1)
+    ticks = []
+    m0, tr = integrate.simulate_trajectory(p, n_periods=n)
+    m1, none = integrate.simulate_trajectory(p, n_periods=n, record=False, progress=ticks.append)
+    assert none is None and tr is not None
+    for k in m0:
+        np.testing.assert_array_equal(m0[k], m1[k], err_msg=k)
+    every = n // integrate.PROGRESS_TICKS
+    assert sorted(ticks) == list(range(0, n, every))  # every 'every' periods, from the first
+    assert integrate._PROGRESS[0] is None  # the hook does not outlive the run
+
+
 def test_metrics_against_the_trajectory():
     m, tr = run_traj(**STABLE)
     e = tr.e_m

@@ -40,6 +40,7 @@ CASES = [
     (["simulate", "--set", "ts_s=1e-9"], 2, "at most 2147483646 control periods"),
     (["simulate", "--plot", "nowhere/x.png"], 2, "does not exist"),
     (["simulate", "--csv", "nowhere/x.csv"], 2, "does not exist"),
+    (["simulate", "--set", "horizon_s=1e6", "--set", "ts_s=0.01", "--csv", "t.csv"], 2, "at most 20000000"),
     (["bench", "--chunk-size", "0"], 2, "--chunk-size"),
     (["query", "data", ""], 2, "the SQL is empty"),
     (["query", "data", "SELECT 1", "--max-rows", "-1"], 2, "--max-rows"),
@@ -111,3 +112,34 @@ def test_ctrl_c_exits_130_with_one_line(tmp_path):
     assert err.strip().splitlines()[-1].endswith("interrupted; re-run to resume (finished chunks are kept)")
     assert not list((tmp_path / "d").glob("chunk-*.tmp*"))
     assert 1 <= len(list((tmp_path / "d").glob("chunk-*.parquet"))) < 3  # interrupted mid-way
+
+
+def _full_disk(*args, **kwargs):
+    raise OSError("Error writing bytes to file. Detail: [errno 28] No space left on device")
+
+
+def test_a_full_disk_is_one_line_naming_the_chunk_and_leaves_no_partial_file(tmp_path, monkeypatch, capsys):
+    # the real thing (a 60 kB tmpfs, as root) printed the same line; pyarrow's error carries no errno
+    # attribute and no file name, only the text
+    import pyarrow.parquet as pq
+
+    from vbmsweep.cli import main
+
+    (tmp_path / "ok.toml").write_text(OK)
+    monkeypatch.setattr(pq, "write_table", _full_disk)
+    assert main(["run", str(tmp_path / "ok.toml"), "--out", str(tmp_path / "d"), "--no-progress", "--no-figure"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "Traceback" not in err[0], err
+    assert "chunk-000000.parquet: No space left on device; free space there" in err[0]
+    assert not [p for p in (tmp_path / "d").iterdir() if ".tmp-" in p.name]  # the partial temporary is gone
+
+
+def test_a_figure_on_a_full_disk_names_its_file(tmp_path, monkeypatch):
+    from matplotlib.figure import Figure
+
+    from vbmsweep.plots import save_figure
+
+    monkeypatch.setattr(Figure, "savefig", lambda self, *a, **k: (_ for _ in ()).throw(OSError(28, "No space left on device")))
+    with pytest.raises(OSError) as exc:
+        save_figure(Figure(), tmp_path / "x.png")
+    assert exc.value.filename == str(tmp_path / "x.png") and exc.value.errno == 28

@@ -13,7 +13,7 @@ import pandas as pd
 import pytest
 
 import vbmsweep
-from vbmsweep import store
+from vbmsweep import runner, store
 from vbmsweep.cli import main
 from vbmsweep.config import ConfigError, load, parse
 from vbmsweep.metrics import LIST_METRICS
@@ -306,7 +306,14 @@ def test_dask_local_cluster_gives_identical_rows_and_resumes(tmp_path):
     out = run_experiment(exp, progress=False, executor=dask_executor(n_workers=2))
     a, b = vbmsweep.load(clean), vbmsweep.load(out)
     assert_same_rows(a, b)
-    assert store.read_manifest(out)["complete"]
+    man = store.read_manifest(out)
+    assert man["complete"]
+    # provenance names the workers: each chunk the worker that computed it, the manifest all of them
+    workers = {(m["worker_host"], m["worker_name"]) for m in map(store.read_metadata, store.chunk_files(out))}
+    assert workers and {w for _, w in workers} <= {"0", "1"}
+    assert len(man["workers"]) == len(workers) and all("cpu" in w for w in man["workers"])
+    cores = [set(w.split("(cores ")[1].rstrip(")").split(",")) for w in man["workers"]]
+    assert len(cores) < 2 or not cores[0] & cores[1]  # pinned to disjoint cores
     # resume through Dask: only the missing chunk is recomputed
     stamps = {p.name: p.stat().st_mtime_ns for p in store.chunk_files(out)}
     (out / store.chunk_name(1)).unlink()
@@ -315,6 +322,29 @@ def test_dask_local_cluster_gives_identical_rows_and_resumes(tmp_path):
     assert set(after) == set(stamps)
     assert all(after[k] == stamps[k] for k in stamps if k != store.chunk_name(1))
     assert_same_rows(vbmsweep.load(out), a)
+
+
+def test_a_worker_parses_the_experiment_once_and_writes_what_a_local_run_writes(tmp_path):
+    from vbmsweep import distributed
+
+    clean, exp = _run(SMALL, tmp_path / "local")
+    out = tmp_path / "tasks"
+    out.mkdir()
+    distributed._experiment.cache_clear()
+    for i in range(runner.n_chunks(exp)):  # as a worker runs its tasks, one after the other
+        done = distributed.run_chunk_task(exp.text, str(out), i, {"engine": "leap", "experiment_sha256": exp.sha256})
+        assert done["index"] == i and done["seconds"] > 0
+    assert runner.n_chunks(exp) > 1
+    assert distributed._experiment.cache_info().misses == 1  # validated once, not once per task
+    assert_same_rows(vbmsweep.load(clean), vbmsweep.load(out))
+
+
+def test_worker_cores_are_disjoint_shares_of_the_machine():
+    from vbmsweep.distributed import worker_cores
+
+    assert [worker_cores(i, 2, [0, 1, 2, 3]) for i in range(2)] == [[0, 1], [2, 3]]
+    assert [worker_cores(i, 3, [4, 5, 6, 7]) for i in range(3)] == [[4], [5], [6]]  # one core left idle
+    assert [worker_cores(i, 3, [0, 1]) for i in range(3)] == [[0], [1], [0]]  # more workers than cores
 
 
 def test_run_cli_rejects_bad_dask_arguments(tmp_path, capsys):

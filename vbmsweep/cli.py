@@ -95,6 +95,12 @@ def _devices(n: int | None, option: str = "--devices") -> int | None:
     return n
 
 
+TRAJECTORY_MAX_PERIODS = 20_000_000
+"""--plot/--csv keep every sample (11 float64 fields): at most this many periods (about 1.8 GB)."""
+PROGRESS_MIN_PERIODS = 1_000_000
+"""A per-period single run of this many periods or more shows a progress bar (about 6 s here)."""
+
+
 def cmd_simulate(args) -> int:
     import numpy as np
 
@@ -112,9 +118,25 @@ def cmd_simulate(args) -> int:
     from .controllers import for_batch
 
     controller = for_batch([merged["controller_id"]])
-    metrics, traj = simulate_trajectory(params, n_periods=n, substeps=static["substeps"],
-                                        method=args.method, dtype=args.dtype, controller=controller,
-                                        observer=bool(static["use_observer"]))
+    record = bool(args.plot or args.csv)
+    if record and n > TRAJECTORY_MAX_PERIODS:
+        raise CliError(f"--plot/--csv record every sample: horizon_s / ts_s = {n} periods, at most "
+                       f"{TRAJECTORY_MAX_PERIODS} (about {TRAJECTORY_MAX_PERIODS * 88 / 1e9:.1f} GB); shorten "
+                       "horizon_s, raise ts_s, or leave out --plot/--csv for the metrics alone")
+    metrics = traj = None
+    if record or args.no_leap:  # the per-period engine (a trajectory only when one is written)
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=n, unit="periods", desc="simulate", file=sys.stderr, dynamic_ncols=True,
+                   disable=args.no_progress or n < PROGRESS_MIN_PERIODS)
+        try:
+            metrics, traj = simulate_trajectory(params, n_periods=n, substeps=static["substeps"],
+                                                method=args.method, dtype=args.dtype, controller=controller,
+                                                observer=bool(static["use_observer"]), record=record,
+                                                progress=None if bar.disable else (lambda k: bar.update(k - bar.n)))
+            bar.update(n - bar.n)
+        finally:
+            bar.close()
     if not args.no_leap:  # the metrics of the engine a sweep uses (the trajectory is per period)
         from .integrate import simulate
         from .params import RunParams
@@ -596,6 +618,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="floating-point precision of the simulation (float64)")
     sim.add_argument("--no-leap", dest="no_leap", action="store_true",
                      help="metrics from the per-period engine instead of the exact period skipping")
+    sim.add_argument("--no-progress", action="store_true",
+                     help=f"no progress bar on stderr (shown for per-period runs of {PROGRESS_MIN_PERIODS:.0e} "
+                          "periods or more)")
     sim.set_defaults(func=cmd_simulate)
 
     b = sub.add_parser("bench", help="throughput of the batched engine")
@@ -772,8 +797,20 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 130
     except OSError as exc:  # the environment: a full disk, a read-only filesystem, a vanished folder
         where = f"{exc.filename}: " if getattr(exc, "filename", None) else ""
-        print(f"vbmsweep {args.command}: error: {where}{exc.strerror or exc}", file=sys.stderr)
+        what = exc.strerror or str(exc).splitlines()[0]
+        print(f"vbmsweep {args.command}: error: {where}{what}{_os_hint(exc.errno)}", file=sys.stderr)
         return 1
+
+
+def _os_hint(code: int | None) -> str:
+    """What to do about an environment error, by errno."""
+    import errno
+
+    if code in (errno.ENOSPC, errno.EDQUOT):
+        return "; free space there (or choose another --out) and re-run: finished chunks are kept"
+    if code in (errno.EROFS, errno.EACCES, errno.EPERM):
+        return "; choose a writable --out (or fix the permissions) and re-run"
+    return ""
 
 
 def console() -> None:

@@ -68,7 +68,7 @@ def same_side_pairs(peaks) -> tuple[np.ndarray, np.ndarray]:
 
 
 def return_map_figure(ev: pd.DataFrame, path: Path) -> Path:
-    from .plots import _pyplot
+    from .plots import _pyplot, save_figure
 
     plt = _pyplot()
     x, y = same_side_pairs(ev["peak_errors_m"])
@@ -82,8 +82,7 @@ def return_map_figure(ev: pd.DataFrame, path: Path) -> Path:
     ax.set_ylabel("|E| at the next turning point on the same side [m]")
     ax.set_title("Return map of the same-side turning points (γ2, ε2, …)", fontsize=10)
     ax.legend(fontsize=8, loc="upper left")
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    save_figure(fig, path, dpi=100)
     return path
 
 
@@ -126,7 +125,7 @@ def verdict_map_figure(ev: pd.DataFrame, cex: pd.DataFrame, path: Path, variant:
     from matplotlib.patches import Patch
 
     from .maps import _edges
-    from .plots import _pyplot
+    from .plots import _pyplot, save_figure
 
     if not {"u_switch_v", "e0_m"} <= set(ev) or ev["u_switch_v"].nunique() < 2 or ev["e0_m"].nunique() < 2:
         return None
@@ -151,8 +150,7 @@ def verdict_map_figure(ev: pd.DataFrame, cex: pd.DataFrame, path: Path, variant:
                fontsize=7, frameon=False)
     fig.suptitle(f"The theorem run by run ({variant} variant; confirmed = still broken at ts/10 and ts/100)",
                  fontsize=10)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    save_figure(fig, path, dpi=100)
     return path
 
 

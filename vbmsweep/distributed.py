@@ -2,31 +2,111 @@
 chunk file with the same atomic protocol as a local run, so the dataset is identical row for row
 and resume works the same (``vbmsweep run EXP.toml --scheduler tcp://HOST:PORT`` or
 ``--workers N``).  The output folder must be on a filesystem every worker can write (NFS, a
-cluster scratch space); the experiment travels as its TOML text.
+cluster scratch space).
+
+Costs, and what keeps them small (measured in ``benchmarks/bench_dask.py``):
+
+* the experiment travels once: its TOML text is scattered to every worker, and each worker
+  parses and validates it once (cached per process), not once per task;
+* workers own their cores: a local cluster's worker *i* is pinned to its share of the machine's
+  cores (two unpinned single-device workers on 2 cores ran 1.7x slower per chunk than two pinned
+  ones, which matched one process on both cores), with one JAX CPU device per worker thread;
+* a task is one chunk: size chunks so a task computes for a second or more (Dask's own cost is
+  about a millisecond per task) and so there are several chunks per worker core (see the
+  README, "Running on a cluster").
+
+Every chunk file records the provenance of the worker that computed it (its JAX device, host and
+worker name), and the manifest lists the workers' devices.
 """
 
 from __future__ import annotations
 
+import functools
+import os
+import time
 from pathlib import Path
 from typing import Iterable
 
 
-def run_chunk_task(text: str, output: str, index: int, meta: dict, devices_per_worker: int = 1) -> int:
-    """Worker side: parse the experiment, simulate chunk ``index``, write it atomically."""
-    from . import store, use_cpu_devices
+def _pin_process(cores: list[int]) -> None:
+    """Restrict every thread of this process (and the threads they start) to ``cores`` (Linux)."""
+    if not hasattr(os, "sched_setaffinity") or not cores:
+        return
+    for tid in os.listdir("/proc/self/task"):
+        try:
+            os.sched_setaffinity(int(tid), cores)
+        except OSError:  # a thread that ended meanwhile
+            pass
+
+
+def worker_cores(index: int, n_workers: int, available: list[int]) -> list[int]:
+    """The cores worker ``index`` of ``n_workers`` owns: an even, disjoint share of ``available``
+    (shared round-robin when there are more workers than cores)."""
+    if n_workers <= len(available):
+        per = len(available) // n_workers
+        return available[index * per:(index + 1) * per]
+    return [available[index % len(available)]]
+
+
+@functools.lru_cache(maxsize=4)
+def _experiment(text: str, output: str, engine: str):
+    """The parsed, validated experiment, once per worker process."""
+    import dataclasses
+
     from .config import parse
+
+    exp = parse(text, output=output)
+    return dataclasses.replace(exp, leap=False) if engine == "per-period" else exp  # run --no-leap
+
+
+_SETUP: dict = {}
+
+
+def _import_engine() -> None:
+    """Import JAX and the engine (not its backend: the devices are set up by the first task)."""
+    from . import integrate, leap, runner  # noqa: F401
+
+
+def _setup_worker(devices_per_worker: int, cores: dict | None) -> dict:
+    """Once per worker process: pin it to its cores, expose its JAX devices, describe them."""
+    if not _SETUP:
+        import socket
+
+        from . import store, use_cpu_devices
+
+        name = None
+        try:
+            from dask.distributed import get_worker
+
+            name = get_worker().name
+        except (ImportError, ValueError):
+            pass
+        if cores is not None and str(name) in cores:
+            _pin_process(cores[str(name)])
+        use_cpu_devices(devices_per_worker)  # one JAX device per worker thread: no oversubscription
+        prov = store.provenance()
+        _SETUP.update(prov, host=socket.gethostname(), worker=str(name),
+                      cores=",".join(map(str, sorted(os.sched_getaffinity(0)))) if hasattr(os, "sched_getaffinity") else "")
+    return dict(_SETUP)
+
+
+def run_chunk_task(text: str, output: str, index: int, meta: dict, devices_per_worker: int = 1,
+                   cores: dict | None = None) -> dict:
+    """Worker side: simulate chunk ``index`` and write it atomically, with this worker's provenance
+    in the chunk's metadata.  Returns the index, the worker's description and the task's seconds."""
+    from . import store
     from .runner import simulate_chunk
 
-    use_cpu_devices(devices_per_worker)  # one JAX device per worker thread: no oversubscription
-    exp = parse(text, output=output)
-    if meta.get("engine") == "per-period":  # run --no-leap
-        import dataclasses
-
-        exp = dataclasses.replace(exp, leap=False)
+    t0 = time.perf_counter()
+    here = _setup_worker(devices_per_worker, cores)
+    exp = _experiment(text, output, meta.get("engine", "leap"))
     final = Path(output) / store.chunk_name(index)
     if not final.exists():  # a retried task after its first attempt finished
-        store.write_chunk(output, index, simulate_chunk(exp, index), meta)
-    return index
+        chunk_meta = {**meta, **{k: here[k] for k in ("version", "git_revision", "jax_version", "jax_device")},
+                      "worker_host": here["host"], "worker_name": here["worker"]}
+        store.write_chunk(output, index, simulate_chunk(exp, index), chunk_meta)
+    worker = f"{here['host']}/{here['worker']}: {here['jax_device']} (cores {here['cores']})"
+    return {"index": index, "worker": worker, "seconds": time.perf_counter() - t0}
 
 
 def check_scheduler(address: str, timeout_s: float = 10.0) -> None:
@@ -41,31 +121,66 @@ def check_scheduler(address: str, timeout_s: float = 10.0) -> None:
         raise OSError(str(exc).splitlines()[0] if str(exc) else type(exc).__name__) from None
 
 
-def dask_executor(scheduler: str | None = None, n_workers: int | None = None, devices_per_worker: int = 1):
+class DaskExecutor:
     """An executor for :func:`vbmsweep.runner.run_experiment` that runs chunks as Dask tasks, on
-    the cluster at ``scheduler`` or on a local cluster of ``n_workers`` processes."""
-    try:
-        from dask.distributed import Client, LocalCluster, as_completed
-    except ImportError as exc:  # pragma: no cover - depends on the optional extra
-        raise ImportError("Dask backend needs the 'dask' extra: pip install 'vbmsweep[dask]'") from exc
+    the cluster at ``scheduler`` or on a local cluster of ``n_workers`` pinned processes.
 
-    def execute(exp, todo: list[int], meta: dict) -> Iterable[int]:
-        cluster = None
-        if scheduler:
-            client = Client(scheduler)
-        else:
-            cluster = LocalCluster(n_workers=int(n_workers or 1), threads_per_worker=1, processes=True,
-                                   dashboard_address=None)
-            client = Client(cluster)
+    After a run, ``workers`` holds one description per worker that computed a chunk, and
+    ``task_seconds`` / ``wall_seconds`` the time spent inside tasks and the time from the first
+    submission to the last result (for the scheduling-overhead figure of the benchmark)."""
+
+    def __init__(self, scheduler: str | None = None, n_workers: int | None = None, devices_per_worker: int = 1):
         try:
-            futures = [client.submit(run_chunk_task, exp.text, str(Path(exp.output).resolve()), i, meta,
-                                     devices_per_worker, key=f"vbmsweep-{exp.sha256[:12]}-chunk-{i}", pure=False)
+            import dask.distributed  # noqa: F401
+        except ImportError as exc:  # pragma: no cover - depends on the optional extra
+            raise ImportError("Dask backend needs the 'dask' extra: pip install 'vbmsweep[dask]'") from exc
+        self.scheduler, self.n_workers, self.devices_per_worker = scheduler, n_workers, devices_per_worker
+        self.workers: list[str] = []
+        self.task_seconds = 0.0
+        self.wall_seconds = 0.0
+
+    def _client(self):
+        from dask.distributed import Client, LocalCluster
+
+        if self.scheduler:
+            client = Client(self.scheduler)
+            client.run(_import_engine)
+            return client, None, None
+        n = int(self.n_workers or 1)
+        available = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
+        cores = {str(i): worker_cores(i, n, available) for i in range(n)} if available else None
+        cluster = LocalCluster(n_workers=n, threads_per_worker=self.devices_per_worker, processes=True,
+                               dashboard_address=None)
+        client = Client(cluster)
+        client.run(_import_engine)  # workers import in parallel, before the clock of the first task
+        return client, cluster, cores
+
+    def __call__(self, exp, todo: list[int], meta: dict) -> Iterable[int]:
+        from dask.distributed import as_completed
+
+        client, cluster, cores = self._client()
+        seen: set[str] = set()
+        try:
+            t0 = time.perf_counter()
+            text = client.scatter(exp.text, broadcast=True)  # the design travels once per worker
+            output = str(Path(exp.output).resolve())
+            futures = [client.submit(run_chunk_task, text, output, i, meta, self.devices_per_worker, cores,
+                                     key=f"vbmsweep-{exp.sha256[:12]}-chunk-{i}", pure=False)
                        for i in todo]
             for fut in as_completed(futures):
-                yield fut.result()
+                done = fut.result()
+                self.task_seconds += done["seconds"]
+                if done["worker"] not in seen:
+                    seen.add(done["worker"])
+                    self.workers = sorted(seen)
+                yield done["index"]
+            self.wall_seconds = time.perf_counter() - t0
         finally:
             client.close()
             if cluster is not None:
                 cluster.close()
 
-    return execute
+
+def dask_executor(scheduler: str | None = None, n_workers: int | None = None, devices_per_worker: int = 1):
+    """See :class:`DaskExecutor`."""
+    return DaskExecutor(scheduler, n_workers, devices_per_worker)

@@ -145,7 +145,7 @@ def pareto_figure(df: pd.DataFrame, pid_runs: pd.DataFrame, path: Path, drive: d
     """Energy against RMS error per operating condition (one panel each): the VSC family's runs and
     the PID runs the tuning evaluated, with each family's Pareto front.  ``drive`` picks the drive
     assumptions shown (default: the middle efficiency, no brake energy)."""
-    from .plots import _pyplot
+    from .plots import _pyplot, save_figure
 
     plt = _pyplot()
     drive = drive or {}
@@ -185,8 +185,7 @@ def pareto_figure(df: pd.DataFrame, pid_runs: pd.DataFrame, path: Path, drive: d
     shown = ", ".join(f"{k} = {v:g}" for k, v in drive.items())
     fig.suptitle("Energy-tracking trade-off per operating condition: runs (dots) and Pareto fronts"
                  + (f" ({shown})" if shown else ""), fontsize=10)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    save_figure(fig, path, dpi=100)
     return path
 
 

@@ -8,7 +8,7 @@ import numpy as np
 
 from . import bounds
 from .params import BATTERY_V
-from .plots import _pyplot
+from .plots import _pyplot, save_figure
 
 PAPER_FIGURES = {8: 0.0175, 9: 0.035, 10: 0.07}
 """Figure number -> b [N] (0.5 %, 1 %, 2 % of the buoyancy range)."""
@@ -63,8 +63,7 @@ def paper_figure(fig_no: int, b_n: float, variant: str, path: Path, p=None, a_m:
     fig.suptitle(f"Fig. {fig_no} reproduction: b = {b_n:g} N, a = {a_m:g} m, Z_max = {z_max_m:g} m, "
                  f"variant '{variant}'", fontsize=11)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    save_figure(fig, path, dpi=100)
     return path
 
 

@@ -51,6 +51,7 @@ class SimConfig:
     observer: bool = False  # controller uses the disturbance observer's estimates
     noise: bool = False  # depth-sensor noise present in the batch
     quant: bool = False  # depth-sensor quantisation present in the batch
+    progress_every: int = 0  # > 0: report the period index every so many periods (single runs)
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -284,6 +285,8 @@ def simulate_local(p: RunParams, cfg: SimConfig, axes: RunParams, n: int):
 
     def body(carry, k):
         carry, events, out = period(carry, k, p, mats, cfg)
+        if cfg.progress_every:
+            lax.cond(k % cfg.progress_every == 0, lambda: jax.debug.callback(_progress_tick, k), lambda: None)
         return carry._replace(m=mx.record_batch_events(carry.m, events)), out
 
     ks = jnp.arange(cfg.n_periods, dtype=jnp.int32)
@@ -447,16 +450,40 @@ def chunk_slots(start: int, stop: int, size: int, n_dev: int):
     return idx, real, n_real
 
 
+_PROGRESS: list = [None]
+"""The callable a running single-run program reports its period index to (see ``progress``)."""
+
+
+def _progress_tick(k) -> None:
+    hook = _PROGRESS[0]
+    if hook is not None:
+        hook(int(k))
+
+
+PROGRESS_TICKS = 100
+"""A single run with ``progress`` reports this many times over its horizon."""
+
+
 def simulate_trajectory(p: RunParams, *, n_periods: int, substeps: int = 1, method: str = "exact",
-                        controller: Controller = VSC, dtype: str = "float64", observer: bool = False):
-    """One run (scalar leaves) with its trajectory: ``(metrics, Trajectory)`` as numpy."""
+                        controller: Controller = VSC, dtype: str = "float64", observer: bool = False,
+                        record: bool = True, progress=None):
+    """One run (scalar leaves) on the per-period engine with its trajectory: ``(metrics,
+    Trajectory)`` as numpy (``record=False``: ``(metrics, None)``, memory independent of the
+    horizon).  ``progress``, a callable, receives the period index about ``PROGRESS_TICKS``
+    times while the run computes (a progress bar for long single runs)."""
     terms = DisturbanceTerms.of(p)
     noise, quant = sensor_flags(p)
+    every = max(1, int(n_periods) // PROGRESS_TICKS) if progress is not None else 0
     cfg = SimConfig(n_periods=int(n_periods), substeps=int(substeps), method=method,
-                    controller=controller, terms=terms, record=True, observer=bool(observer), noise=noise,
-                    quant=quant)
+                    controller=controller, terms=terms, record=record, observer=bool(observer), noise=noise,
+                    quant=quant, progress_every=every)
     batch = RunParams(*(np.asarray(x)[None] for x in p))
     ones = RunParams(*(True for _ in p))
-    out, traj = simulate_batch(as_device_params(batch, dtype, ones), cfg, 1)
-    metrics = {k: np.asarray(out[k])[0] for k in mx.METRIC_NAMES}
-    return metrics, Trajectory(*(np.asarray(a)[0] for a in traj))
+    _PROGRESS[0] = progress
+    try:
+        out, traj = simulate_batch(as_device_params(batch, dtype, ones), cfg, 1)
+        metrics = {k: np.asarray(out[k])[0] for k in mx.METRIC_NAMES}
+        traj = Trajectory(*(np.asarray(a)[0] for a in traj)) if record else None
+    finally:
+        _PROGRESS[0] = None
+    return metrics, traj

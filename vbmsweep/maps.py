@@ -8,7 +8,7 @@ import numpy as np
 
 from . import bounds
 from .params import BATTERY_V
-from .plots import _pyplot
+from .plots import _pyplot, save_figure
 
 
 MAX_FACETS = 12
@@ -153,8 +153,7 @@ def overview_figure(dataset: str | Path, path: str | Path):
     fig.legend(handles=handles, loc="outside lower center", ncol=4, fontsize=8, frameon=False)
     fig.suptitle(f"Empirical stability of {len(df):,} VSC runs: cycle amplitude over (U_switch, E0)", fontsize=10)
     path = Path(path)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    save_figure(fig, path, dpi=100)
     return path
 
 
@@ -274,6 +273,5 @@ def map_figure(dataset, x: str, y: str, out, facet: str | None = None, metric: s
                  (f"; red: empirical {metric} boundary" if metric in ("stable", "bounded") else ""), fontsize=10)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=100)
-    plt.close(fig)
+    save_figure(fig, out, dpi=100)
     return out

@@ -16,6 +16,18 @@ def _pyplot():
     return plt
 
 
+def save_figure(fig, path, dpi: int = 100) -> None:
+    """Write ``fig`` as PNG to ``path`` and close it; an OSError names the file (matplotlib's
+    does not), so a full disk or a read-only folder gets a one-line error that says where."""
+    plt = _pyplot()
+    try:
+        fig.savefig(path, dpi=dpi)
+    except OSError as exc:
+        raise OSError(exc.errno, exc.strerror or str(exc), str(path)) from None
+    finally:
+        plt.close(fig)
+
+
 def plot_run(traj, values: dict[str, Any], metrics: dict[str, Any], path: str) -> None:
     """Write a PNG: Z with Z_ref +- a, F_net with +-b, U over time, and the E-F_net phase plane
     with the region boundaries of Table 1 (regions 1a, 1b, 1c, 2a, 2b)."""
@@ -80,5 +92,4 @@ def plot_run(traj, values: dict[str, Any], metrics: dict[str, Any], path: str) -
         f"E0 = {float(values['e0_m']):g} m — {verdict}, cycle amplitude {float(metrics['cycle_amplitude_m']):.3f} m",
         fontsize=10,
     )
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path, dpi=110)

@@ -210,7 +210,8 @@ def _run_locked(exp: Experiment, force: bool, progress: bool, executor) -> Path:
         bar.update(min(exp.chunk_size, total - i * exp.chunk_size))
     bar.close()
     complete = not pending_chunks(exp)
-    store.write_manifest(out, _manifest(exp, complete, prov))
+    workers = getattr(executor, "workers", None)  # the Dask backend: who computed the chunks
+    store.write_manifest(out, _manifest(exp, complete, {**prov, "workers": workers} if workers else prov))
     return out
 
 

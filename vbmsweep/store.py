@@ -208,11 +208,24 @@ def write_chunk(path: str | Path, index: int, columns: dict[str, Any], metadata:
     path = Path(path)
     final = path / chunk_name(index)
     tmp = path / f".{final.name}.tmp-{os.getpid()}"
-    pq.write_table(to_table(columns, {**metadata, "chunk": str(index)}), tmp)
-    with open(tmp, "rb") as fh:
-        os.fsync(fh.fileno())
+    try:
+        pq.write_table(to_table(columns, {**metadata, "chunk": str(index)}), tmp)
+        with open(tmp, "rb") as fh:
+            os.fsync(fh.fileno())
+    except OSError as exc:  # a full or vanished disk: no partial file left, and the error names the chunk
+        tmp.unlink(missing_ok=True)
+        code = exc.errno or _errno_in(str(exc))
+        raise OSError(code, os.strerror(code) if code else str(exc).splitlines()[0], str(final)) from None
     os.replace(tmp, final)
     return final
+
+
+def _errno_in(message: str) -> int | None:
+    """The errno pyarrow quotes in an IO error's text ('... [errno 28] No space left ...')."""
+    import re
+
+    m = re.search(r"\[errno (\d+)\]", message)
+    return int(m.group(1)) if m else None
 
 
 def read_metadata(path: str | Path) -> dict[str, str]:
