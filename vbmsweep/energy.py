@@ -180,7 +180,9 @@ def pareto_figure(df: pd.DataFrame, pid_runs: pd.DataFrame, path: Path, drive: d
         ax.set_xlim(0, max(2.0, 2.5 * float(g.loc[g["controller_id"] == 0, "rms_error_m"].max())))
         ax.set_xlabel("RMS depth error [m]")
         ax.set_ylabel("energy [J per hour]")
-        ax.set_title(cond, fontsize=9)
+        n_div = int(sub.loc[sub["scenario"] == cond, "diverged"].sum()) + (
+            int(psub.loc[psub["scenario"] == cond, "diverged"].sum()) if len(psub) else 0)
+        ax.set_title(cond + (f" ({n_div} diverged runs not drawn)" if n_div else ""), fontsize=9)
         ax.legend(fontsize=7)
     shown = ", ".join(f"{k} = {v:g}" for k, v in drive.items())
     fig.suptitle("Energy-tracking trade-off per operating condition: runs (dots) and Pareto fronts"

@@ -50,7 +50,10 @@ def paper_figure(fig_no: int, b_n: float, variant: str, path: Path, p=None, a_m:
     lo1 = bounds.lower_113_v(eta, 1.0, b_n, a_m, z_max_m, p)
     up1 = np.minimum(np.minimum(bounds.upper_95_v(eta, 1.0, b_n, a_m, p, variant),
                                 bounds.upper_107_v(eta, 1.0, b_n, a_m, z_max_m, p, variant)), BATTERY_V)
-    ax.fill_between(eta, lo1, up1, where=up1 > lo1, color="green", alpha=0.3, label="admissible, E_α = 1 m")
+    if np.any(up1 > lo1):
+        ax.fill_between(eta, lo1, up1, where=up1 > lo1, color="green", alpha=0.3, label="admissible, E_α = 1 m")
+    else:  # nothing to shade: say so instead of a legend patch for an empty region
+        ax.plot([], [], " ", label="admissible at E_α = 1 m: none")
     u_min = float(bounds.min_admissible_u_switch_v(1.0, b_n, a_m, z_max_m, p, variant))
     ax.set_ylim(0, 30)
     ax.set_xlim(0, eta_max)

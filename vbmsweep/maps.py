@@ -61,6 +61,17 @@ def _facet_groups(values: np.ndarray, k: int, name: str) -> list[tuple[str, np.n
     return [(f"{sym} in [{edges[g]:.3g}, {edges[g + 1]:.3g}]{unit}", idx == g) for g in range(len(edges) - 1)]
 
 
+def admitted(df, variant: str, z_max_m: float | None = None) -> np.ndarray:
+    """Per run, 1.0 where the theorem's ``variant`` admits its U_switch exactly as ``compare``
+    decides it (eqs. 95, 107, 113 at E_alpha = |E(alpha)|, Z_max = z_deepest_m or ``z_max_m``;
+    0.0 without a point alpha).  The bound line of every map is the 0.5 contour of its cell mean."""
+    from . import theorem
+
+    if z_max_m is not None:
+        df = df.assign(z_deepest_m=float(z_max_m))
+    return np.asarray(theorem.coverage(df, variant)["admissible"], float)
+
+
 def overview_figure(dataset: str | Path, path: str | Path):
     """The automatic figure of ``vbmsweep run``: cycle amplitude over (U_switch, E0) for the VSC
     runs, at most :data:`MAX_FACETS` panels over (b, Z_ref) wrapped in rows of
@@ -87,7 +98,7 @@ def overview_figure(dataset: str | Path, path: str | Path):
     df = df[theorem.vsc_rows(df)]
     if len(df) == 0 or df["u_switch_v"].nunique() < 2 or df["e0_m"].nunique() < 2:
         return None
-    df = df.assign(_adm=theorem.coverage(df, "paper")["admissible"].astype(float),
+    df = df.assign(_adm=admitted(df, "paper"),
                    _dead=np.abs(df["e0_m"].to_numpy(float)) <= theorem._col(df, "a_m"))
     plt = _pyplot()
     b_groups = _facet_groups(theorem._col(df, "b_n"), 3, "b_n")
@@ -185,11 +196,20 @@ SCALAR_ALTERNATIVES = {
 def map_figure(dataset, x: str, y: str, out, facet: str | None = None, metric: str = "stable",
                agg: str | None = None, where: dict[str, float] | None = None, df=None, th=None,
                z_max_m: float | None = None):
-    """Heatmap of ``metric`` over inputs ``x`` and ``y`` (one panel per ``facet`` value), other
-    inputs reduced by ``agg`` (default: mean; for ``stable`` the fraction of stable runs) after
-    keeping rows equal to ``where``.  Overlays, where ``x`` is ``u_switch_v``: the analytic lowest
-    admissible U_switch (both variants; E_alpha = |y| when ``y`` is ``e0_m``, else 1 m), the battery
-    line, and the empirical stable/unstable boundary (the 0.5 contour of the stable fraction)."""
+    """Heatmap of ``metric`` over inputs ``x`` and ``y`` (at most :data:`MAX_FACETS` panels over
+    ``facet``, an even choice of its values or quantile bins), other inputs reduced by ``agg``
+    (default: mean; for ``stable`` the fraction of stable runs) after keeping rows equal to
+    ``where``.  Cells where every run starts in the dead band (|E0| <= a) are grey; for metrics other
+    than the stability fractions, cells with a diverged run are red (a diverged run's metric is not
+    comparable).  Where ``x`` is ``u_switch_v``: the battery line and the bound of each variant
+    computed per run as ``compare`` does (eqs. 95, 107, 113 at E_alpha = |E(alpha)|, Z_max =
+    z_deepest_m, or ``z_max_m`` if given), drawn as the 0.5 contour of the admitted fraction; for
+    ``stable``/``bounded`` also the empirical boundary (the 0.5 contour of the stable fraction)."""
+    from matplotlib import patheffects
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+
+    from . import theorem
     from .classify import Thresholds, classify
     from .metrics import LIST_METRICS
     from .store import load
@@ -215,62 +235,112 @@ def map_figure(dataset, x: str, y: str, out, facet: str | None = None, metric: s
         raise ValueError(f"metric '{metric}' is not a column (try stable, bounded, contracting, diverged, "
                          "cycle_amplitude_m, on_time_s, ...)")
     agg = agg or "mean"
+    fraction = metric in ("stable", "bounded", "contracting", "contracting_band", "diverged")
+    extra = {"_dead": np.abs(cl["e0_m"].to_numpy(float)) <= theorem._col(cl, "a_m") if "e0_m" in cl else
+             np.zeros(len(cl), bool),
+             "_div": cl["diverged"].astype(bool).to_numpy() if "diverged" in cl else np.zeros(len(cl), bool)}
+    bound_rows = x == "u_switch_v" and theorem.vsc_rows(cl).all()
+    if bound_rows:
+        for v in ("paper", "consistent"):
+            extra[f"_adm_{v}"] = admitted(cl, v, z_max_m)
+    cl = cl.assign(**extra)
     plt = _pyplot()
-    facets = np.sort(cl[facet].unique()) if facet else [None]
-    ncol = min(5, len(facets))
-    nrow = -(-len(facets) // ncol)
-    fig, axes = plt.subplots(nrow, ncol, figsize=(4.4 * ncol + 1, 3.8 * nrow + 0.6), squeeze=False,
+    panels = _facet_groups(cl[facet].to_numpy(float), MAX_FACETS, facet) if facet else [(None, np.ones(len(cl), bool))]
+    ncol = min(FACET_COLUMNS, len(panels))
+    nrow = -(-len(panels) // ncol)
+    fig, axes = plt.subplots(nrow, ncol, figsize=(4.4 * ncol + 1.4, 3.8 * nrow + 1.2), squeeze=False,
                              constrained_layout=True)
-    for ax in axes.ravel()[len(facets):]:
+    for ax in axes.ravel()[len(panels):]:
         ax.set_visible(False)
-    xs, ys = np.sort(cl[x].unique()), np.sort(cl[y].unique())
-    vals = cl[metric].astype(float)
-    vmin, vmax = float(vals.min()), float(vals.max())
+    n_bins = int(np.clip(np.sqrt(len(cl) / len(panels) / 3.0), 6, MAX_CELLS))  # continuous: ~3 runs per cell
+    xs, x_edges, ix = _cells(cl[x].to_numpy(float), n_bins)
+    ys, y_edges, iy = _cells(cl[y].to_numpy(float), n_bins)
+    cl = cl.assign(_ix=ix, _iy=iy, _m=cl[metric].astype(float))
+    vals = cl.loc[~cl["_dead"] & (fraction | ~cl["_div"]), "_m"]
+    vals = vals[np.isfinite(vals)]
+    vmin, vmax = (float(vals.min()), float(vals.max())) if len(vals) else (0.0, 1.0)
+    if fraction:
+        vmin, vmax = 0.0, 1.0
     if vmin == vmax:
         vmax = vmin + 1.0
     norm = None
     pos = vals[vals > 0]
-    if metric not in ("stable", "bounded", "contracting", "contracting_band", "diverged") and len(pos) and vmin >= 0 and \
-            vmax / float(pos.min()) > 20:
+    if not fraction and len(pos) and vmin >= 0 and vmax / float(pos.min()) > 20:
         from matplotlib.colors import LogNorm
 
         norm = LogNorm(vmin=max(float(pos.min()), vmax * 1e-4), vmax=vmax)  # wide positive range: log scale
+    outline = [patheffects.withStroke(linewidth=3.2, foreground="black")]
+    styles = {"paper": "--", "consistent": ":"}
+    drawn = {"dead": False, "div": False, "paper": False, "consistent": False, "empirical": False, "sparse": False}
     im = None
-    for ax, fv in zip(axes.ravel(), facets):
-        sub = cl if fv is None else cl[cl[facet] == fv]
-        grid = sub.assign(_m=sub[metric].astype(float)).groupby([y, x])["_m"].agg(
-            {"any": "max", "all": "min"}.get(agg, agg)).unstack().reindex(index=ys, columns=xs)
+    reduce = {"any": "max", "all": "min"}.get(agg, agg)
+    for ax, (title, mask) in zip(axes.ravel(), panels):
+        sub = cl[mask]
+        shape = (len(ys), len(xs))
+        g = sub.groupby(["_iy", "_ix"]).agg(m=("_m", reduce), dead=("_dead", "all"), div=("_div", "any"),
+                                            **({f"adm_{v}": (f"_adm_{v}", "mean") for v in styles} if bound_rows else {}))
+
+        def grid(col, fill):
+            arr = np.full(shape, fill, dtype=float)
+            arr[g.index.get_level_values(0), g.index.get_level_values(1)] = g[col].to_numpy(float)
+            return arr
+
+        m, dead, div = grid("m", np.nan), grid("dead", 0.0) > 0, grid("div", 0.0) > 0
+        hide = dead | (div & (not fraction))
         kw = {"norm": norm} if norm is not None else {"vmin": vmin, "vmax": vmax}
-        im = ax.pcolormesh(_edges(xs), _edges(ys), grid.to_numpy(), cmap="viridis", shading="flat", **kw)
-        if metric in ("stable", "bounded") and grid.shape[0] > 1 and grid.shape[1] > 1:
-            ax.contour(xs, ys, np.nan_to_num(grid.to_numpy(), nan=0.0), levels=[0.5], colors="r", linewidths=1.5)
+        im = ax.pcolormesh(x_edges, y_edges, np.where(hide, np.nan, m), cmap="viridis", shading="flat", **kw)
+        if not fraction and div.any():
+            drawn["div"] = True
+            ax.pcolormesh(x_edges, y_edges, np.where(div & ~dead, 1.0, np.nan), cmap=_solid(COLOURS["diverged"]),
+                          vmin=0, vmax=1, shading="flat")
+        if dead.any():
+            drawn["dead"] = True
+            ax.pcolormesh(x_edges, y_edges, np.where(dead, 1.0, np.nan), cmap=_solid(COLOURS["dead_band"]),
+                          vmin=0, vmax=1, shading="flat")
+        filled = np.isfinite(m) | dead
+        contourable = len(xs) > 1 and len(ys) > 1 and filled.mean() >= 0.9
+        drawn["sparse"] |= not contourable
+        if metric in ("stable", "bounded") and contourable and np.nanmax(np.where(dead, np.nan, m)) > 0.5:
+            drawn["empirical"] = True
+            ax.contour(xs, ys, np.ma.masked_where(dead | ~filled, m), levels=[0.5], colors="r", linewidths=1.5)
+        if bound_rows and contourable:
+            for v, ls in styles.items():
+                adm = grid(f"adm_{v}", 0.0)
+                if np.nanmax(np.where(dead, 0.0, adm)) > 0.5:
+                    drawn[v] = True
+                    cs = ax.contour(xs, ys, np.ma.masked_where(dead | ~filled, adm), levels=[0.5],
+                                    colors=COLOURS["bound"], linewidths=1.6, linestyles=ls)
+                    for c in getattr(cs, "collections", [cs]):
+                        c.set_path_effects(outline)
         if x == "u_switch_v":
-            b = float(fv) if facet == "b_n" else float(sub["b_n"].median())
-            a = float(sub["a_m"].median())
-            # Z_max as in the report: the deepest of the reference and the start, plus a
-            zmax = z_max_m if z_max_m is not None else float(sub["z_ref_m"].max()) + a + (
-                np.maximum(0.0, -ys) if y == "e0_m" else 0.0)
-            e0_fixed = float(abs(sub["e0_m"].iloc[0])) if "e0_m" in sub and sub["e0_m"].nunique() == 1 else 1.0
-            e = np.abs(ys) if y == "e0_m" else np.full(len(ys), e0_fixed)
-            keep = e > a if y == "e0_m" else np.ones_like(e, bool)
-            if y == "a_m":  # the bound depends on a itself
-                a = ys
-            for v, ls in (("paper", "--"), ("consistent", ":")):
-                u = bounds.min_admissible_u_switch_v(np.where(keep, e, 1.0), b, a, zmax, variant=v)
-                ax.plot(np.where(keep & np.isfinite(u), u, np.nan), ys, color="w", ls=ls, lw=1.6,
-                        label=f"lowest admissible ({v})")
-            ax.axvline(BATTERY_V, color="m", lw=1.2, label="battery")
-        ax.set_xlim(_edges(xs)[0], max(_edges(xs)[-1], BATTERY_V + 0.2) if x == "u_switch_v" else _edges(xs)[-1])
-        ax.set_ylim(_edges(ys)[0], _edges(ys)[-1])
-        ax.set_xlabel(x)
-        ax.set_ylabel(y)
-        ax.set_title(f"{facet} = {fv:g}" if facet else f"{metric} ({agg})", fontsize=9)
+            ax.axvline(BATTERY_V, color=COLOURS["battery"], lw=1.4)
+        ax.set_xlim(x_edges[0], max(x_edges[-1], BATTERY_V + 0.4) if x == "u_switch_v" else x_edges[-1])
+        ax.set_ylim(y_edges[0], y_edges[-1])
+        ax.set_xlabel(axis_label(x))
+        ax.set_ylabel(axis_label(y))
+        ax.set_title(title or f"{metric} ({agg})", fontsize=9)
+    label = f"{metric} ({agg} over the other inputs)"
+    fig.colorbar(im, ax=axes, label=label + (f" [{_unit(metric)}]" if _unit(metric) else ""), shrink=0.9)
+    handles = []
+    if drawn["empirical"]:
+        handles.append(Line2D([], [], color="r", lw=1.5, label=f"empirical {metric} boundary (0.5 of the runs)"))
+    for v, ls in styles.items():
+        if bound_rows:
+            handles.append(Line2D([], [], color=COLOURS["bound"], ls=ls, lw=1.6, path_effects=outline,
+                                  label=f"edge of what the {v} variant admits (as compare)" if drawn[v]
+                                  else f"{v} variant: not drawn (cells too sparse; see compare)" if drawn["sparse"]
+                                  else f"{v} variant: admits no cell here"))
     if x == "u_switch_v":
-        axes[0][0].legend(fontsize=7, loc="lower left")
-    fig.colorbar(im, ax=axes, label=f"{metric} ({agg} over other inputs)")
-    filt = ", ".join(f"{k} = {v:g}" for k, v in (where or {}).items())
-    fig.suptitle(f"{metric} over ({x}, {y})" + (f", {filt}" if filt else "") +
-                 (f"; red: empirical {metric} boundary" if metric in ("stable", "bounded") else ""), fontsize=10)
+        handles.append(Line2D([], [], color=COLOURS["battery"], lw=1.4, label=f"battery {BATTERY_V:g} V"))
+    if drawn["div"]:
+        handles.append(Patch(color=COLOURS["diverged"], label="a run diverged"))
+    if drawn["dead"]:
+        handles.append(Patch(color=COLOURS["dead_band"], label="dead-band start (|E0| ≤ a)"))
+    if handles:
+        fig.legend(handles=handles, loc="outside lower center", ncol=min(3, len(handles), 2 * ncol - 1), fontsize=8,
+                   frameon=False)
+    filt = ", ".join(f"{axis_label(k)} = {v:g}" for k, v in (where or {}).items())
+    fig.suptitle(f"{metric} over ({axis_label(x)}, {axis_label(y)})" + (f", {filt}" if filt else ""), fontsize=10)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     save_figure(fig, out, dpi=100)
