@@ -351,6 +351,9 @@ def cmd_report(args) -> int:
     from .report import write_report
     from .store import chunk_files
 
+    if args.max_confirm is not None and args.max_confirm < 0:
+        raise CliError(f"--max-confirm = {args.max_confirm} must be >= 0 (or left out: every counter-example)")
+
     if not Path(args.dataset).is_dir() or not chunk_files(args.dataset):
         raise CliError(f"report: {args.dataset!r} is not a dataset folder (no chunk files); "
                        "make one with 'vbmsweep run'")

@@ -246,8 +246,8 @@ def map_figure(dataset, x: str, y: str, out, facet: str | None = None, metric: s
     cl = cl.assign(**extra)
     plt = _pyplot()
     panels = _facet_groups(cl[facet].to_numpy(float), MAX_FACETS, facet) if facet else [(None, np.ones(len(cl), bool))]
-    ncol = min(FACET_COLUMNS, len(panels))
-    nrow = -(-len(panels) // ncol)
+    nrow = -(-len(panels) // FACET_COLUMNS)
+    ncol = -(-len(panels) // nrow)  # balanced rows: 5 panels as 3 + 2, not 4 + 1
     fig, axes = plt.subplots(nrow, ncol, figsize=(4.4 * ncol + 1.4, 3.8 * nrow + 1.2), squeeze=False,
                              constrained_layout=True)
     for ax in axes.ravel()[len(panels):]:
