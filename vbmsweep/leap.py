@@ -35,7 +35,6 @@ follows the mean work per run, not the slowest run of a batch.
 from __future__ import annotations
 
 import functools
-import os
 from typing import Any, NamedTuple
 
 import jax
@@ -62,7 +61,6 @@ V_REST = 1e-13
 form bounds the excursion by a few V_REST/lambda), so the monotone-Z test is waived there."""
 
 DEFAULT_LANES = 1024
-_DEBUG = bool(os.environ.get('VBMSWEEP_LEAP_DEBUG'))
 DEFAULT_REFILL_EVERY = 8
 PERIODS_PER_LEAP = 8
 """Ordinary periods after each leap attempt (:meth:`_Chunk._iteration`).  The descent over the 15
@@ -495,9 +493,4 @@ def simulate_batch(p: RunParams, cfg: ig.SimConfig, n_runs: int, mesh=None, lane
     for j, (first, adv) in enumerate(phases):
         st = first(p, setup_all, tab_all, c0_all, n_real) if j == 0 else first(st)
         st = adv(st, p, setup_all, tab_all, c0_all)
-        if _DEBUG:
-            import time
-            t0 = time.perf_counter()
-            jax.block_until_ready(st)
-            print("phase", j, st.lanes.run.shape, time.perf_counter() - t0, np.asarray(st.iterations), flush=True)
     return st.out
