@@ -144,3 +144,16 @@ def test_a_figure_on_a_full_disk_names_its_file(tmp_path, monkeypatch):
     with pytest.raises(OSError) as exc:
         save_figure(Figure(), tmp_path / "x.png")
     assert exc.value.filename == str(tmp_path / "x.png") and exc.value.errno == 28
+
+
+def test_an_atomic_text_write_on_a_full_disk_names_the_file_and_leaves_nothing(tmp_path, monkeypatch):
+    from vbmsweep import store
+
+    def full(self, *a, **k):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(Path, "write_text", full)
+    with pytest.raises(OSError) as exc:
+        store.write_text_atomic(tmp_path / "experiment.toml", "x")
+    assert exc.value.filename == str(tmp_path / "experiment.toml") and exc.value.errno == 28
+    assert list(tmp_path.iterdir()) == []  # neither the file nor its temporary

@@ -318,6 +318,7 @@ def test_dask_local_cluster_gives_identical_rows_and_resumes(tmp_path):
     stamps = {p.name: p.stat().st_mtime_ns for p in store.chunk_files(out)}
     (out / store.chunk_name(1)).unlink()
     run_experiment(exp, progress=False, executor=dask_executor(n_workers=2))
+    assert set(store.read_manifest(out)["workers"]) >= set(man["workers"])  # a resume keeps who computed the rest
     after = {p.name: p.stat().st_mtime_ns for p in store.chunk_files(out)}
     assert set(after) == set(stamps)
     assert all(after[k] == stamps[k] for k in stamps if k != store.chunk_name(1))

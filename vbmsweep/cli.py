@@ -546,7 +546,9 @@ def cmd_audit(args) -> int:
     text = ("## Proof steps against the trajectory\n\n" + markdown_table(df, SUMMARY_COLUMNS) +
             "\n## Condition (i)/(ii) margins [m], split by proof step\n\n" + markdown_table(df, MARGIN_COLUMNS))
     if args.md:
-        Path(args.md).write_text(text)
+        from .store import write_text_atomic
+
+        write_text_atomic(args.md, text)
         print(args.md)
     else:
         print(text)
@@ -691,7 +693,7 @@ def build_parser() -> argparse.ArgumentParser:
     mp.add_argument("--agg", choices=("mean", "max", "min", "median", "any", "all"),
                     help="how runs sharing an (x, y) cell combine (default mean: the stable fraction)")
     mp.add_argument("--where", action="append", metavar="NAME=VALUE", help="keep rows with this input value")
-    mp.add_argument("--z-max-m", type=float, help="Z_max for the bound overlay (default: deepest Z_ref + a)")
+    mp.add_argument("--z-max-m", type=float, help="Z_max [m] for the bound overlay (default: each run's deepest point, z_deepest_m, as compare uses)")
     mp.add_argument("--out", required=True, help="output PNG (required)")
     _add_thresholds(mp)
     mp.set_defaults(func=cmd_map)

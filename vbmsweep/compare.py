@@ -230,7 +230,7 @@ def report(dataset: str | Path, out_dir: str | Path | None = None, tol: theorem.
                          f"{int((m & b_ok).sum())} | {int((m & ~b_ok).sum())} |")
         lines.append("")
     if len(cex):
-        cex.to_parquet(dataset / COUNTEREXAMPLES_FILE, index=False)
+        store.write_parquet_atomic(cex, dataset / COUNTEREXAMPLES_FILE)
         order = cex.sort_values("growth_3a_m", ascending=False, na_position="last")
         cols = [c for c in ("run_id", "u_switch_v", "b_n", "a_m", "z_ref_m", "e0_m", "ts_s", "e_alpha_m", "growth_3a_m",
                             "growth_3a_m_ts10", "growth_3a_m_ts100", "growth_3b_n", "diverged", "confirmed")
@@ -270,7 +270,7 @@ def report(dataset: str | Path, out_dir: str | Path | None = None, tol: theorem.
     except ValueError:
         pass
     path = out_dir / "compare.md"
-    path.write_text("\n".join(lines) + "\n")
+    store.write_text_atomic(path, "\n".join(lines) + "\n")
     return path, rep, cex
 
 

@@ -22,6 +22,7 @@ worker name), and the manifest lists the workers' devices.
 from __future__ import annotations
 
 import functools
+import logging
 import os
 import time
 from pathlib import Path
@@ -150,7 +151,7 @@ class DaskExecutor:
         available = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
         cores = {str(i): worker_cores(i, n, available) for i in range(n)} if available else None
         cluster = LocalCluster(n_workers=n, threads_per_worker=self.devices_per_worker, processes=True,
-                               dashboard_address=None)
+                               dashboard_address=None, silence_logs=logging.CRITICAL)  # errors reach the CLI as one line
         client = Client(cluster)
         client.run(_import_engine)  # workers import in parallel, before the clock of the first task
         return client, cluster, cores
@@ -168,7 +169,11 @@ class DaskExecutor:
                                      key=f"vbmsweep-{exp.sha256[:12]}-chunk-{i}", pure=False)
                        for i in todo]
             for fut in as_completed(futures):
-                done = fut.result()
+                try:
+                    done = fut.result()
+                except BaseException:
+                    client.cancel(futures)  # the failure is re-raised once; the other chunks stop quietly
+                    raise
                 self.task_seconds += done["seconds"]
                 if done["worker"] not in seen:
                     seen.add(done["worker"])

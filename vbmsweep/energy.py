@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from . import store
 from .tune import PID_BOX
 
 REFERENCE = {"u_switch_v": 14.0, "a_m": 0.5, "b_n": 0.035}
@@ -232,7 +233,7 @@ def report(dataset: str | Path, out_dir: str | Path | None = None, reference: di
     if len(pid_runs):
         from .metrics import LIST_METRICS
 
-        pid_runs.drop(columns=[c for c in LIST_METRICS if c in pid_runs]).to_parquet(out_dir / "pid_runs.parquet")
+        store.write_parquet_atomic(pid_runs.drop(columns=[c for c in LIST_METRICS if c in pid_runs]), out_dir / "pid_runs.parquet")
     etas = sorted(df["drive_efficiency"].dropna().unique())
     drive = {"drive_efficiency": etas[len(etas) // 2]} if etas else {}
     drive["brake_release_j"] = float(df["brake_release_j"].min())
@@ -274,7 +275,7 @@ def report(dataset: str | Path, out_dir: str | Path | None = None, reference: di
               f"median {np.nanmedian(table['pid_brake_releases']):.0f}",
               "", f"![Pareto fronts]({fig.name})", ""]
     path = out_dir / "energy.md"
-    path.write_text("\n".join(lines) + "\n")
+    store.write_text_atomic(path, "\n".join(lines) + "\n")
     return path
 
 

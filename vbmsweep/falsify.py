@@ -168,10 +168,6 @@ def write(evaluated: pd.DataFrame, worst: dict, out: str | Path, meta: dict) -> 
             for k, v in evaluated.items()}
     cols["conclusion_searched"] = evaluated["conclusion_searched"].to_numpy(object)
     table = store.to_table(cols, {**meta, **store.provenance()})
-    import pyarrow.parquet as pq
-
-    tmp = out / ".evaluated.parquet.tmp"
-    pq.write_table(table, tmp)
-    tmp.replace(out / "evaluated.parquet")
-    (out / "worst.json").write_text(json.dumps(worst, indent=1, default=float) + "\n")
+    store.write_parquet_atomic(table, out / "evaluated.parquet")
+    store.write_text_atomic(out / "worst.json", json.dumps(worst, indent=1, default=float) + "\n")
     return out

@@ -18,6 +18,8 @@ MAX_CELLS = 60
 """Cells per axis of a panel: an axis with more distinct values (a continuous design) is binned."""
 SYMBOLS = {"u_switch_v": "U_switch", "e0_m": "E0", "z_ref_m": "Z_ref", "b_n": "b", "a_m": "a",
            "f_dist_n": "F_dist", "ts_s": "ts", "horizon_s": "horizon"}
+METRIC_UNITS = {"m": "m", "s": "s", "j": "J", "n": "N", "v": "V", "w": "W"}
+"""Units of metric columns by their name's suffix (``energy_j`` -> J, ``on_time_s`` -> s)."""
 COLOURS = {"diverged": "#d62728", "dead_band": "#bdbdbd", "bound": "white", "battery": "#e377c2"}
 
 
@@ -26,6 +28,15 @@ def _unit(name: str) -> str:
 
     spec = PARAMETERS.get(name)
     return spec.unit if spec is not None else ""
+
+
+def metric_unit(name: str) -> str:
+    """The unit a metric column's name ends in: ``energy_j`` -> J, ``eta_measured_n_per_s`` -> N/s."""
+    parts = name.split("_")
+    if len(parts) >= 4 and parts[-2] == "per":
+        num, den = METRIC_UNITS.get(parts[-3], ""), METRIC_UNITS.get(parts[-1], "")
+        return f"{num}/{den}" if num and den else ""
+    return METRIC_UNITS.get(parts[-1], "") if len(parts) > 1 else ""
 
 
 def axis_label(name: str) -> str:
@@ -238,7 +249,8 @@ def map_figure(dataset, x: str, y: str, out, facet: str | None = None, metric: s
     fraction = metric in ("stable", "bounded", "contracting", "contracting_band", "diverged")
     extra = {"_dead": np.abs(cl["e0_m"].to_numpy(float)) <= theorem._col(cl, "a_m") if "e0_m" in cl else
              np.zeros(len(cl), bool),
-             "_div": cl["diverged"].astype(bool).to_numpy() if "diverged" in cl else np.zeros(len(cl), bool)}
+             "_div": cl["diverged"].astype(bool).to_numpy() if "diverged" in cl else np.zeros(len(cl), bool),
+             "_out": ~theorem.in_scope(cl)}
     bound_rows = x == "u_switch_v" and theorem.vsc_rows(cl).all()
     if bound_rows:
         for v in ("paper", "consistent"):
@@ -271,13 +283,15 @@ def map_figure(dataset, x: str, y: str, out, facet: str | None = None, metric: s
         norm = LogNorm(vmin=max(float(pos.min()), vmax * 1e-4), vmax=vmax)  # wide positive range: log scale
     outline = [patheffects.withStroke(linewidth=3.2, foreground="black")]
     styles = {"paper": "--", "consistent": ":"}
-    drawn = {"dead": False, "div": False, "paper": False, "consistent": False, "empirical": False, "sparse": False}
+    drawn = {"dead": False, "div": False, "paper": False, "consistent": False, "empirical": False, "sparse": False,
+             "out": False}
     im = None
     reduce = {"any": "max", "all": "min"}.get(agg, agg)
     for ax, (title, mask) in zip(axes.ravel(), panels):
         sub = cl[mask]
         shape = (len(ys), len(xs))
         g = sub.groupby(["_iy", "_ix"]).agg(m=("_m", reduce), dead=("_dead", "all"), div=("_div", "any"),
+                                            out=("_out", "all"),
                                             **({f"adm_{v}": (f"_adm_{v}", "mean") for v in styles} if bound_rows else {}))
 
         def grid(col, fill):
@@ -297,6 +311,11 @@ def map_figure(dataset, x: str, y: str, out, facet: str | None = None, metric: s
             drawn["dead"] = True
             ax.pcolormesh(x_edges, y_edges, np.where(dead, 1.0, np.nan), cmap=_solid(COLOURS["dead_band"]),
                           vmin=0, vmax=1, shading="flat")
+        out_of_scope = (grid("out", 0.0) > 0) & np.isfinite(m)
+        if out_of_scope.any():  # hatched: the proof's assumptions do not hold there (its bound says nothing)
+            drawn["out"] = True
+            ax.pcolor(x_edges, y_edges, np.ma.masked_where(~out_of_scope, np.ones(shape)), hatch="///",
+                      facecolor="none", edgecolor="0.15", linewidth=0.0, alpha=None)
         filled = np.isfinite(m) | dead
         contourable = len(xs) > 1 and len(ys) > 1 and filled.mean() >= 0.9
         drawn["sparse"] |= not contourable
@@ -308,7 +327,7 @@ def map_figure(dataset, x: str, y: str, out, facet: str | None = None, metric: s
                 adm = grid(f"adm_{v}", 0.0)
                 if np.nanmax(np.where(dead, 0.0, adm)) > 0.5:
                     drawn[v] = True
-                    cs = ax.contour(xs, ys, np.ma.masked_where(dead | ~filled, adm), levels=[0.5],
+                    cs = ax.contour(xs, ys, np.ma.masked_where(dead | ~filled | out_of_scope, adm), levels=[0.5],
                                     colors=COLOURS["bound"], linewidths=1.6, linestyles=ls)
                     for c in getattr(cs, "collections", [cs]):
                         c.set_path_effects(outline)
@@ -319,8 +338,8 @@ def map_figure(dataset, x: str, y: str, out, facet: str | None = None, metric: s
         ax.set_xlabel(axis_label(x))
         ax.set_ylabel(axis_label(y))
         ax.set_title(title or f"{metric} ({agg})", fontsize=9)
-    label = f"{metric} ({agg} over the other inputs)"
-    fig.colorbar(im, ax=axes, label=label + (f" [{_unit(metric)}]" if _unit(metric) else ""), shrink=0.9)
+    unit = _unit(metric) or metric_unit(metric)
+    fig.colorbar(im, ax=axes, label=f"{metric} ({agg} over the other inputs)" + (f" [{unit}]" if unit else ""), shrink=0.9)
     handles = []
     if drawn["empirical"]:
         handles.append(Line2D([], [], color="r", lw=1.5, label=f"empirical {metric} boundary (0.5 of the runs)"))
@@ -336,6 +355,9 @@ def map_figure(dataset, x: str, y: str, out, facet: str | None = None, metric: s
         handles.append(Patch(color=COLOURS["diverged"], label="a run diverged"))
     if drawn["dead"]:
         handles.append(Patch(color=COLOURS["dead_band"], label="dead-band start (|E0| ≤ a)"))
+    if drawn["out"]:
+        handles.append(Patch(facecolor="none", edgecolor="0.15", hatch="///",
+                             label="outside the theorem's scope (time-varying disturbance, observer or sensor)"))
     if handles:
         fig.legend(handles=handles, loc="outside lower center", ncol=min(3, len(handles), 2 * ncol - 1), fontsize=8,
                    frameon=False)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -19,11 +20,11 @@ def _pyplot():
 def save_figure(fig, path, dpi: int = 100) -> None:
     """Write ``fig`` as PNG to ``path`` and close it; an OSError names the file (matplotlib's
     does not), so a full disk or a read-only folder gets a one-line error that says where."""
+    from .store import _atomic
+
     plt = _pyplot()
     try:
-        fig.savefig(path, dpi=dpi)
-    except OSError as exc:
-        raise OSError(exc.errno, exc.strerror or str(exc), str(path)) from None
+        _atomic(Path(path), lambda tmp: fig.savefig(tmp, dpi=dpi, format="png"))  # never a half-written PNG
     finally:
         plt.close(fig)
 

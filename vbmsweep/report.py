@@ -47,7 +47,7 @@ def write_report(dataset: str | Path, confirm: bool = False, max_confirm: int | 
     without it every counter-example is reported as seen at the dataset's ts."""
     from . import compare
     from .maps import overview_figure
-    from .store import column_names, load, read_manifest, read_metadata
+    from .store import column_names, load, read_manifest, read_metadata, write_text_atomic
 
     dataset = Path(dataset)
     scalar = INPUTS + ("diverged", "energy_j", "on_time_s", "rms_error_m", "cycle_amplitude_m")
@@ -88,5 +88,5 @@ def write_report(dataset: str | Path, confirm: bool = False, max_confirm: int | 
     if images:
         lines += ["## Maps", ""] + [f"![{Path(n).stem}](compare/{n})" for n in images] + [""]
     path = dataset / REPORT_FILE
-    path.write_text("\n".join(lines) + "\n")
+    write_text_atomic(path, "\n".join(lines) + "\n")
     return path

@@ -197,9 +197,10 @@ def _run_locked(exp: Experiment, force: bool, progress: bool, executor) -> Path:
     for i, why in verify_chunks(exp):
         print(f"vbmsweep: recomputing {store.chunk_name(i)}: {why}", file=sys.stderr)
     prov = store.provenance()
+    earlier_workers = (store.read_manifest(out) or {}).get("workers") or []  # a resumed Dask run keeps them
     meta = {"experiment": exp.text, "experiment_sha256": exp.sha256, "experiment_name": exp.name,
             "engine": "leap" if exp.leap else "per-period", **prov}
-    (out / "experiment.toml").write_text(exp.text)
+    store.write_text_atomic(out / "experiment.toml", exp.text)
     store.write_manifest(out, _manifest(exp, False, prov))
     todo = pending_chunks(exp)
     total = len(exp)
@@ -210,7 +211,7 @@ def _run_locked(exp: Experiment, force: bool, progress: bool, executor) -> Path:
         bar.update(min(exp.chunk_size, total - i * exp.chunk_size))
     bar.close()
     complete = not pending_chunks(exp)
-    workers = getattr(executor, "workers", None)  # the Dask backend: who computed the chunks
+    workers = sorted(set(earlier_workers) | set(getattr(executor, "workers", None) or []))  # who computed chunks
     store.write_manifest(out, _manifest(exp, complete, {**prov, "workers": workers} if workers else prov))
     return out
 

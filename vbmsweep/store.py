@@ -61,13 +61,40 @@ def provenance() -> dict[str, str]:
             "jax_device": f"{dev.platform}:{getattr(dev, 'device_kind', '')} x{len(jax.devices())}"}
 
 
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
+def _atomic(path: Path, write) -> Path:
+    """Run ``write(tmp)`` on a hidden temporary beside ``path``, fsync it and rename it into place.
+    On an OSError (a full disk, a read-only folder) the temporary is removed and the error names
+    ``path``: a partial file never sits under a final name."""
+    path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    with open(tmp, "wb") as fh:
-        fh.write(data)
-        fh.flush()
-        os.fsync(fh.fileno())
+    try:
+        write(tmp)
+        with open(tmp, "rb") as fh:
+            os.fsync(fh.fileno())
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        code = exc.errno or _errno_in(str(exc))
+        raise OSError(code, os.strerror(code) if code else str(exc).splitlines()[0], str(path)) from None
     os.replace(tmp, path)
+    return path
+
+
+def _atomic_write_bytes(path: Path, data: bytes) -> None:
+    _atomic(path, lambda tmp: Path(tmp).write_bytes(data))
+
+
+def write_text_atomic(path: str | Path, text: str) -> Path:
+    """Write a text file atomically (see :func:`_atomic`)."""
+    return _atomic(Path(path), lambda tmp: Path(tmp).write_text(text))
+
+
+def write_parquet_atomic(data, path: str | Path) -> Path:
+    """Write a pyarrow Table or a pandas DataFrame as Parquet, atomically (see :func:`_atomic`)."""
+    import pyarrow.parquet as pq
+
+    if hasattr(data, "to_parquet"):
+        return _atomic(Path(path), lambda tmp: data.to_parquet(tmp, index=False))
+    return _atomic(Path(path), lambda tmp: pq.write_table(data, tmp))
 
 
 def read_manifest(path: str | Path) -> dict | None:
@@ -205,19 +232,7 @@ def write_chunk(path: str | Path, index: int, columns: dict[str, Any], metadata:
     """Write one chunk atomically (temporary name, fsync, rename)."""
     import pyarrow.parquet as pq
 
-    path = Path(path)
-    final = path / chunk_name(index)
-    tmp = path / f".{final.name}.tmp-{os.getpid()}"
-    try:
-        pq.write_table(to_table(columns, {**metadata, "chunk": str(index)}), tmp)
-        with open(tmp, "rb") as fh:
-            os.fsync(fh.fileno())
-    except OSError as exc:  # a full or vanished disk: no partial file left, and the error names the chunk
-        tmp.unlink(missing_ok=True)
-        code = exc.errno or _errno_in(str(exc))
-        raise OSError(code, os.strerror(code) if code else str(exc).splitlines()[0], str(final)) from None
-    os.replace(tmp, final)
-    return final
+    return write_parquet_atomic(to_table(columns, {**metadata, "chunk": str(index)}), Path(path) / chunk_name(index))
 
 
 def _errno_in(message: str) -> int | None:
