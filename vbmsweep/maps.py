@@ -83,6 +83,24 @@ def admitted(df, variant: str, z_max_m: float | None = None) -> np.ndarray:
     return np.asarray(theorem.coverage(df, variant)["admissible"], float)
 
 
+SCOPE_COLUMNS = tuple(f"step{i}_n" for i in range(4)) + ("sine_amp_n", "ramp_delta_n", "use_observer",
+                                                         "depth_noise_m", "depth_quant_m")
+"""Inputs that decide whether a run is inside the theorem's scope (:func:`vbmsweep.theorem.in_scope`)."""
+
+
+def _hatch(ax, x_edges, y_edges, cells) -> None:
+    """Hatch the cells outside the theorem's scope (its bound says nothing there)."""
+    ax.pcolor(x_edges, y_edges, np.ma.masked_where(~cells, np.ones(cells.shape)), hatch="///",
+              facecolor="none", edgecolor="0.15", linewidth=0.0)
+
+
+def _scope_patch():
+    from matplotlib.patches import Patch
+
+    return Patch(facecolor="none", edgecolor="0.15", hatch="///",
+                 label="outside the theorem's scope (time-varying disturbance, observer or sensor)")
+
+
 def overview_figure(dataset: str | Path, path: str | Path):
     """The automatic figure of ``vbmsweep run``: cycle amplitude over (U_switch, E0) for the VSC
     runs, at most :data:`MAX_FACETS` panels over (b, Z_ref) wrapped in rows of
@@ -103,13 +121,13 @@ def overview_figure(dataset: str | Path, path: str | Path):
     from .store import column_names, load
 
     wanted = ["u_switch_v", "e0_m", "z_ref_m", "b_n", "a_m", "diverged", "cycle_amplitude_m", "alpha_e_m",
-              "z_deepest_m", "controller_id", *PLANT_NAMES]
+              "z_deepest_m", "controller_id", *PLANT_NAMES, *SCOPE_COLUMNS]
     names = set(column_names(dataset))
     df = load(dataset, columns=[c for c in wanted if c in names])
     df = df[theorem.vsc_rows(df)]
     if len(df) == 0 or df["u_switch_v"].nunique() < 2 or df["e0_m"].nunique() < 2:
         return None
-    df = df.assign(_adm=admitted(df, "paper"),
+    df = df.assign(_adm=admitted(df, "paper"), _out=~theorem.in_scope(df),
                    _dead=np.abs(df["e0_m"].to_numpy(float)) <= theorem._col(df, "a_m"))
     plt = _pyplot()
     b_groups = _facet_groups(theorem._col(df, "b_n"), 3, "b_n")
@@ -126,7 +144,7 @@ def overview_figure(dataset: str | Path, path: str | Path):
     n_bins = int(np.clip(np.sqrt(len(df) / len(panels) / 3.0), 6, MAX_CELLS))
     us, u_edges, iu = _cells(df["u_switch_v"].to_numpy(float), n_bins)
     es, e_edges, ie = _cells(df["e0_m"].to_numpy(float), n_bins)
-    contour_drawn = False
+    contour_drawn = scope_drawn = False
     df = df.assign(_iu=iu, _ie=ie)
     bounded = df.loc[~df["diverged"].astype(bool) & ~df["_dead"], "cycle_amplitude_m"]
     lo, hi = (float(np.nanpercentile(bounded, 1)), float(np.nanmax(bounded))) if bounded.notna().any() else (0.01, 1.0)
@@ -136,7 +154,7 @@ def overview_figure(dataset: str | Path, path: str | Path):
     outline = [patheffects.withStroke(linewidth=3.2, foreground="black")]
     for ax, (title, mask) in zip(axes.ravel(), panels):
         g = df[mask].groupby(["_ie", "_iu"]).agg(amp=("cycle_amplitude_m", "max"), div=("diverged", "any"),
-                                                 dead=("_dead", "all"), adm=("_adm", "mean"))
+                                                 dead=("_dead", "all"), adm=("_adm", "mean"), out=("_out", "all"))
         shape = (len(es), len(us))
 
         def grid(col, fill):
@@ -152,10 +170,14 @@ def overview_figure(dataset: str | Path, path: str | Path):
         ax.pcolormesh(u_edges, e_edges, np.where(dead & ~div, 1.0, np.nan), cmap=_solid(COLOURS["dead_band"]),
                       vmin=0, vmax=1, shading="flat")
         filled = np.isfinite(amp) | div | dead
-        if len(us) > 1 and len(es) > 1 and np.nanmax(adm) > 0.5 and filled.mean() >= 0.9:
+        out_of_scope = (grid("out", 0.0) > 0) & filled
+        if out_of_scope.any():
+            scope_drawn = True
+            _hatch(ax, u_edges, e_edges, out_of_scope)
+        if len(us) > 1 and len(es) > 1 and np.nanmax(np.where(out_of_scope, 0.0, adm)) > 0.5 and filled.mean() >= 0.9:
             contour_drawn = True
             # dead-band starts have no alpha point (nothing to admit), empty cells no runs: left out
-            cs = ax.contour(us, es, np.ma.masked_where(dead | ~filled, adm), levels=[0.5], colors=COLOURS["bound"], linewidths=1.6, linestyles="--")
+            cs = ax.contour(us, es, np.ma.masked_where(dead | ~filled | out_of_scope, adm), levels=[0.5], colors=COLOURS["bound"], linewidths=1.6, linestyles="--")
             for c in getattr(cs, "collections", [cs]):
                 c.set_path_effects(outline)
         ax.axvline(BATTERY_V, color=COLOURS["battery"], lw=1.4)
@@ -170,9 +192,12 @@ def overview_figure(dataset: str | Path, path: str | Path):
                Patch(color=COLOURS["dead_band"], label="dead-band start (|E0| ≤ a)"),
                Line2D([], [], color=COLOURS["bound"], ls="--", lw=1.6, path_effects=outline,
                       label="paper's condition admits U_switch (right of the line; as compare)" if contour_drawn
-                      else "paper's condition: not drawn (cells too sparse; see compare)"),
+                      else "paper's condition: not drawn (cells too sparse" + (" or outside its scope" if scope_drawn else "") + "; see compare)"),
                Line2D([], [], color=COLOURS["battery"], lw=1.4, label="battery 14.8 V")]
-    fig.legend(handles=handles, loc="outside lower center", ncol=4, fontsize=8, frameon=False)
+    if scope_drawn:
+        handles.append(_scope_patch())
+    fig.legend(handles=handles, loc="outside lower center", ncol=min(4, len(handles), 2 * ncol - 1), fontsize=8,
+               frameon=False)  # one column under a single panel: the entries are long
     fig.suptitle(f"Empirical stability of {len(df):,} VSC runs: cycle amplitude over (U_switch, E0)", fontsize=10)
     path = Path(path)
     save_figure(fig, path, dpi=100)
@@ -314,8 +339,7 @@ def map_figure(dataset, x: str, y: str, out, facet: str | None = None, metric: s
         out_of_scope = (grid("out", 0.0) > 0) & np.isfinite(m)
         if out_of_scope.any():  # hatched: the proof's assumptions do not hold there (its bound says nothing)
             drawn["out"] = True
-            ax.pcolor(x_edges, y_edges, np.ma.masked_where(~out_of_scope, np.ones(shape)), hatch="///",
-                      facecolor="none", edgecolor="0.15", linewidth=0.0, alpha=None)
+            _hatch(ax, x_edges, y_edges, out_of_scope)
         filled = np.isfinite(m) | dead
         contourable = len(xs) > 1 and len(ys) > 1 and filled.mean() >= 0.9
         drawn["sparse"] |= not contourable
@@ -356,8 +380,7 @@ def map_figure(dataset, x: str, y: str, out, facet: str | None = None, metric: s
     if drawn["dead"]:
         handles.append(Patch(color=COLOURS["dead_band"], label="dead-band start (|E0| ≤ a)"))
     if drawn["out"]:
-        handles.append(Patch(facecolor="none", edgecolor="0.15", hatch="///",
-                             label="outside the theorem's scope (time-varying disturbance, observer or sensor)"))
+        handles.append(_scope_patch())
     if handles:
         fig.legend(handles=handles, loc="outside lower center", ncol=min(3, len(handles), 2 * ncol - 1), fontsize=8,
                    frameon=False)
