@@ -183,7 +183,7 @@ def pareto_figure(df: pd.DataFrame, pid_runs: pd.DataFrame, path: Path, drive: d
         ax.set_ylabel("energy [J per hour]")
         n_div = int(sub.loc[sub["scenario"] == cond, "diverged"].sum()) + (
             int(psub.loc[psub["scenario"] == cond, "diverged"].sum()) if len(psub) else 0)
-        ax.set_title(cond + (f" ({n_div} diverged runs not drawn)" if n_div else ""), fontsize=9)
+        ax.set_title(cond + (f" ({n_div} diverged run{'s' if n_div > 1 else ''} not drawn)" if n_div else ""), fontsize=9)
         ax.legend(fontsize=7)
     shown = ", ".join(f"{k} = {v:g}" for k, v in drive.items())
     fig.suptitle("Energy-tracking trade-off per operating condition: runs (dots) and Pareto fronts"
@@ -229,7 +229,7 @@ def report(dataset: str | Path, out_dir: str | Path | None = None, reference: di
     runs: list[pd.DataFrame] = []
     table = compare_conditions(df, reference, tuner, runs_out=runs)
     pid_runs = pd.concat(runs, ignore_index=True) if runs else pd.DataFrame()
-    table.to_csv(out_dir / "energy_conditions.csv", index=False)
+    store.write_text_atomic(out_dir / "energy_conditions.csv", table.to_csv(index=False))
     if len(pid_runs):
         from .metrics import LIST_METRICS
 
