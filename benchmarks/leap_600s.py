@@ -33,6 +33,7 @@ def relative(x, y) -> np.ndarray:
 
 
 def count_differs(a: dict, b: dict, names) -> np.ndarray:
+    """Per run: whether any of the count metrics ``names`` differs between ``a`` and ``b`` (NaN = NaN)."""
     out = np.zeros(len(np.asarray(a[names[0]])), bool)
     for k in names:
         x, y = np.asarray(a[k], float), np.asarray(b[k], float)

@@ -113,6 +113,7 @@ def main() -> None:
     ap.add_argument("--out", default=str(HERE / "LEAP_FLIPS.md"))
     args = ap.parse_args()
 
+    from leap_600s import count_differs
     from test_leap import COUNTS, random_runs
     from vbmsweep import integrate
     from vbmsweep.params import RunParams
@@ -121,10 +122,7 @@ def main() -> None:
     p, steps = random_runs(args.runs, seed=args.seed, horizon_s=3600.0)
     a = integrate.simulate(p, n_periods=steps, leap=False)
     b = integrate.simulate(p, n_periods=steps, leap=True)
-    differ = np.zeros(args.runs, bool)
-    for kname in COUNTS:
-        x, y = np.asarray(a[kname], float), np.asarray(b[kname], float)
-        differ |= ~((x == y) | (np.isnan(x) & np.isnan(y)))
+    differ = count_differs(a, b, COUNTS)
     n_run = np.round(np.asarray(p.horizon_s) / np.asarray(p.ts_s)).astype(int)
     rows = []
     for i in np.flatnonzero(differ):

@@ -41,6 +41,7 @@ CASES = [
     (["simulate", "--plot", "nowhere/x.png"], 2, "does not exist"),
     (["simulate", "--csv", "nowhere/x.csv"], 2, "does not exist"),
     (["report", "data", "--confirm", "--max-confirm", "-1"], 2, "--max-confirm = -1 must be >= 0"),
+    (["compare", "data", "--max-confirm-fine", "-2"], 2, "--max-confirm-fine = -2 must be >= 0"),
     (["simulate", "--set", "horizon_s=1e6", "--set", "ts_s=0.01", "--csv", "t.csv"], 2, "at most 20000000"),
     (["bench", "--chunk-size", "0"], 2, "--chunk-size"),
     (["query", "data", ""], 2, "the SQL is empty"),

@@ -347,12 +347,19 @@ def cmd_run(args) -> int:
     return 0
 
 
+def _confirm_limits(args, *names: str) -> None:
+    """The re-simulation limits (``--max-confirm`` and the like) are counts: >= 0, or left out."""
+    for name in names:
+        v = getattr(args, name)
+        if v is not None and v < 0:
+            raise CliError(f"--{name.replace('_', '-')} = {v} must be >= 0 (or left out: every counter-example)")
+
+
 def cmd_report(args) -> int:
     from .report import write_report
     from .store import chunk_files
 
-    if args.max_confirm is not None and args.max_confirm < 0:
-        raise CliError(f"--max-confirm = {args.max_confirm} must be >= 0 (or left out: every counter-example)")
+    _confirm_limits(args, "max_confirm")
 
     if not Path(args.dataset).is_dir() or not chunk_files(args.dataset):
         raise CliError(f"report: {args.dataset!r} is not a dataset folder (no chunk files); "
@@ -451,10 +458,7 @@ def cmd_compare(args) -> int:
     from .compare import report
 
     use_cpu_devices(args.devices)
-    for name in ("max_confirm", "max_confirm_fine"):
-        v = getattr(args, name)
-        if v is not None and v < 0:
-            raise CliError(f"--{name.replace('_', '-')} = {v} must be >= 0")
+    _confirm_limits(args, "max_confirm", "max_confirm_fine")
     try:
         path, rep, cex = report(args.dataset, args.out_dir, _tolerances(args), confirm=not args.no_confirm,
                                 max_confirm=args.max_confirm, max_confirm_fine=args.max_confirm_fine)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 
 import numpy as np
@@ -94,6 +95,35 @@ def _hatch(ax, x_edges, y_edges, cells) -> None:
               facecolor="none", edgecolor="0.15", linewidth=0.0)
 
 
+def _outline():
+    """A black outline that keeps the white bound lines visible on light and dark cells."""
+    from matplotlib import patheffects
+
+    return [patheffects.withStroke(linewidth=3.2, foreground="black")]
+
+
+def _dead_band(df) -> np.ndarray:
+    """Per run: starts in the dead band (|E0| <= a), so it never leaves it and says nothing."""
+    from . import theorem
+
+    return np.abs(df["e0_m"].to_numpy(float)) <= theorem._col(df, "a_m")
+
+
+def _cell_grid(g, shape, col: str, fill: float) -> np.ndarray:
+    """Column ``col`` of the per-cell aggregate ``g`` (indexed by (row, column) cell) as a
+    ``shape`` array; cells without runs hold ``fill``."""
+    out = np.full(shape, fill, dtype=float)
+    out[g.index.get_level_values(0), g.index.get_level_values(1)] = g[col].to_numpy(float)
+    return out
+
+
+def _bound_contour(ax, xs, ys, admitted_fraction, ls: str) -> None:
+    """The theorem's bound: the outlined white 0.5 contour of the admitted fraction."""
+    cs = ax.contour(xs, ys, admitted_fraction, levels=[0.5], colors=COLOURS["bound"], linewidths=1.6, linestyles=ls)
+    for c in getattr(cs, "collections", [cs]):
+        c.set_path_effects(_outline())
+
+
 def _scope_patch():
     from matplotlib.patches import Patch
 
@@ -111,7 +141,6 @@ def overview_figure(dataset: str | Path, path: str | Path):
     ``compare`` does (eqs. 95, 107, 113 at E_alpha = |E(alpha)|, Z_max = z_deepest_m; the 0.5
     contour of the admitted fraction).  Works on every design kind: continuous inputs are binned.
     Returns the path, or None when the dataset does not vary both u_switch_v and e0_m."""
-    from matplotlib import patheffects
     from matplotlib.colors import LogNorm, Normalize
     from matplotlib.lines import Line2D
     from matplotlib.patches import Patch
@@ -128,7 +157,7 @@ def overview_figure(dataset: str | Path, path: str | Path):
     if len(df) == 0 or df["u_switch_v"].nunique() < 2 or df["e0_m"].nunique() < 2:
         return None
     df = df.assign(_adm=admitted(df, "paper"), _out=~theorem.in_scope(df),
-                   _dead=np.abs(df["e0_m"].to_numpy(float)) <= theorem._col(df, "a_m"))
+                   _dead=_dead_band(df))
     plt = _pyplot()
     b_groups = _facet_groups(theorem._col(df, "b_n"), 3, "b_n")
     z_groups = _facet_groups(theorem._col(df, "z_ref_m"), max(1, MAX_FACETS // len(b_groups)), "z_ref_m")
@@ -151,17 +180,10 @@ def overview_figure(dataset: str | Path, path: str | Path):
     lo, hi = max(lo, 1e-3), max(hi, lo * 1.01, 1e-3 * 1.01)
     norm = LogNorm(vmin=lo, vmax=hi) if hi / lo > 20 else Normalize(vmin=lo, vmax=hi)
     cmap = plt.get_cmap("YlGnBu")
-    outline = [patheffects.withStroke(linewidth=3.2, foreground="black")]
     for ax, (title, mask) in zip(axes.ravel(), panels):
         g = df[mask].groupby(["_ie", "_iu"]).agg(amp=("cycle_amplitude_m", "max"), div=("diverged", "any"),
                                                  dead=("_dead", "all"), adm=("_adm", "mean"), out=("_out", "all"))
-        shape = (len(es), len(us))
-
-        def grid(col, fill):
-            out = np.full(shape, fill, dtype=float)
-            out[g.index.get_level_values(0), g.index.get_level_values(1)] = g[col].to_numpy(float)
-            return out
-
+        grid = functools.partial(_cell_grid, g, (len(es), len(us)))
         amp, div, dead, adm = grid("amp", np.nan), grid("div", 0.0) > 0, grid("dead", 0.0) > 0, grid("adm", 0.0)
         ax.pcolormesh(u_edges, e_edges, np.where(~div & ~dead, np.clip(amp, lo, None), np.nan), norm=norm,
                       cmap=cmap, shading="flat")
@@ -177,9 +199,7 @@ def overview_figure(dataset: str | Path, path: str | Path):
         if len(us) > 1 and len(es) > 1 and np.nanmax(np.where(out_of_scope, 0.0, adm)) > 0.5 and filled.mean() >= 0.9:
             contour_drawn = True
             # dead-band starts have no alpha point (nothing to admit), empty cells no runs: left out
-            cs = ax.contour(us, es, np.ma.masked_where(dead | ~filled | out_of_scope, adm), levels=[0.5], colors=COLOURS["bound"], linewidths=1.6, linestyles="--")
-            for c in getattr(cs, "collections", [cs]):
-                c.set_path_effects(outline)
+            _bound_contour(ax, us, es, np.ma.masked_where(dead | ~filled | out_of_scope, adm), "--")
         ax.axvline(BATTERY_V, color=COLOURS["battery"], lw=1.4)
         ax.set_xlim(u_edges[0], max(u_edges[-1], BATTERY_V + 0.4))
         ax.set_ylim(e_edges[0], e_edges[-1])
@@ -190,7 +210,7 @@ def overview_figure(dataset: str | Path, path: str | Path):
     fig.colorbar(sm, ax=axes, label="cycle amplitude [m] (worst run of the cell)", shrink=0.9)
     handles = [Patch(color=COLOURS["diverged"], label="diverged"),
                Patch(color=COLOURS["dead_band"], label="dead-band start (|E0| ≤ a)"),
-               Line2D([], [], color=COLOURS["bound"], ls="--", lw=1.6, path_effects=outline,
+               Line2D([], [], color=COLOURS["bound"], ls="--", lw=1.6, path_effects=_outline(),
                       label="paper's condition admits U_switch (right of the line; as compare)" if contour_drawn
                       else "paper's condition: not drawn (cells too sparse" + (" or outside its scope" if scope_drawn else "") + "; see compare)"),
                Line2D([], [], color=COLOURS["battery"], lw=1.4, label="battery 14.8 V")]
@@ -241,7 +261,6 @@ def map_figure(dataset, x: str, y: str, out, facet: str | None = None, metric: s
     computed per run as ``compare`` does (eqs. 95, 107, 113 at E_alpha = |E(alpha)|, Z_max =
     z_deepest_m, or ``z_max_m`` if given), drawn as the 0.5 contour of the admitted fraction; for
     ``stable``/``bounded`` also the empirical boundary (the 0.5 contour of the stable fraction)."""
-    from matplotlib import patheffects
     from matplotlib.lines import Line2D
     from matplotlib.patches import Patch
 
@@ -272,8 +291,7 @@ def map_figure(dataset, x: str, y: str, out, facet: str | None = None, metric: s
                          "cycle_amplitude_m, on_time_s, ...)")
     agg = agg or "mean"
     fraction = metric in ("stable", "bounded", "contracting", "contracting_band", "diverged")
-    extra = {"_dead": np.abs(cl["e0_m"].to_numpy(float)) <= theorem._col(cl, "a_m") if "e0_m" in cl else
-             np.zeros(len(cl), bool),
+    extra = {"_dead": _dead_band(cl) if "e0_m" in cl else np.zeros(len(cl), bool),
              "_div": cl["diverged"].astype(bool).to_numpy() if "diverged" in cl else np.zeros(len(cl), bool),
              "_out": ~theorem.in_scope(cl)}
     bound_rows = x == "u_switch_v" and theorem.vsc_rows(cl).all()
@@ -306,7 +324,6 @@ def map_figure(dataset, x: str, y: str, out, facet: str | None = None, metric: s
         from matplotlib.colors import LogNorm
 
         norm = LogNorm(vmin=max(float(pos.min()), vmax * 1e-4), vmax=vmax)  # wide positive range: log scale
-    outline = [patheffects.withStroke(linewidth=3.2, foreground="black")]
     styles = {"paper": "--", "consistent": ":"}
     drawn = {"dead": False, "div": False, "paper": False, "consistent": False, "empirical": False, "sparse": False,
              "out": False}
@@ -318,12 +335,7 @@ def map_figure(dataset, x: str, y: str, out, facet: str | None = None, metric: s
         g = sub.groupby(["_iy", "_ix"]).agg(m=("_m", reduce), dead=("_dead", "all"), div=("_div", "any"),
                                             out=("_out", "all"),
                                             **({f"adm_{v}": (f"_adm_{v}", "mean") for v in styles} if bound_rows else {}))
-
-        def grid(col, fill):
-            arr = np.full(shape, fill, dtype=float)
-            arr[g.index.get_level_values(0), g.index.get_level_values(1)] = g[col].to_numpy(float)
-            return arr
-
+        grid = functools.partial(_cell_grid, g, shape)
         m, dead, div = grid("m", np.nan), grid("dead", 0.0) > 0, grid("div", 0.0) > 0
         hide = dead | (div & (not fraction))
         kw = {"norm": norm} if norm is not None else {"vmin": vmin, "vmax": vmax}
@@ -351,10 +363,7 @@ def map_figure(dataset, x: str, y: str, out, facet: str | None = None, metric: s
                 adm = grid(f"adm_{v}", 0.0)
                 if np.nanmax(np.where(dead, 0.0, adm)) > 0.5:
                     drawn[v] = True
-                    cs = ax.contour(xs, ys, np.ma.masked_where(dead | ~filled | out_of_scope, adm), levels=[0.5],
-                                    colors=COLOURS["bound"], linewidths=1.6, linestyles=ls)
-                    for c in getattr(cs, "collections", [cs]):
-                        c.set_path_effects(outline)
+                    _bound_contour(ax, xs, ys, np.ma.masked_where(dead | ~filled | out_of_scope, adm), ls)
         if x == "u_switch_v":
             ax.axvline(BATTERY_V, color=COLOURS["battery"], lw=1.4)
         ax.set_xlim(x_edges[0], max(x_edges[-1], BATTERY_V + 0.4) if x == "u_switch_v" else x_edges[-1])
@@ -369,7 +378,7 @@ def map_figure(dataset, x: str, y: str, out, facet: str | None = None, metric: s
         handles.append(Line2D([], [], color="r", lw=1.5, label=f"empirical {metric} boundary (0.5 of the runs)"))
     for v, ls in styles.items():
         if bound_rows:
-            handles.append(Line2D([], [], color=COLOURS["bound"], ls=ls, lw=1.6, path_effects=outline,
+            handles.append(Line2D([], [], color=COLOURS["bound"], ls=ls, lw=1.6, path_effects=_outline(),
                                   label=f"edge of what the {v} variant admits (as compare)" if drawn[v]
                                   else f"{v} variant: not drawn (cells too sparse; see compare)" if drawn["sparse"]
                                   else f"{v} variant: admits no cell here"))

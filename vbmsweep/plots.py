@@ -20,11 +20,11 @@ def _pyplot():
 def save_figure(fig, path, dpi: int = 100) -> None:
     """Write ``fig`` as PNG to ``path`` and close it; an OSError names the file (matplotlib's
     does not), so a full disk or a read-only folder gets a one-line error that says where."""
-    from .store import _atomic
+    from .store import write_atomic
 
     plt = _pyplot()
     try:
-        _atomic(Path(path), lambda tmp: fig.savefig(tmp, dpi=dpi, format="png"))  # never a half-written PNG
+        write_atomic(Path(path), lambda tmp: fig.savefig(tmp, dpi=dpi, format="png"))  # never a half-written PNG
     finally:
         plt.close(fig)
 

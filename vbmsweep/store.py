@@ -61,7 +61,7 @@ def provenance() -> dict[str, str]:
             "jax_device": f"{dev.platform}:{getattr(dev, 'device_kind', '')} x{len(jax.devices())}"}
 
 
-def _atomic(path: Path, write) -> Path:
+def write_atomic(path: Path, write) -> Path:
     """Run ``write(tmp)`` on a hidden temporary beside ``path``, fsync it and rename it into place.
     On an OSError (a full disk, a read-only folder) the temporary is removed and the error names
     ``path``: a partial file never sits under a final name."""
@@ -79,22 +79,18 @@ def _atomic(path: Path, write) -> Path:
     return path
 
 
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    _atomic(path, lambda tmp: Path(tmp).write_bytes(data))
-
-
 def write_text_atomic(path: str | Path, text: str) -> Path:
-    """Write a text file atomically (see :func:`_atomic`)."""
-    return _atomic(Path(path), lambda tmp: Path(tmp).write_text(text))
+    """Write a text file atomically (see :func:`write_atomic`)."""
+    return write_atomic(Path(path), lambda tmp: Path(tmp).write_text(text, encoding="utf-8"))
 
 
 def write_parquet_atomic(data, path: str | Path) -> Path:
-    """Write a pyarrow Table or a pandas DataFrame as Parquet, atomically (see :func:`_atomic`)."""
+    """Write a pyarrow Table or a pandas DataFrame as Parquet, atomically (see :func:`write_atomic`)."""
     import pyarrow.parquet as pq
 
     if hasattr(data, "to_parquet"):
-        return _atomic(Path(path), lambda tmp: data.to_parquet(tmp, index=False))
-    return _atomic(Path(path), lambda tmp: pq.write_table(data, tmp))
+        return write_atomic(Path(path), lambda tmp: data.to_parquet(tmp, index=False))
+    return write_atomic(Path(path), lambda tmp: pq.write_table(data, tmp))
 
 
 def read_manifest(path: str | Path) -> dict | None:
@@ -122,7 +118,7 @@ def chunk_sha256(path: Path) -> str | None:
 
 
 def write_manifest(path: str | Path, manifest: dict) -> None:
-    _atomic_write_bytes(Path(path) / MANIFEST, (json.dumps(manifest, indent=2) + "\n").encode())
+    write_text_atomic(Path(path) / MANIFEST, json.dumps(manifest, indent=2) + "\n")
 
 
 LOCK = ".lock"
@@ -230,8 +226,6 @@ def to_table(columns: dict[str, Any], metadata: dict[str, str]):
 
 def write_chunk(path: str | Path, index: int, columns: dict[str, Any], metadata: dict[str, str]) -> Path:
     """Write one chunk atomically (temporary name, fsync, rename)."""
-    import pyarrow.parquet as pq
-
     return write_parquet_atomic(to_table(columns, {**metadata, "chunk": str(index)}), Path(path) / chunk_name(index))
 
 
