@@ -74,10 +74,12 @@ def rows(path: Path):
     return df.drop(columns=[c for c in df.columns if df[c].dtype == object])
 
 
-def scheduling_overhead(text: str, out: Path, engine: str, n_workers: int) -> float:
-    """1 - (seconds inside tasks) / (workers x seconds from the first submission to the last
-    result), for one in-process Dask run (the workers start and compile inside their first task,
-    so that counts as task time; what is left is Dask's own cost and idle workers)."""
+def scheduling_overhead(text: str, out: Path, engine: str, n_workers: int) -> tuple[float, float]:
+    """From one in-process Dask run: (scheduling overhead, shared compile).  The overhead is
+    1 - (seconds inside tasks) / (the seconds each worker spent from the start of its first task
+    to the end of its last), i.e. the gaps Dask leaves between a worker's tasks.  The shared
+    compile is how long the chunks waited while the workers compiled their programs, each its
+    share (:mod:`vbmsweep.distributed`), from the first submission."""
     import dataclasses
 
     from vbmsweep.config import parse
@@ -88,7 +90,12 @@ def scheduling_overhead(text: str, out: Path, engine: str, n_workers: int) -> fl
     exp = dataclasses.replace(exp, leap=engine == "leap")
     ex = DaskExecutor(n_workers=n_workers)
     run_experiment(exp, progress=False, executor=ex)
-    return 1.0 - ex.task_seconds / (n_workers * ex.wall_seconds)
+    spans: dict[str, list[float]] = {}
+    for task in ex.tasks:
+        s = spans.setdefault(task["worker"], [np.inf, -np.inf])
+        s[0], s[1] = min(s[0], task["started"]), max(s[1], task["ended"])
+    busy = sum(task["seconds"] for task in ex.tasks)
+    return 1.0 - busy / sum(e - s for s, e in spans.values()), ex.compile_seconds
 
 
 def main() -> None:
@@ -119,8 +126,8 @@ def main() -> None:
             a, b = rows(d_local), rows(d_dask)
             identical = a.shape == b.shape and all(a[c].equals(b[c]) for c in a.columns)
             n = len(a)
-            overhead = scheduling_overhead(text, Path(tmp) / f"{engine}-overhead", engine, args.workers)
-            results.append((engine, n, t_local, t_dask, identical, overhead))
+            overhead, wait = scheduling_overhead(text, Path(tmp) / f"{engine}-overhead", engine, args.workers)
+            results.append((engine, n, t_local, t_dask, identical, overhead, wait))
         workers = json.loads((d_dask / "manifest.json").read_text()).get("workers", [])
     lines = ["# Dask against the local runner", "",
              f"Measured {time.strftime('%Y-%m-%d')} with `python benchmarks/bench_dask.py --runs {args.runs} "
@@ -128,13 +135,15 @@ def main() -> None:
              "(best of the repeats, each a fresh `vbmsweep run` process: import, compile, simulate, write).", "",
              f"Machine: {machine()}", "",
              "| engine | runs | local [s] | Dask, " + f"{args.workers} workers [s] | Dask / local | rows identical | "
-             "scheduling overhead |",
-             "|---|---:|---:|---:|---:|---|---:|"]
-    for engine, n, tl, td, same, ov in results:
+             "scheduling overhead | shared compile [s] |",
+             "|---|---:|---:|---:|---:|---|---:|---:|"]
+    for engine, n, tl, td, same, ov, wait in results:
         lines.append(f"| {engine} | {n} | {tl:.2f} | {td:.2f} | {td / tl:.2f}x | {'yes' if same else 'NO'} | "
-                     f"{100 * ov:.1f} % |")
-    lines += ["", "Scheduling overhead: 1 - (time inside tasks) / (workers x time from the first submission to "
-              "the last result), from one more in-process run per engine.", "",
+                     f"{100 * ov:.1f} % | {wait:.1f} |")
+    lines += ["", "Scheduling overhead: 1 - (time inside tasks) / (time each worker spent from the start of its "
+              "first task to the end of its last), from one more in-process run per engine. Shared compile: how "
+              "long, from the first submission, the chunks waited while each worker compiled its share of "
+              "their programs into the compilation cache every worker then loads.", "",
               "Workers (from the Dask dataset's manifest):", ""] + [f"- {w}" for w in workers]
     lines += ["", "Experiment:", "", "```toml", text.strip(), "```"]
     Path(args.out).write_text("\n".join(lines) + "\n")

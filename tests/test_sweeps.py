@@ -340,6 +340,63 @@ def test_a_worker_parses_the_experiment_once_and_writes_what_a_local_run_writes(
     assert_same_rows(vbmsweep.load(clean), vbmsweep.load(out))
 
 
+def test_compile_share_compiles_every_distinct_program_once_across_the_shares():
+    from vbmsweep.integrate import compile_share
+
+    class Lowered:  # stands in for jax.stages.Lowered
+        compiled: list = []
+
+        def __init__(self, text):
+            self.text = text
+
+        def as_text(self):
+            return self.text
+
+        def compile(self):
+            Lowered.compiled.append(self.text)
+
+    texts = ["a" * 90, "b" * 40, "c" * 50, "d" * 10, "a" * 90, "e" * 45]  # one program twice
+    for count in (1, 2, 3, 7):
+        Lowered.compiled = []
+        shares = [compile_share([Lowered(t) for t in texts], rank, count) for rank in range(count)]
+        assert sorted(Lowered.compiled) == sorted(set(texts))  # each distinct program exactly once
+        assert sum(shares) == len(set(texts))
+    Lowered.compiled = []
+    compile_share([Lowered(t) for t in texts], 0, 2)  # longest first, onto the least loaded share
+    assert Lowered.compiled == ["a" * 90, "b" * 40]  # 130 characters; the other share c, e, d: 105
+
+
+@pytest.mark.parametrize("leap", [True, False])
+def test_programs_lowered_for_a_shared_compile_are_the_ones_the_chunks_run(tmp_path, leap):
+    """A chunk run after compile_chunks adds nothing to the compilation cache: the programs lowered
+    from abstract shapes have the same cache keys as those a real run compiles (else every Dask
+    worker would compile them again).  In a fresh process, on one device, as a worker."""
+    exp_file = tmp_path / "e.toml"
+    exp_file.write_text(("" if leap else "leap = false\n") + SMALL)
+    code = f"""
+import sys
+from pathlib import Path
+from vbmsweep import distributed, runner, use_cpu_devices
+from vbmsweep.config import load
+cache = Path(sys.argv[1])
+distributed._use_compile_cache(str(cache))
+use_cpu_devices(1)
+exp = load(sys.argv[2], output=sys.argv[3])
+assert exp.leap == {leap}
+n = runner.compile_chunks(exp)
+entries = lambda: sorted(p.name for p in cache.iterdir() if p.name.endswith("-cache"))
+before = entries()
+assert n >= 1 and len(before) >= n, (n, before)
+for i in range(runner.n_chunks(exp)):
+    runner.simulate_chunk(exp, i)
+assert entries() == before, set(entries()) - set(before)
+print(n, len(before))
+"""
+    proc = subprocess.run([sys.executable, "-c", code, str(tmp_path / "cache"), str(exp_file), str(tmp_path / "o")],
+                          capture_output=True, text=True, cwd=REPO)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+
+
 def test_worker_cores_are_disjoint_shares_of_the_machine():
     from vbmsweep.distributed import worker_cores
 

@@ -11,6 +11,11 @@ Costs, and what keeps them small (measured in ``benchmarks/bench_dask.py``):
 * workers own their cores: a local cluster's worker *i* is pinned to its share of the machine's
   cores (two unpinned single-device workers on 2 cores ran 1.7x slower per chunk than two pinned
   ones, which matched one process on both cores), with one JAX CPU device per worker thread;
+* a local cluster compiles each program once, not once per worker: before the chunks, its
+  workers split the chunks' programs between them, each compiles its share on its own core into
+  a JAX compilation cache (a temporary folder, or the user's ``JAX_COMPILATION_CACHE_DIR``), and
+  then every worker loads all of them from there in a fraction of a second (measured, the leap's
+  five programs for one device: 9.6 s to compile on one core, 0.3 s to load);
 * a task is one chunk: size chunks so a task computes for a second or more (Dask's own cost is
   about a millisecond per task) and so there are several chunks per worker core (see the
   README, "Running on a cluster").
@@ -24,6 +29,8 @@ from __future__ import annotations
 import functools
 import logging
 import os
+import shutil
+import tempfile
 import time
 from pathlib import Path
 from typing import Iterable
@@ -68,8 +75,19 @@ def _import_engine() -> None:
     from . import integrate, leap, runner  # noqa: F401
 
 
-def _setup_worker(devices_per_worker: int, cores: dict | None) -> dict:
-    """Once per worker process: pin it to its cores, expose its JAX devices, describe them."""
+def _use_compile_cache(folder: str) -> None:
+    """Read and write compiled programs in ``folder`` (JAX's persistent compilation cache), every
+    program whatever its compile time.  Must run before this process compiles its first program."""
+    import jax
+
+    jax.config.update("jax_compilation_cache_dir", folder)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
+def _setup_worker(devices_per_worker: int, cores: dict | None, compile_cache: str | None = None) -> dict:
+    """Once per worker process: pin it to its cores, use the shared compilation cache, expose its
+    JAX devices, describe them."""
     if not _SETUP:
         import socket
 
@@ -84,6 +102,8 @@ def _setup_worker(devices_per_worker: int, cores: dict | None) -> dict:
             pass
         if cores is not None and str(name) in cores:
             _pin_process(cores[str(name)])
+        if compile_cache:
+            _use_compile_cache(compile_cache)
         use_cpu_devices(devices_per_worker)  # one JAX device per worker thread: no oversubscription
         prov = store.provenance()
         _SETUP.update(prov, host=socket.gethostname(), worker=str(name),
@@ -91,15 +111,26 @@ def _setup_worker(devices_per_worker: int, cores: dict | None) -> dict:
     return dict(_SETUP)
 
 
+def compile_task(text: str, output: str, meta: dict, devices_per_worker: int, cores: dict | None,
+                 compile_cache: str, rank: int, count: int) -> int:
+    """Worker side, before the chunks of a local cluster: compile share ``rank`` of ``count`` of the
+    chunks' programs into ``compile_cache`` (:func:`vbmsweep.runner.compile_chunks`)."""
+    from .runner import compile_chunks
+
+    _setup_worker(devices_per_worker, cores, compile_cache)
+    return compile_chunks(_experiment(text, output, meta.get("engine", "leap")), rank, count)
+
+
 def run_chunk_task(text: str, output: str, index: int, meta: dict, devices_per_worker: int = 1,
-                   cores: dict | None = None) -> dict:
+                   cores: dict | None = None, compile_cache: str | None = None) -> dict:
     """Worker side: simulate chunk ``index`` and write it atomically, with this worker's provenance
-    in the chunk's metadata.  Returns the index, the worker's description and the task's seconds."""
+    in the chunk's metadata.  Returns the index, the worker's description, the task's seconds and
+    its start and end (``time.time()``, for the benchmark's figures)."""
     from . import store
     from .runner import simulate_chunk
 
-    t0 = time.perf_counter()
-    here = _setup_worker(devices_per_worker, cores)
+    started, t0 = time.time(), time.perf_counter()
+    here = _setup_worker(devices_per_worker, cores, compile_cache)
     exp = _experiment(text, output, meta.get("engine", "leap"))
     final = Path(output) / store.chunk_name(index)
     if not final.exists():  # a retried task after its first attempt finished
@@ -107,7 +138,8 @@ def run_chunk_task(text: str, output: str, index: int, meta: dict, devices_per_w
                       "worker_host": here["host"], "worker_name": here["worker"]}
         store.write_chunk(output, index, simulate_chunk(exp, index), chunk_meta)
     worker = f"{here['host']}/{here['worker']}: {here['jax_device']} (cores {here['cores']})"
-    return {"index": index, "worker": worker, "seconds": time.perf_counter() - t0}
+    return {"index": index, "worker": worker, "seconds": time.perf_counter() - t0,
+            "started": started, "ended": time.time()}
 
 
 def check_scheduler(address: str, timeout_s: float = 10.0) -> None:
@@ -128,7 +160,8 @@ class DaskExecutor:
 
     After a run, ``workers`` holds one description per worker that computed a chunk, and
     ``task_seconds`` / ``wall_seconds`` the time spent inside tasks and the time from the first
-    submission to the last result (for the scheduling-overhead figure of the benchmark)."""
+    submission to the last result, ``tasks`` what each chunk's task returned, and
+    ``compile_seconds`` how long the shared compile kept the chunks waiting (for the benchmark)."""
 
     def __init__(self, scheduler: str | None = None, n_workers: int | None = None, devices_per_worker: int = 1):
         try:
@@ -139,6 +172,8 @@ class DaskExecutor:
         self.workers: list[str] = []
         self.task_seconds = 0.0
         self.wall_seconds = 0.0
+        self.compile_seconds = 0.0
+        self.tasks: list[dict] = []
 
     def _client(self):
         from dask.distributed import Client, LocalCluster
@@ -156,17 +191,41 @@ class DaskExecutor:
         client.run(_import_engine)  # workers import in parallel, before the clock of the first task
         return client, cluster, cores
 
+    def _compile(self, client, text, output: str, meta: dict, cores, cache: str, key: str) -> None:
+        """Every worker compiles its share of the chunks' programs, all at once, into ``cache``."""
+        workers = sorted(client.scheduler_info()["workers"].items(), key=lambda kv: str(kv[1].get("name")))
+        futures = [client.submit(compile_task, text, output, meta, self.devices_per_worker, cores, cache,
+                                 rank, len(workers), key=f"{key}-compile-{rank}", workers=[address],
+                                 allow_other_workers=True, pure=False)  # a lost worker's share runs elsewhere
+                   for rank, (address, _) in enumerate(workers)]
+        client.gather(futures)
+
     def __call__(self, exp, todo: list[int], meta: dict) -> Iterable[int]:
         from dask.distributed import as_completed
 
         client, cluster, cores = self._client()
+        key = f"vbmsweep-{exp.sha256[:12]}"
+        # a local cluster shares its compile (module docstring); a remote one compiles per worker,
+        # unless its workers share a JAX_COMPILATION_CACHE_DIR of their own
+        shared = cluster is not None and len(todo) > 1 and int(self.n_workers or 1) > 1
+        user_cache = os.environ.get("JAX_COMPILATION_CACHE_DIR")
+        cache = None
+        if shared:
+            try:
+                cache = user_cache or tempfile.mkdtemp(prefix="vbmsweep-xla-")
+            except OSError:  # no temporary space: every worker compiles for itself
+                shared = False
         seen: set[str] = set()
+        self.tasks = []
         try:
             t0 = time.perf_counter()
             text = client.scatter(exp.text, broadcast=True)  # the design travels once per worker
             output = str(Path(exp.output).resolve())
-            futures = [client.submit(run_chunk_task, text, output, i, meta, self.devices_per_worker, cores,
-                                     key=f"vbmsweep-{exp.sha256[:12]}-chunk-{i}", pure=False)
+            if shared:
+                self._compile(client, text, output, meta, cores, cache, key)
+                self.compile_seconds = time.perf_counter() - t0
+            futures = [client.submit(run_chunk_task, text, output, i, meta, self.devices_per_worker, cores, cache,
+                                     key=f"{key}-chunk-{i}", pure=False)
                        for i in todo]
             for fut in as_completed(futures):
                 try:
@@ -175,6 +234,7 @@ class DaskExecutor:
                     client.cancel(futures)  # the failure is re-raised once; the other chunks stop quietly
                     raise
                 self.task_seconds += done["seconds"]
+                self.tasks.append(done)
                 if done["worker"] not in seen:
                     seen.add(done["worker"])
                     self.workers = sorted(seen)
@@ -184,6 +244,8 @@ class DaskExecutor:
             client.close()
             if cluster is not None:
                 cluster.close()
+            if cache is not None and not user_cache:
+                shutil.rmtree(cache, ignore_errors=True)
 
 
 def dask_executor(scheduler: str | None = None, n_workers: int | None = None, devices_per_worker: int = 1):

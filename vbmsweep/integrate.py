@@ -322,11 +322,14 @@ def _batched(in_axes: RunParams, axis_size: int, cfg: SimConfig, mesh):
     return jax.jit(fn, compiler_options=opts)
 
 
-def simulate_batch(p: RunParams, cfg: SimConfig, n_runs: int | None = None, mesh=None):
+def simulate_batch(p: RunParams, cfg: SimConfig, n_runs: int | None = None, mesh=None,
+                   lowered: bool = False):
     """The batched engine: leaves with a leading axis N vary per run, the others (0-d, or the
     per-run rank) are shared by the whole batch and enter the loop as constants.  With a ``mesh``
     (see :func:`batch_sharding`) the batch is split over its devices with ``shard_map``, one local
-    batch per device.  One compilation per (shapes, which leaves vary, ``cfg``, mesh)."""
+    batch per device.  One compilation per (shapes, which leaves vary, ``cfg``, mesh).
+    ``lowered``: instead of simulating, return the list of programs the batch runs, lowered for
+    its shapes (see :func:`compile_share`)."""
     axes = RunParams(*(0 if jnp.ndim(x) > _RUN_RANK[i] else None for i, x in enumerate(p)))
     sizes = {int(jnp.shape(x)[0]) for x, a in zip(p, axes) if a == 0}
     if n_runs is None:
@@ -335,7 +338,40 @@ def simulate_batch(p: RunParams, cfg: SimConfig, n_runs: int | None = None, mesh
         n_runs = sizes.pop()
     if mesh is not None and not any(a == 0 for a in axes):
         mesh = None  # nothing to split
-    return _batched(axes, int(n_runs), cfg, mesh)(p)
+    program = _batched(axes, int(n_runs), cfg, mesh)
+    if lowered:
+        return [program.lower(abstract(p))]
+    return program(p)
+
+
+def abstract(tree):
+    """Shapes and dtypes (and, for arrays on several devices, shardings) of a pytree's arrays: the
+    arguments to lower a program for without computing its inputs."""
+    def one(x):
+        sharding = getattr(x, "sharding", None)
+        keep = sharding if sharding is not None and len(sharding.device_set) > 1 else None
+        return jax.ShapeDtypeStruct(jnp.shape(x), jnp.result_type(x), sharding=keep)
+    return jax.tree.map(one, tree)
+
+
+def compile_share(programs: list, rank: int = 0, count: int = 1) -> int:
+    """Compile this process's share of ``programs`` (lowered, :meth:`jax.stages.Lowered`), where
+    ``count`` processes share them by a longest-first greedy split of their size (so the cost of
+    one cluster-wide compile is spread evenly), each distinct program once.  With a compilation
+    cache configured, every process then loads all of them from it.  Returns how many it compiled."""
+    unique: dict[str, Any] = {}
+    for prog in programs:
+        unique.setdefault(prog.as_text(), prog)
+    order = sorted(unique.items(), key=lambda kv: (-len(kv[0]), kv[0]))
+    load, mine = [0] * int(count), []
+    for text, prog in order:
+        who = min(range(int(count)), key=lambda i: (load[i], i))
+        load[who] += len(text)
+        if who == rank:
+            mine.append(prog)
+    for prog in mine:
+        prog.compile()
+    return len(mine)
 
 
 def varying_leaves(p: RunParams) -> RunParams:
@@ -393,7 +429,8 @@ def simulate(p: RunParams, *, n_periods: int, substeps: int = 1, method: str = "
              terms: DisturbanceTerms | None = None, varying: RunParams | None = None,
              n_devices: int | None = None, observer: bool = False,
              sensor: tuple[bool, bool] | None = None, leap: bool = True,
-             lanes: int | None = None, pad_to: int | None = None) -> dict[str, np.ndarray]:
+             lanes: int | None = None, pad_to: int | None = None,
+             lowered: bool = False) -> dict[str, np.ndarray] | list:
     """Metrics of every run of a (numpy) batch, computed ``chunk_size`` runs at a time.
 
     Memory is bounded by the chunk whatever the horizon (no trajectory is kept).  Every chunk is
@@ -405,7 +442,9 @@ def simulate(p: RunParams, *, n_periods: int, substeps: int = 1, method: str = "
     others with the per-period engine; ``leap=False`` forces the per-period engine.  ``lanes``: lanes
     per device of the lane engine.  ``pad_to``: on the lane engine, a batch smaller than this is
     padded up to it (padding is never simulated there), so a sweep's short last chunk reuses the
-    program compiled for the others instead of compiling its own."""
+    program compiled for the others instead of compiling its own.  ``lowered``: simulate nothing
+    and return the programs the batch runs, lowered (those of the first chunk and of a shorter
+    last one: every other chunk runs the first one's), for :func:`compile_share`."""
     from . import leap as lp
 
     terms = DisturbanceTerms.of(p) if terms is None else terms
@@ -421,16 +460,27 @@ def simulate(p: RunParams, *, n_periods: int, substeps: int = 1, method: str = "
     if pad_to and leap and lp.applies(cfg):
         size = max(size, -(-min(int(pad_to), int(chunk_size)) // n_dev) * n_dev)
     parts: list[dict[str, np.ndarray]] = []
-    for start in range(0, n, size):
+    programs: list = []
+    starts = range(0, n, size)
+    if lowered:  # every chunk but a short last one runs the first one's programs
+        starts = sorted({0, starts[-1]})
+    for start in starts:
         idx, real, n_real = chunk_slots(start, min(n, start + size), size, n_dev)
         chunk = RunParams(*(np.asarray(x)[idx] for x in p))
         mesh = None if sharding is None else sharding.mesh
         dev = as_device_params(chunk, dtype, varying, sharding)
         if leap and lp.applies(cfg):
-            out = lp.simulate_batch(dev, cfg, size, mesh, lanes=lanes or lp.DEFAULT_LANES, n_real=n_real)
+            out = lp.simulate_batch(dev, cfg, size, mesh, lanes=lanes or lp.DEFAULT_LANES, n_real=n_real,
+                                    lowered=lowered)
         else:
-            out, _ = simulate_batch(dev, cfg, size, mesh)
+            out = simulate_batch(dev, cfg, size, mesh, lowered=lowered)
+            out = out if lowered else out[0]
+        if lowered:
+            programs += out
+            continue
         parts.append({k: np.asarray(out[k])[real] for k in mx.METRIC_NAMES})
+    if lowered:
+        return programs
     return {k: np.concatenate([q[k] for q in parts]) for k in mx.METRIC_NAMES}
 
 

@@ -472,13 +472,15 @@ def _programs(in_axes: RunParams, axis_size: int, cfg: ig.SimConfig, mesh, lanes
 
 def simulate_batch(p: RunParams, cfg: ig.SimConfig, n_runs: int, mesh=None, lanes: int = DEFAULT_LANES,
                    refill_every: int = DEFAULT_REFILL_EVERY, leap_on: bool = True, final_state: bool = False,
-                   periods_per_leap: int = PERIODS_PER_LEAP, n_real=None):
+                   periods_per_leap: int = PERIODS_PER_LEAP, n_real=None, lowered: bool = False):
     """The lane engine on a device batch (as :func:`vbmsweep.integrate.simulate_batch`): the
     metrics of every run.  Phases with fewer lanes serve the tail of long runs.  ``final_state``
     adds each run's state at its last sample (``final_z_m``, ``final_v_mps``, ``final_f_vbm_n``;
     for analyses such as benchmarks/leap_flips.py).  ``n_real``: per device, how many of its runs
     (a prefix of its share of the batch) are real; the others pad the chunk to the compiled shape,
-    are never simulated and come back as zeros (default: all are real)."""
+    are never simulated and come back as zeros (default: all are real).  ``lowered``: instead of
+    simulating, return the layout's programs lowered for their arguments' shapes, in the order
+    they run (see :func:`vbmsweep.integrate.compile_share`)."""
     axes = RunParams(*(0 if jnp.ndim(x) > ig._RUN_RANK[i] else None for i, x in enumerate(p)))
     if mesh is not None and not any(a == 0 for a in axes):
         mesh = None  # one device serves the batch: the per-device prefixes no longer apply
@@ -488,9 +490,25 @@ def simulate_batch(p: RunParams, cfg: ig.SimConfig, n_runs: int, mesh=None, lane
         np.asarray(n_real, np.int32).reshape(-1)
     tables, phases = _programs(axes, int(n_runs), cfg, mesh, int(lanes), int(refill_every), bool(leap_on),
                                bool(final_state), int(periods_per_leap))
+    if lowered:
+        return _lowered(tables, phases, ig.abstract(p), ig.abstract(jnp.asarray(n_real)))
     setup_all, tab_all, c0_all = tables(p)
     st = None
     for j, (first, adv) in enumerate(phases):
         st = first(p, setup_all, tab_all, c0_all, n_real) if j == 0 else first(st)
         st = adv(st, p, setup_all, tab_all, c0_all)
     return st.out
+
+
+def _lowered(tables, phases, p, n_real) -> list:
+    """The programs of :func:`simulate_batch`, lowered for abstract arguments (each one's input
+    shapes from the previous one's output: advancing keeps the state's shapes)."""
+    out = [tables.lower(p)]
+    tab = jax.eval_shape(tables, p)
+    st = None
+    for j, (first, adv) in enumerate(phases):
+        args = (p, *tab, n_real) if j == 0 else (st,)
+        out.append(first.lower(*args))
+        st = jax.eval_shape(first, *args)
+        out.append(adv.lower(st, p, *tab))
+    return out

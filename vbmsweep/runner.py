@@ -71,8 +71,9 @@ def chunk_rows(exp: Experiment, index: int) -> dict[str, np.ndarray]:
 
 
 def simulate_chunk(exp: Experiment, index: int, varying: RunParams | None = None,
-                   terms: DisturbanceTerms | None = None) -> dict[str, np.ndarray]:
-    """Input and metric columns of one chunk (pure function of the experiment and the index)."""
+                   terms: DisturbanceTerms | None = None, lowered: bool = False) -> dict[str, np.ndarray] | list:
+    """Input and metric columns of one chunk (pure function of the experiment and the index).
+    ``lowered``: simulate nothing and return the programs the chunk runs, lowered."""
     from .integrate import simulate
 
     rows = chunk_rows(exp, index)
@@ -90,7 +91,10 @@ def simulate_chunk(exp: Experiment, index: int, varying: RunParams | None = None
                    controller=_controller(exp), dtype=exp.dtype, chunk_size=exp.chunk_size,
                    terms=terms or _terms(exp), varying=varying or _varying_mask(exp),
                    observer=exp.use_observer, sensor=(noise, quant), leap=exp.leap,
-                   pad_to=exp.chunk_size if n_chunks(exp) > 1 else None)  # one program for every chunk
+                   pad_to=exp.chunk_size if n_chunks(exp) > 1 else None,  # one program for every chunk
+                   lowered=lowered)
+    if lowered:
+        return out
     cols: dict[str, np.ndarray] = {k: rows[k] for k in ("run_id", "point", "scenario", "replicate")}
     cols.update(params_to_columns(params))
     cols["substeps"] = np.full(n, exp.substeps, dtype=np.int32)
@@ -105,7 +109,6 @@ def simulate_table(rows, ts_factor: int = 1, controller=None, chunk_size: int = 
     float64): a DataFrame of the given inputs and every metric, on the table's index.  The
     controller follows ``controller_id`` unless given; ``observer``: it sees the disturbance
     observer's estimates (the depth sensor's noise and quantisation follow the table)."""
-    import pandas as pd
 
     from .integrate import simulate
     from .params import PARAMETERS
@@ -153,6 +156,18 @@ def prepare_output(exp: Experiment, force: bool = False) -> Path:
             print(f"vbmsweep: {out}: manifest missing or damaged; rebuilt from the chunks' metadata", file=sys.stderr)
     store.remove_stale_temporaries(out)
     return out
+
+
+def compile_chunks(exp: Experiment, rank: int = 0, count: int = 1) -> int:
+    """Compile share ``rank`` of ``count`` of the programs the experiment's chunks run (the first
+    chunk's, and a shorter last one's), for processes that share a compilation cache
+    (:func:`vbmsweep.integrate.compile_share`).  Returns how many programs this share compiled."""
+    from .integrate import compile_share
+
+    last = n_chunks(exp) - 1
+    programs = [prog for i in sorted({0, last if len(exp) % exp.chunk_size else 0})
+                for prog in simulate_chunk(exp, i, lowered=True)]
+    return compile_share(programs, rank, count)
 
 
 def pending_chunks(exp: Experiment) -> list[int]:
