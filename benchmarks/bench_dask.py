@@ -106,6 +106,8 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=2, help="measurements of each (runner, engine); the best is kept")
     ap.add_argument("--out", default=str(HERE / "DASK.md"))
     args = ap.parse_args()
+    if os.environ.pop("JAX_COMPILATION_CACHE_DIR", None):  # else every repeat after the first is warm
+        print("JAX_COMPILATION_CACHE_DIR is ignored here: each measurement compiles", file=sys.stderr)
     from bench_engine import machine
 
     text = experiment_text(args.runs, args.chunk_size)

@@ -195,7 +195,7 @@ def test_rerun_skips_finished_chunks(tmp_path):
 
 KILL = """
 name = "kill"
-horizon_s = 600.0
+horizon_s = 1800.0
 ts_s = 0.1
 chunk_size = 16
 [design.axes]
@@ -212,7 +212,7 @@ def test_sigkill_then_resume_gives_the_uninterrupted_rows(tmp_path):
     proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 120
     while time.time() < deadline and len(store.chunk_files(out)) < 3:
-        time.sleep(0.05)
+        time.sleep(0.002)  # a chunk takes tens of milliseconds: poll well inside one
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
     n_before = len(store.chunk_files(out))
@@ -366,13 +366,24 @@ def test_compile_share_compiles_every_distinct_program_once_across_the_shares():
     assert Lowered.compiled == ["a" * 90, "b" * 40]  # 130 characters; the other share c, e, d: 105
 
 
-@pytest.mark.parametrize("leap", [True, False])
-def test_programs_lowered_for_a_shared_compile_are_the_ones_the_chunks_run(tmp_path, leap):
+HORIZONS = """
+name = "horizons"
+ts_s = 0.1
+chunk_size = 1
+[design.axes]
+horizon_s = [30.0, 60.0, 90.0]
+"""  # one per-period program per chunk: the middle one is neither the first nor the last chunk's
+
+
+@pytest.mark.parametrize("leap, text", [(True, SMALL), (False, SMALL), (False, HORIZONS)],
+                         ids=["leap", "per-period", "per-period-horizon-axis"])
+def test_programs_lowered_for_a_shared_compile_are_the_ones_the_chunks_run(tmp_path, leap, text):
     """A chunk run after compile_chunks adds nothing to the compilation cache: the programs lowered
     from abstract shapes have the same cache keys as those a real run compiles (else every Dask
-    worker would compile them again).  In a fresh process, on one device, as a worker."""
+    worker would compile them again).  In a fresh process, on one device, as a worker.  On two
+    devices the lowering is refused (abstract shapes lack the sharded intermediates' shardings)."""
     exp_file = tmp_path / "e.toml"
-    exp_file.write_text(("" if leap else "leap = false\n") + SMALL)
+    exp_file.write_text(("" if leap else "leap = false\n") + text)
     code = f"""
 import sys
 from pathlib import Path
@@ -395,6 +406,10 @@ print(n, len(before))
     proc = subprocess.run([sys.executable, "-c", code, str(tmp_path / "cache"), str(exp_file), str(tmp_path / "o")],
                           capture_output=True, text=True, cwd=REPO)
     assert proc.returncode == 0, proc.stderr[-3000:]
+    two = code.replace("use_cpu_devices(1)", "use_cpu_devices(2)")
+    proc = subprocess.run([sys.executable, "-c", two, str(tmp_path / "cache2"), str(exp_file), str(tmp_path / "o2")],
+                          capture_output=True, text=True, cwd=REPO)
+    assert proc.returncode != 0 and "lowers the programs of one device" in proc.stderr
 
 
 def test_worker_cores_are_disjoint_shares_of_the_machine():

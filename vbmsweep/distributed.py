@@ -194,11 +194,18 @@ class DaskExecutor:
     def _compile(self, client, text, output: str, meta: dict, cores, cache: str, key: str) -> None:
         """Every worker compiles its share of the chunks' programs, all at once, into ``cache``."""
         workers = sorted(client.scheduler_info()["workers"].items(), key=lambda kv: str(kv[1].get("name")))
+        from dask.distributed import as_completed
+
         futures = [client.submit(compile_task, text, output, meta, self.devices_per_worker, cores, cache,
                                  rank, len(workers), key=f"{key}-compile-{rank}", workers=[address],
                                  allow_other_workers=True, pure=False)  # a lost worker's share runs elsewhere
                    for rank, (address, _) in enumerate(workers)]
-        client.gather(futures)
+        try:
+            for fut in as_completed(futures):
+                fut.result()
+        except BaseException:
+            client.cancel(futures)  # as for the chunks: one error (or Ctrl-C), the rest stop quietly
+            raise
 
     def __call__(self, exp, todo: list[int], meta: dict) -> Iterable[int]:
         from dask.distributed import as_completed
@@ -207,7 +214,8 @@ class DaskExecutor:
         key = f"vbmsweep-{exp.sha256[:12]}"
         # a local cluster shares its compile (module docstring); a remote one compiles per worker,
         # unless its workers share a JAX_COMPILATION_CACHE_DIR of their own
-        shared = cluster is not None and len(todo) > 1 and int(self.n_workers or 1) > 1
+        shared = (cluster is not None and len(todo) > 1 and int(self.n_workers or 1) > 1
+                  and self.devices_per_worker == 1)  # the lowering is for one device
         user_cache = os.environ.get("JAX_COMPILATION_CACHE_DIR")
         cache = None
         if shared:
@@ -241,11 +249,13 @@ class DaskExecutor:
                 yield done["index"]
             self.wall_seconds = time.perf_counter() - t0
         finally:
-            client.close()
-            if cluster is not None:
-                cluster.close()
-            if cache is not None and not user_cache:
-                shutil.rmtree(cache, ignore_errors=True)
+            try:
+                client.close()  # waits for busy workers: a second Ctrl-C may land here
+                if cluster is not None:
+                    cluster.close()
+            finally:
+                if cache is not None and not user_cache:
+                    shutil.rmtree(cache, ignore_errors=True)
 
 
 def dask_executor(scheduler: str | None = None, n_workers: int | None = None, devices_per_worker: int = 1):

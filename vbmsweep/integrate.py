@@ -345,13 +345,9 @@ def simulate_batch(p: RunParams, cfg: SimConfig, n_runs: int | None = None, mesh
 
 
 def abstract(tree):
-    """Shapes and dtypes (and, for arrays on several devices, shardings) of a pytree's arrays: the
-    arguments to lower a program for without computing its inputs."""
-    def one(x):
-        sharding = getattr(x, "sharding", None)
-        keep = sharding if sharding is not None and len(sharding.device_set) > 1 else None
-        return jax.ShapeDtypeStruct(jnp.shape(x), jnp.result_type(x), sharding=keep)
-    return jax.tree.map(one, tree)
+    """Shapes and dtypes of a pytree's arrays (on one device): the arguments to lower a program
+    for without computing its inputs."""
+    return jax.tree.map(lambda x: jax.ShapeDtypeStruct(jnp.shape(x), jnp.result_type(x)), tree)
 
 
 def compile_share(programs: list, rank: int = 0, count: int = 1) -> int:
@@ -444,7 +440,7 @@ def simulate(p: RunParams, *, n_periods: int, substeps: int = 1, method: str = "
     padded up to it (padding is never simulated there), so a sweep's short last chunk reuses the
     program compiled for the others instead of compiling its own.  ``lowered``: simulate nothing
     and return the programs the batch runs, lowered (those of the first chunk and of a shorter
-    last one: every other chunk runs the first one's), for :func:`compile_share`."""
+    last one: every other chunk runs the first one's), for :func:`compile_share`; one device only."""
     from . import leap as lp
 
     terms = DisturbanceTerms.of(p) if terms is None else terms
@@ -459,6 +455,10 @@ def simulate(p: RunParams, *, n_periods: int, substeps: int = 1, method: str = "
                     controller=controller, terms=terms, observer=bool(observer), noise=noise, quant=quant)
     if pad_to and leap and lp.applies(cfg):
         size = max(size, -(-min(int(pad_to), int(chunk_size)) // n_dev) * n_dev)
+    if lowered and n_dev > 1:
+        raise ValueError("simulate(lowered=True) lowers the programs of one device: run it with one "
+                         "JAX device or n_devices=1 (abstract shapes do not carry a sharded "
+                         "program's intermediate shardings)")
     parts: list[dict[str, np.ndarray]] = []
     programs: list = []
     starts = range(0, n, size)

@@ -70,6 +70,19 @@ def chunk_rows(exp: Experiment, index: int) -> dict[str, np.ndarray]:
     return exp.design.rows(start, min(len(exp), start + exp.chunk_size))
 
 
+def _n_periods(horizon_s, ts_s) -> int:
+    """Control periods a chunk's program runs: its longest run's (a static size of the program)."""
+    return max(1, int(np.max(np.round(np.asarray(horizon_s, float) / np.asarray(ts_s, float)))))
+
+
+def chunk_layout(exp: Experiment, index: int) -> tuple[int, int]:
+    """(runs, control periods) of chunk ``index``: with the experiment, what decides the programs
+    the chunk compiles."""
+    rows = chunk_rows(exp, index)
+    base = exp.design.base
+    return len(rows["run_id"]), _n_periods(rows.get("horizon_s", base["horizon_s"]), rows.get("ts_s", base["ts_s"]))
+
+
 def simulate_chunk(exp: Experiment, index: int, varying: RunParams | None = None,
                    terms: DisturbanceTerms | None = None, lowered: bool = False) -> dict[str, np.ndarray] | list:
     """Input and metric columns of one chunk (pure function of the experiment and the index).
@@ -86,8 +99,7 @@ def simulate_chunk(exp: Experiment, index: int, varying: RunParams | None = None
         base_seed = np.asarray(values["noise_seed"], dtype=np.uint64)
         values["noise_seed"] = ((run_key(exp.seed, rows["run_id"], "noise") + base_seed) % np.uint64(1 << 24)).astype(float)
     params, _ = make_params({k: np.broadcast_to(np.asarray(v, float), (n,)) for k, v in values.items()})
-    steps = int(np.max(np.round(np.asarray(params.horizon_s) / np.asarray(params.ts_s))))
-    out = simulate(params, n_periods=max(1, steps), substeps=exp.substeps, method=exp.method,
+    out = simulate(params, n_periods=_n_periods(params.horizon_s, params.ts_s), substeps=exp.substeps, method=exp.method,
                    controller=_controller(exp), dtype=exp.dtype, chunk_size=exp.chunk_size,
                    terms=terms or _terms(exp), varying=varying or _varying_mask(exp),
                    observer=exp.use_observer, sensor=(noise, quant), leap=exp.leap,
@@ -159,14 +171,15 @@ def prepare_output(exp: Experiment, force: bool = False) -> Path:
 
 
 def compile_chunks(exp: Experiment, rank: int = 0, count: int = 1) -> int:
-    """Compile share ``rank`` of ``count`` of the programs the experiment's chunks run (the first
-    chunk's, and a shorter last one's), for processes that share a compilation cache
+    """Compile share ``rank`` of ``count`` of the programs the experiment's chunks run (those of one
+    chunk per distinct :func:`chunk_layout`), for processes that share a compilation cache
     (:func:`vbmsweep.integrate.compile_share`).  Returns how many programs this share compiled."""
     from .integrate import compile_share
 
-    last = n_chunks(exp) - 1
-    programs = [prog for i in sorted({0, last if len(exp) % exp.chunk_size else 0})
-                for prog in simulate_chunk(exp, i, lowered=True)]
+    layouts: dict[tuple[int, int], int] = {}
+    for i in range(n_chunks(exp)):
+        layouts.setdefault(chunk_layout(exp, i), i)
+    programs = [prog for i in layouts.values() for prog in simulate_chunk(exp, i, lowered=True)]
     return compile_share(programs, rank, count)
 
 
