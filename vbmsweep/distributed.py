@@ -154,6 +154,19 @@ def check_scheduler(address: str, timeout_s: float = 10.0) -> None:
         raise OSError(str(exc).splitlines()[0] if str(exc) else type(exc).__name__) from None
 
 
+def _results(client, futures) -> Iterable:
+    """Each future's result as it completes.  On a failure (or Ctrl-C) the other futures are
+    cancelled, so the error is re-raised once and the rest stop quietly."""
+    from dask.distributed import as_completed
+
+    try:
+        for fut in as_completed(futures):
+            yield fut.result()
+    except BaseException:
+        client.cancel(futures)
+        raise
+
+
 class DaskExecutor:
     """An executor for :func:`vbmsweep.runner.run_experiment` that runs chunks as Dask tasks, on
     the cluster at ``scheduler`` or on a local cluster of ``n_workers`` pinned processes.
@@ -194,22 +207,14 @@ class DaskExecutor:
     def _compile(self, client, text, output: str, meta: dict, cores, cache: str, key: str) -> None:
         """Every worker compiles its share of the chunks' programs, all at once, into ``cache``."""
         workers = sorted(client.scheduler_info()["workers"].items(), key=lambda kv: str(kv[1].get("name")))
-        from dask.distributed import as_completed
-
         futures = [client.submit(compile_task, text, output, meta, self.devices_per_worker, cores, cache,
                                  rank, len(workers), key=f"{key}-compile-{rank}", workers=[address],
                                  allow_other_workers=True, pure=False)  # a lost worker's share runs elsewhere
                    for rank, (address, _) in enumerate(workers)]
-        try:
-            for fut in as_completed(futures):
-                fut.result()
-        except BaseException:
-            client.cancel(futures)  # as for the chunks: one error (or Ctrl-C), the rest stop quietly
-            raise
+        for _ in _results(client, futures):
+            pass
 
     def __call__(self, exp, todo: list[int], meta: dict) -> Iterable[int]:
-        from dask.distributed import as_completed
-
         client, cluster, cores = self._client()
         key = f"vbmsweep-{exp.sha256[:12]}"
         # a local cluster shares its compile (module docstring); a remote one compiles per worker,
@@ -223,8 +228,7 @@ class DaskExecutor:
                 cache = user_cache or tempfile.mkdtemp(prefix="vbmsweep-xla-")
             except OSError:  # no temporary space: every worker compiles for itself
                 shared = False
-        seen: set[str] = set()
-        self.tasks = []
+        self.workers, self.tasks = [], []
         try:
             t0 = time.perf_counter()
             text = client.scatter(exp.text, broadcast=True)  # the design travels once per worker
@@ -235,17 +239,11 @@ class DaskExecutor:
             futures = [client.submit(run_chunk_task, text, output, i, meta, self.devices_per_worker, cores, cache,
                                      key=f"{key}-chunk-{i}", pure=False)
                        for i in todo]
-            for fut in as_completed(futures):
-                try:
-                    done = fut.result()
-                except BaseException:
-                    client.cancel(futures)  # the failure is re-raised once; the other chunks stop quietly
-                    raise
+            for done in _results(client, futures):
                 self.task_seconds += done["seconds"]
                 self.tasks.append(done)
-                if done["worker"] not in seen:
-                    seen.add(done["worker"])
-                    self.workers = sorted(seen)
+                if done["worker"] not in self.workers:
+                    self.workers = sorted([*self.workers, done["worker"]])
                 yield done["index"]
             self.wall_seconds = time.perf_counter() - t0
         finally:
