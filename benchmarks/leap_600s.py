@@ -3,13 +3,16 @@
 
     python benchmarks/leap_600s.py [--runs 20000] [--seed 1] [--out benchmarks/LEAP_600S.md]
 
-Three simulations of the same random runs (tests/test_leap.py::random_runs, 600 s): the
-per-period engine (A), the leap (B), and the per-period engine again with E0 moved by one unit in
-the last place of Z_ref (C).  For each metric it reports the largest relative difference
-|x - y| / max(1, |x|) and how many runs exceed 1e-9, for B against A and for C against A, and how
+Four simulations of the same random runs (tests/test_leap.py::random_runs, 600 s): the
+per-period engine (A), the leap (B), the per-period engine with every entry of both modes' step
+matrices Phi (MODEL.md's exact discretisation, model.exact_step_matrices) multiplied by 1 + 2^-52,
+i.e. moved by at most one unit in the last place (D), and the per-period engine with E0 moved by
+one unit in the last place of Z_ref (C).  For each metric it reports the largest relative
+difference |x - y| / max(1, |x|) and how many runs exceed 1e-9, for B, D and C against A, and how
 many runs differ in a count (switch_count, brake_releases, on_time_s, volt_seconds, diverged).
-C says how far a difference of one rounding in the input alone moves the answer over 600 s;
-the leap rounds differently at every leap, not only once at the start.
+D is what any other float64 evaluation of the same Phi (another expm, another order of its
+operations) would do to the per-period engine's own answer: the reference the leap is compared
+with is itself uncertain by that much.  C says how far one rounding of the input alone moves it.
 """
 
 from __future__ import annotations
@@ -48,7 +51,7 @@ def main() -> None:
     ap.add_argument("--out", default=str(HERE / "LEAP_600S.md"))
     args = ap.parse_args()
 
-    from test_leap import COUNTS, random_runs
+    from test_leap import COUNTS, phi_one_ulp_up, random_runs
     from vbmsweep import integrate
     from vbmsweep import metrics as mx
 
@@ -58,23 +61,40 @@ def main() -> None:
     a = integrate.simulate(p, n_periods=steps, leap=False)
     b = integrate.simulate(p, n_periods=steps, leap=True)
     c = integrate.simulate(one_ulp, n_periods=steps, leap=False)
-    leap_counts, ulp_counts = count_differs(a, b, COUNTS), count_differs(a, c, COUNTS)
-    lines = ["# Leap against per-period over 600 s, next to one rounding of the input", "",
+    with phi_one_ulp_up():
+        d = integrate.simulate(p, n_periods=steps, leap=False)
+    leap_counts, ulp_counts, phi_counts = (count_differs(a, x, COUNTS) for x in (b, c, d))
+    lines = ["# Leap against per-period over 600 s, next to one rounding of Phi and of the input", "",
              f"Measured {time.strftime('%Y-%m-%d')} with `python benchmarks/leap_600s.py --runs {args.runs} "
              f"--seed {args.seed}` ({time.perf_counter() - t0:.0f} s).", "",
-             f"{args.runs} random 600 s runs (tests/test_leap.py::random_runs). Runs differing in a count "
-             f"({', '.join(COUNTS)}): leap against per-period **{int(leap_counts.sum())}**; per-period with E0 "
-             f"moved by one ulp of Z_ref against per-period **{int(ulp_counts.sum())}**.", "",
-             "Relative difference |x - y| / max(1, |x|), worst run and runs above 1e-9 (the one-ulp column "
-             "over the runs whose counts did not change):", "",
-             "| metric | leap: worst | leap: runs > 1e-9 | one ulp of E0: worst | one ulp: runs > 1e-9 |",
-             "|---|---:|---:|---:|---:|"]
-    same = ~ulp_counts
+             f"{args.runs} random 600 s runs (tests/test_leap.py::random_runs), each simulated four times: the "
+             "per-period engine (A); the leap (B); the per-period engine with every entry of both modes' step "
+             "matrices Phi multiplied by 1 + 2^-52, i.e. moved by at most one unit in the last place, as "
+             "another float64 evaluation of the same exponential would (D); the per-period engine with E0 "
+             "moved by one ulp of Z_ref (C).", "",
+             f"Runs differing from A in a count ({', '.join(COUNTS)}): leap **{int(leap_counts.sum())}**; "
+             f"Phi one ulp up **{int(phi_counts.sum())}**; E0 one ulp **{int(ulp_counts.sum())}**.", "",
+             "Relative difference from A, |x - y| / max(1, |x|): worst run and runs above 1e-9 (the D and C "
+             "columns over the runs whose counts did not change):", "",
+             "| metric | leap: worst | leap: runs > 1e-9 | Phi one ulp: worst | Phi one ulp: runs > 1e-9 "
+             "| E0 one ulp: worst | E0 one ulp: runs > 1e-9 |",
+             "|---|---:|---:|---:|---:|---:|---:|"]
     for k in mx.METRIC_NAMES:
         if k in COUNTS:
             continue
-        dl, dc = relative(a[k], b[k]), relative(a[k], c[k])[same]
-        lines.append(f"| {k} | {dl.max():.2g} | {int((dl > 1e-9).sum())} | {dc.max():.2g} | {int((dc > 1e-9).sum())} |")
+        dl, dd, dc = relative(a[k], b[k]), relative(a[k], d[k])[~phi_counts], relative(a[k], c[k])[~ulp_counts]
+        lines.append(f"| {k} | {dl.max():.2g} | {int((dl > 1e-9).sum())} | {dd.max():.2g} | {int((dd > 1e-9).sum())} "
+                     f"| {dc.max():.2g} | {int((dc > 1e-9).sum())} |")
+    # run by run, where the leap is off by more than 1e-9: how far does one ulp of Phi move A there?
+    k = "final_error_m"
+    dl, dd = relative(a[k], b[k]), relative(a[k], d[k])
+    off = (dl > 1e-9) & ~phi_counts
+    if off.any():
+        ratio = dl[off] / np.maximum(dd[off], 1e-300)
+        lines += ["", f"On the {int(off.sum())} runs where the leap's {k} is off by more than 1e-9 (and D changed "
+                  f"no count): leap's difference / D's difference, median {np.median(ratio):.2g}, "
+                  f"10th-90th percentile {np.percentile(ratio, 10):.2g}-{np.percentile(ratio, 90):.2g}; "
+                  f"D's difference itself: median {np.median(dd[off]):.2g}, worst {dd[off].max():.2g}."]
     Path(args.out).write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 

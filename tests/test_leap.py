@@ -8,6 +8,9 @@ test_cycle.py and run through the leap by default.
 
 from __future__ import annotations
 
+import contextlib
+
+import jax
 import numpy as np
 import pytest
 
@@ -21,8 +24,9 @@ TOL = 1e-7
 """Continuous metrics agree to TOL x max(1, |value|).  The two engines round differently and the
 sampled closed loop amplifies rounding (the brake mode has an unstable real root for psi > 0).
 Measured on 20 000 of these runs (seed 1): over 300 s the worst is 1.3e-9 (3 runs above 1e-9); over
-600 s final_error_m reaches 2.3e-7 (1 076 runs above 1e-9; benchmarks/leap_600s.py, where one ulp
-of E0 alone changes a count of the per-period engine in 305 of the 20 000 runs).  TOL leaves room for another CPU's
+600 s final_error_m reaches 2.3e-7 (1 076 runs above 1e-9), which is closer than the per-period
+engine is to itself when its step matrices move by one ulp (benchmarks/leap_600s.py: that changes a
+count in 181 runs and final_error_m by more than 1e-9 in 3 726).  TOL leaves room for another CPU's
 rounding; counts and event instants agree exactly."""
 
 
@@ -55,6 +59,38 @@ def random_runs(n: int, seed: int, horizon_s: float = 600.0):
     return p, int(np.max(np.round(horizon_s / ts)))
 
 
+@contextlib.contextmanager
+def phi_one_ulp_up():
+    """Inside the block the per-period engine steps with every entry of both modes' Phi (model.
+    exact_step_matrices) multiplied by 1 + 2^-52, i.e. moved by at most one unit in the last place,
+    as another float64 evaluation of the same matrix exponential might round it (Gamma unchanged).
+    Its programs are compiled afresh on entry and on exit."""
+    exact = integrate.exact_step_matrices
+
+    def rounded(p, released, dt_s):
+        phi, gamma = exact(p, released, dt_s)
+        return phi * (1.0 + 2.0 ** -52), gamma
+
+    def fresh():
+        integrate._batched.cache_clear()
+        jax.clear_caches()
+
+    fresh()
+    integrate.exact_step_matrices = rounded
+    try:
+        yield
+    finally:
+        integrate.exact_step_matrices = exact
+        fresh()
+
+
+def relative(x, y) -> np.ndarray:
+    """Per run: the largest |x - y| / max(1, |x|) over a metric's entries (NaN pairs count 0)."""
+    x, y = np.asarray(x, float), np.asarray(y, float)
+    d = np.where(np.isnan(x) | np.isnan(y), 0.0, np.abs(x - y) / np.maximum(1.0, np.abs(x)))
+    return d.reshape(len(d), -1).max(axis=1)
+
+
 def compare(a: dict, b: dict, tol: float = TOL) -> dict[str, float]:
     """Assert that the counts and events agree exactly and the continuous metrics to ``tol``;
     return the worst relative difference of each metric."""
@@ -81,6 +117,32 @@ def test_random_runs_agree():
     b = integrate.simulate(p, n_periods=steps, leap=True)
     assert 0.01 < np.mean(a["diverged"]) < 0.9  # the sample holds diverging and bounded runs
     compare(a, b)
+
+
+@pytest.mark.slow
+def test_over_600_s_the_leap_is_closer_than_one_rounding_of_phi():
+    """Over 600 s the leap and the per-period engine differ by more than 1e-9 in a few runs
+    (issue 12 asks for 1e-9).  There the per-period engine is no reference to 1e-9 itself: one
+    rounding of its step matrices moves it further, and changes counts where the leap changes none
+    (benchmarks/leap_600s.py on 20 000 runs: the leap's difference is a median 0.37 of that one)."""
+    p, steps = random_runs(1500, seed=5, horizon_s=600.0)
+    a = integrate.simulate(p, n_periods=steps, leap=False)
+    b = integrate.simulate(p, n_periods=steps, leap=True)
+    with phi_one_ulp_up():
+        d = integrate.simulate(p, n_periods=steps, leap=False)
+    for k in COUNTS:
+        np.testing.assert_array_equal(np.asarray(a[k], float), np.asarray(b[k], float), err_msg=k)
+    assert any(not np.array_equal(np.asarray(a[k], float), np.asarray(d[k], float)) for k in COUNTS)
+    same = np.ones(len(p.K2), bool)
+    for k in COUNTS:
+        same &= np.asarray(a[k], float) == np.asarray(d[k], float)
+    dl, dd = relative(a["final_error_m"], b["final_error_m"]), relative(a["final_error_m"], d["final_error_m"])
+    off = (dl > 1e-9) & same
+    assert off.sum() >= 20, off.sum()  # the sample holds runs the 1e-9 target misses
+    assert np.median(dl[off] / dd[off]) < 1.0
+    for k in mx.METRIC_NAMES:
+        if k not in COUNTS:
+            assert relative(a[k], b[k]).max() <= relative(a[k], d[k])[same].max() + 1e-12, k
 
 
 def test_rows_do_not_depend_on_lanes_chunks_or_order():
