@@ -137,7 +137,8 @@ def _step_count(t, p: RunParams, cfg):
 
 
 class _Span(NamedTuple):
-    """A leap in progress: the pair (x_{s-1}, x_s) in e-coordinates and the folded metrics."""
+    """A leap in progress: the pair (x_{s-1}, x_s) in e-coordinates and the folded sum of E^2 (the
+    extremes are folded once, from the leap's end samples: Z is monotone over the whole leap)."""
 
     k: Any
     e_prev: Any
@@ -146,10 +147,6 @@ class _Span(NamedTuple):
     v: Any
     cur_ok: Any  # x_s keeps U = 0 and is inside the envelope
     sum_e2: Any
-    max_abs_e: Any
-    cycle_max_abs_e: Any
-    exc_peak: Any
-    z_deepest: Any
 
 
 def leap(c: ig._Carry, k, p: RunParams, tab: LeapTables, cfg: ig.SimConfig):
@@ -172,7 +169,7 @@ def leap(c: ig._Carry, k, p: RunParams, tab: LeapTables, cfg: ig.SimConfig):
                 & (f_dist_n(t_cur, p, cfg.terms) == fd))
     cur_ok = _holds_brake(c.x, t_cur, fd, p) & ~ig.diverged_at(c.x.z_m, p)
     sp = _Span(k, p.z_ref_m - c.x_prev.z_m, c.x_prev.v_mps, p.z_ref_m - c.x.z_m, c.x.v_mps, start_ok & cur_ok,
-               c.m.sum_e2, c.m.max_abs_e, c.m.cycle_max_abs_e, cy.exc_peak, cy.z_deepest)
+               c.m.sum_e2)
 
     def advance(phi, e, v):
         return (phi[0, 0] * e + phi[0, 1] * v + phi[0, 2] * n0,
@@ -205,17 +202,7 @@ def leap(c: ig._Carry, k, p: RunParams, tab: LeapTables, cfg: ig.SimConfig):
         e, v = sp.e, sp.v
         e2 = q[0, 0] * e * e + q[1, 1] * v * v + q[2, 2] * n0 * n0 + 2.0 * (
             q[0, 1] * e * v + q[0, 2] * e * n0 + q[1, 2] * v * n0)
-        ends = jnp.maximum(jnp.abs(e), jnp.abs(e_np))
-        outside = cy.exc_sign != 0
-        peak = jnp.where(outside & (jnp.abs(sp.e_prev) > jnp.abs(sp.exc_peak)), sp.e_prev, sp.exc_peak)
-        peak = jnp.where(outside & (jnp.abs(e_np) > jnp.abs(peak)), e_np, peak)
-        taken = _Span(
-            k_end, e_np, v_np, e_nc, v_nc, sp.cur_ok,
-            sp.sum_e2 + e2, jnp.maximum(sp.max_abs_e, ends),
-            jnp.where(ig.in_cycle_window(t_s, horizon), jnp.maximum(sp.cycle_max_abs_e, ends), sp.cycle_max_abs_e),
-            peak, jnp.maximum(sp.z_deepest, p.z_ref_m - jnp.minimum(e, e_np)),
-        )
-        return ok, taken
+        return ok, _Span(k_end, e_np, v_np, e_nc, v_nc, sp.cur_ok, sp.sum_e2 + e2)
 
     def accept(ok, taken: _Span, sp: _Span) -> _Span:
         return jax.tree.map(lambda a, b: jnp.where(ok, a, b), taken, sp)
@@ -232,11 +219,23 @@ def leap(c: ig._Carry, k, p: RunParams, tab: LeapTables, cfg: ig.SimConfig):
     sp = accept(*lax.fori_loop(0, J_LEVELS + 1, level, (jnp.zeros_like(sp.cur_ok), sp, sp)))
 
     moved = sp.k != k
+    # Z is monotone from x_{s-1} to the last sample: the skipped samples' extremes are at its ends
+    # (E at x_s..x_{s+L-1} for max |E|, the cycle-window max and the deepest Z; x_{s-1}..x_{s+L-1}
+    # for the excursion's peak, as a sample event)
+    e_first, e_last = p.z_ref_m - c.x.z_m, sp.e_prev
+    ends = jnp.maximum(jnp.abs(e_first), jnp.abs(e_last))
+    outside = cy.exc_sign != 0
+    e_before = p.z_ref_m - c.x_prev.z_m
+    peak = jnp.where(outside & (jnp.abs(e_before) > jnp.abs(cy.exc_peak)), e_before, cy.exc_peak)
+    peak = jnp.where(outside & (jnp.abs(e_last) > jnp.abs(peak)), e_last, peak)
     x_prev = PlantState(p.z_ref_m - sp.e_prev, sp.v_prev, c.x_prev.f_vbm_n)
     x = PlantState(p.z_ref_m - sp.e, sp.v, c.x.f_vbm_n)
     t_new_prev = (sp.k - 1).astype(dtype) * p.ts_s
-    m = c.m._replace(sum_e2=sp.sum_e2, max_abs_e=sp.max_abs_e, cycle_max_abs_e=sp.cycle_max_abs_e,
-                     cy=cy._replace(exc_peak=sp.exc_peak, z_deepest=sp.z_deepest))
+    m = c.m._replace(sum_e2=sp.sum_e2, max_abs_e=jnp.maximum(c.m.max_abs_e, ends),
+                     cycle_max_abs_e=jnp.where(ig.in_cycle_window(t_cur, horizon),
+                                               jnp.maximum(c.m.cycle_max_abs_e, ends), c.m.cycle_max_abs_e),
+                     cy=cy._replace(exc_peak=peak, z_deepest=jnp.maximum(cy.z_deepest,
+                                                                         p.z_ref_m - jnp.minimum(e_first, e_last))))
     leaped = c._replace(x=x, x_prev=x_prev, f_net_prev=net_force_n(x_prev, f_dist_n(t_new_prev, p, cfg.terms), p),
                         m=m)
     return _select(moved, leaped, c), sp.k
