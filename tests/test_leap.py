@@ -11,12 +11,13 @@ from __future__ import annotations
 import contextlib
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from vbmsweep import integrate, leap
 from vbmsweep import metrics as mx
-from vbmsweep.params import N_STEPS_MAX, make_params
+from vbmsweep.params import N_STEPS_MAX, RunParams, make_params
 
 COUNTS = ("diverged", "switch_count", "brake_releases", "on_time_s", "volt_seconds")
 EVENTS = ("diverged_at_s", "alpha_errors_m", "peak_errors_m", "exit_f_net_n", "alpha_e_m", "alpha_f_net_n")
@@ -209,6 +210,46 @@ def test_where_the_leap_does_not_apply_the_per_period_engine_runs():
     b = integrate.simulate(p, n_periods=1200, leap=True)
     for k in mx.METRIC_NAMES:
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+
+
+@pytest.mark.parametrize("dtype", ["float64", "float32"])
+def test_a_leaps_last_sample_is_where_a_scan_of_the_engines_own_tests_puts_it(dtype):
+    """leap._last_sample (the cycle window's first sample and the load-step samples, located from an
+    estimate) against a scan over every sample with the tests the per-period engine applies: the
+    last x_{s+L} such that in_cycle_window and the active load steps are those at x_k and t_{k-1}."""
+    from vbmsweep.disturbances import DisturbanceTerms
+
+    rng = np.random.default_rng(4)
+    n = 400
+    ts = np.exp(rng.uniform(np.log(0.01), np.log(2.0), n))
+    horizon = rng.uniform(1.0, 400.0, n)
+    steps_t = rng.uniform(-5.0, 420.0, (n, N_STEPS_MAX))
+    steps_t[:40, 0] = np.round(horizon[:40] * 0.3 / ts[:40]) * ts[:40]  # exactly on a sample
+    steps_n = np.where(rng.random((n, N_STEPS_MAX)) < 0.7, 0.1, 0.0)
+    p, _ = make_params(dict(ts_s=ts, horizon_s=horizon, u_switch_v=np.full(n, 5.0)))
+    p = p._replace(step_times_s=steps_t, step_n=steps_n)
+    dev = integrate.as_device_params(p, dtype, RunParams(*(True for _ in p)))
+    cfg = integrate.SimConfig(n_periods=1, terms=DisturbanceTerms(steps=True))
+    n_run = np.asarray(integrate._n_run(dev)[0])
+    k = np.array([rng.integers(1, max(2, m + 1)) for m in n_run], np.int32)
+    last, found = jax.jit(lambda k, q: leap._last_sample(k, q, cfg))(jnp.asarray(k), dev)
+    last, found = np.asarray(last), np.asarray(found)
+    assert found.all()
+    m = int(n_run.max()) + 2
+
+    @jax.jit
+    def scan(q):  # the tests on every sample 0..m-1 of every run, as the engine writes them
+        n_r, h = integrate._n_run(q)
+        t = jnp.arange(m, dtype=jnp.int32).astype(q.ts_s.dtype)[None, :] * q.ts_s[:, None]
+        return (integrate.in_cycle_window(t, h[:, None]),
+                (t[..., None] >= q.step_times_s[:, None, :]) & (q.step_n[:, None, :] != 0))
+
+    window, active = (np.asarray(x) for x in scan(dev))
+    for r in range(n):
+        same = (window[r] == window[r, k[r]]) & (active[r] == active[r, k[r] - 1]).all(axis=1)
+        same[n_run[r] + 1:] = False
+        expect = k[r] + np.argmin(same[k[r]:]) - 1
+        assert last[r] == expect, (r, last[r], expect)
 
 
 def test_brake_tables_are_the_powers_and_sums_they_claim():

@@ -130,10 +130,52 @@ def _holds_brake(x: PlantState, t, fd, p: RunParams):
     return vsc_voltage(obs, p) == 0
 
 
-def _step_count(t, p: RunParams, cfg):
-    if not cfg.terms.steps:
-        return jnp.zeros((), dtype=jnp.int32)
-    return jnp.sum((t[..., None] >= p.step_times_s) & (p.step_n != 0), axis=-1).astype(jnp.int32)
+def _first_true(pred, k_hat):
+    """The first sample index k with ``pred(k)``, for a ``pred`` that is False, then True, as k
+    grows, searched within one of the estimate ``k_hat``: ``(k, found)``."""
+    p_m2, p_m1, p_0, p_1 = (pred(k_hat + d) for d in (-2, -1, 0, 1))
+    k = jnp.where(p_m1, k_hat - 1, jnp.where(p_0, k_hat, k_hat + 1))
+    found = jnp.where(p_m1, ~p_m2, p_0 | p_1)
+    return k, found
+
+
+def _estimate(threshold_s, p: RunParams, lo, hi):
+    """ceil(threshold / ts) as a sample index, clipped to [lo, hi]."""
+    x = jnp.ceil(threshold_s / p.ts_s)
+    x = jnp.where(jnp.isfinite(x), x, hi)
+    return jnp.clip(x, lo.astype(x.dtype), hi.astype(x.dtype)).astype(jnp.int32)
+
+
+def _last_sample(k, p: RunParams, cfg: ig.SimConfig):
+    """The last sample index a leap from iteration ``k`` may end on (x_{s+L} of the descent), and
+    whether it was found exactly: the horizon; before the cycle window's first sample where x_k is
+    outside it; before the first sample at which a load step not yet active at t_{k-1} is.  Each
+    first sample is located with the engine's own test on ``k * ts`` (``in_cycle_window``,
+    ``f_dist_n``'s ``t >= step_time``), so the per-level check is one integer comparison."""
+    dtype = p.K2.dtype
+    n_run, horizon = ig._n_run(p)
+
+    def at(j):
+        return j.astype(dtype) * p.ts_s
+
+    last = n_run
+    in_window = ig.in_cycle_window(at(k), horizon)
+    k_w, found_w = _first_true(lambda j: ig.in_cycle_window(at(j), horizon),
+                               _estimate(0.75 * horizon - 1e-9 * horizon, p, k, n_run + 1))
+    last = jnp.where(in_window, last, jnp.minimum(last, k_w - 1))
+    found = in_window | found_w
+    if cfg.terms.steps:
+        for j in range(N_STEPS_MAX):
+            t_j, n_j = p.step_times_s[..., j], p.step_n[..., j]
+
+            def active(i, t_j=t_j, n_j=n_j):
+                return (at(i) >= t_j) & (n_j != 0)
+
+            ahead = ~active(k - 1) & active(n_run)  # switches on inside the leap's reach
+            k_j, found_j = _first_true(active, _estimate(t_j, p, k, n_run + 1))
+            last = jnp.where(ahead, jnp.minimum(last, k_j - 1), last)
+            found = found & (~ahead | found_j)
+    return last, found
 
 
 class _Span(NamedTuple):
@@ -163,12 +205,13 @@ def leap(c: ig._Carry, k, p: RunParams, tab: LeapTables, cfg: ig.SimConfig):
     t_cur = k.astype(dtype) * p.ts_s
     fd = f_dist_n(t_prev, p, cfg.terms)
     n0 = c.x.f_vbm_n + fd - p.psi * rho_g(p) * p.z_ref_m
-    steps0 = _step_count(t_prev, p, cfg)
+    k_last, barriers_found = _last_sample(k, p, cfg)
     start_ok = ((c.u_prev == 0) & (c.u_prev2 == 0) & c.live_prev & (k >= 1) & ~mx.diverged(c.m)
                 & (_sigma(p.z_ref_m - c.x_prev.z_m, p.a_m) == cy.exc_sign)
                 & (f_dist_n(t_cur, p, cfg.terms) == fd))
     cur_ok = _holds_brake(c.x, t_cur, fd, p) & ~ig.diverged_at(c.x.z_m, p)
-    sp = _Span(k, p.z_ref_m - c.x_prev.z_m, c.x_prev.v_mps, p.z_ref_m - c.x.z_m, c.x.v_mps, start_ok & cur_ok,
+    sp = _Span(k, p.z_ref_m - c.x_prev.z_m, c.x_prev.v_mps, p.z_ref_m - c.x.z_m, c.x.v_mps,
+               start_ok & cur_ok & barriers_found,
                c.m.sum_e2)
 
     def advance(phi, e, v):
@@ -187,17 +230,14 @@ def leap(c: ig._Carry, k, p: RunParams, tab: LeapTables, cfg: ig.SimConfig):
         z_nc = p.z_ref_m - e_nc
         k_end = sp.k + length  # x_{s+L} is the sample of iteration k_end
         t_end = k_end.astype(dtype) * p.ts_s
-        t_s = sp.k.astype(dtype) * p.ts_s
         z_np = p.z_ref_m - e_np
         # both new samples are checked as the engine will see them (E from the rounded Z): at rest,
         # or within rounding of a boundary, the monotone-Z argument alone does not settle them
-        ok = (sp.cur_ok & tab.ok[i] & (k_end <= n_run)
+        ok = (sp.cur_ok & tab.ok[i] & (k_end <= k_last)
               & ((sp.v_prev * v_nc >= 0) | ((jnp.abs(sp.v_prev) < V_REST) & (jnp.abs(v_nc) < V_REST)))
               & _holds_brake(PlantState(z_nc, v_nc, c.x.f_vbm_n), t_end, fd, p) & ~ig.diverged_at(z_nc, p)
               & _holds_brake(PlantState(z_np, v_np, c.x.f_vbm_n), t_end - p.ts_s, fd, p) & ~ig.diverged_at(z_np, p)
               & (_sigma(p.z_ref_m - z_nc, p.a_m) == cy.exc_sign) & (_sigma(p.z_ref_m - z_np, p.a_m) == cy.exc_sign)
-              & (ig.in_cycle_window(t_s, horizon) == ig.in_cycle_window(t_end, horizon))
-              & (_step_count(t_end, p, cfg) == steps0)
               & jnp.isfinite(v_nc))
         e, v = sp.e, sp.v
         e2 = q[0, 0] * e * e + q[1, 1] * v * v + q[2, 2] * n0 * n0 + 2.0 * (
