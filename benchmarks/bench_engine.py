@@ -101,8 +101,9 @@ def _disc(released):
     return e[:3, :3], e[:3, 3]
 
 
-def numba_loop(n: int, steps: int, seed: int = 0) -> float | None:
-    """Steps/s of a Numba loop: the batch as the inner (SIMD) axis, prange over blocks of runs."""
+def numba_loop(n: int, steps: int, seed: int = 0, repeat: int = 5) -> float | None:
+    """Steps/s of a Numba loop: the batch as the inner (SIMD) axis, prange over blocks of runs; the
+    best of ``repeat`` timed runs (a single 0.1 s run measured anywhere from 2.4e8 to 3.5e8 here)."""
     try:
         import numba
     except ImportError:
@@ -153,9 +154,12 @@ def numba_loop(n: int, steps: int, seed: int = 0) -> float | None:
 
     out = np.zeros(n)
     run(usw[:64], a[:64], b[:64], zr[:64], e0[:64], p1, g1, p0, 2, out[:64])  # compile
-    t0 = time.perf_counter()
-    run(usw, a, b, zr, e0, p1, g1, p0, steps, out)
-    return n * steps / (time.perf_counter() - t0)
+    best = float("inf")
+    for _ in range(max(1, repeat)):
+        t0 = time.perf_counter()
+        run(usw, a, b, zr, e0, p1, g1, p0, steps, out)
+        best = min(best, time.perf_counter() - t0)
+    return n * steps / best
 
 
 def scipy_per_run(n: int = 4, horizon_s: float = 120.0) -> float:

@@ -64,22 +64,27 @@ def main() -> None:
     vbmsweep.use_cpu_devices()
     from bench_engine import machine, numba_loop
 
-    cases = [("quickstart", None), ("uncertainty", None)]
+    # (label, experiment, leap sample, chunk size: None = the experiment's)
+    cases = [("quickstart", "quickstart", None, None), ("uncertainty", "uncertainty", None, None)]
     if not args.quick:
-        cases[1:1] = [("paper-fig9", None), ("grid-1e6", args.grid_sample)]
+        cases[1:1] = [("paper-fig9", "paper-fig9", None, None),
+                      # its former chunk size: the leap pays its slowest runs' tail once per chunk
+                      ("paper-fig9, 8 192-run chunks", "paper-fig9", None, 8192),
+                      ("grid-1e6", "grid-1e6", args.grid_sample, None)]
     rows = []
     nb = numba_loop(10_000, 3000)
-    for name, leap_sample in cases:
-        path = REPO / "experiments" / f"{name}.toml"
+    for name, file, leap_sample, chunk in cases:
+        path = REPO / "experiments" / f"{file}.toml"
         exp, p_leap, steps = experiment_params(path, leap_sample)
         exp, p_pp, _ = experiment_params(path, args.sample)
+        chunk = chunk or exp.chunk_size
         n_l, n_p = len(p_leap.K2), len(p_pp.K2)
         periods_l = float(np.sum(np.round(np.asarray(p_leap.horizon_s) / np.asarray(p_leap.ts_s))))
         periods_p = float(np.sum(np.round(np.asarray(p_pp.horizon_s) / np.asarray(p_pp.ts_s))))
         for dtype in ("float64", "float32"):
-            t_l = timed(p_leap, steps, True, dtype, exp.chunk_size)
-            t_p = timed(p_pp, steps, False, dtype, exp.chunk_size)
-            r = {"experiment": name, "dtype": dtype, "runs_in_design": len(exp), "leap_runs": n_l, "leap_s": t_l,
+            t_l = timed(p_leap, steps, True, dtype, chunk)
+            t_p = timed(p_pp, steps, False, dtype, chunk)
+            r = {"experiment": name, "chunk_size": chunk, "dtype": dtype, "runs_in_design": len(exp), "leap_runs": n_l, "leap_s": t_l,
                  "leap_runs_per_s": n_l / t_l, "leap_periods_per_s": periods_l / t_l,
                  "per_period_runs": n_p, "per_period_s": t_p, "per_period_runs_per_s": n_p / t_p,
                  "per_period_periods_per_s": periods_p / t_p, "numba_periods_per_s": nb}
@@ -99,15 +104,16 @@ def write(rows, mach, out: str) -> None:
         "engines shard over all cores. Per-period figures from a random sample of the design (its cost "
         "per run is the same for every run); leap figures from the whole design (the 1e6 grid: a "
         "random sample). Numba: the per-period loop of `bench_engine.py` (float64, both cores, "
-        "10 000 runs; it carries 4 accumulators, not the 25 metrics).", "",
-        "| experiment | dtype | leap runs/s | per-period runs/s | leap / per-period | leap periods/s | "
+        "10 000 runs; it carries 4 accumulators, not the 25 metrics). Chunk: runs per `simulate` batch (the "
+        "experiment's chunk_size; the lane engine finishes every chunk's slowest runs on its own).", "",
+        "| experiment | chunk | dtype | leap runs/s | per-period runs/s | leap / per-period | leap periods/s | "
         "per-period periods/s | Numba periods/s | leap / Numba |",
-        "|---|---|---:|---:|---:|---:|---:|---:|---:|",
+        "|---|---:|---|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
         vs = "—" if r["vs_numba"] is None else f"{r['vs_numba']:.1f}x"
         lines.append(
-            f"| {r['experiment']} | {r['dtype']} | {r['leap_runs_per_s']:,.0f} | {r['per_period_runs_per_s']:,.0f} | "
+            f"| {r['experiment']} | {r['chunk_size']:,} | {r['dtype']} | {r['leap_runs_per_s']:,.0f} | {r['per_period_runs_per_s']:,.0f} | "
             f"{r['speedup_runs']:.1f}x | {r['leap_periods_per_s']:.3g} | {r['per_period_periods_per_s']:.3g} | "
             f"{r['numba_periods_per_s'] or float('nan'):.3g} | {vs} |")
     Path(out).write_text("\n".join(lines) + "\n")
