@@ -334,7 +334,6 @@ def audit_trajectory(traj: Any, p: Any) -> dict[str, float]:
     traj_arrays = (t, e, fn, u)
     f = lambda name: float(np.asarray(getattr(p, name)))  # noqa: E731
     a, b, U, ts = f("a_m"), f("b_n"), f("u_switch_v"), f("ts_s")
-    psi_rg = f("psi") * f("rho") * f("g")
     k_over = f("K1") * f("A_m2") / f("psi")  # K1 A / psi [m per V s]: eq. 82's [V s] -> metres
     kz = f("kz_ku")
     pts = cycle_points(traj, a, b)

@@ -7,7 +7,6 @@ from pathlib import Path
 
 import numpy as np
 
-from . import bounds
 from .params import BATTERY_V
 from .plots import _pyplot, save_figure
 

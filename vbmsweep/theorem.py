@@ -30,7 +30,7 @@ import pandas as pd
 
 from . import bounds
 from .classify import plant_of
-from .params import N_STEPS_MAX, PARAMETERS, make_params
+from .params import N_STEPS_MAX, PARAMETERS
 
 CONCLUSIONS = ("3a", "3b", "bounded")
 CONFIRM_FACTORS = (10, 100)
