@@ -25,9 +25,10 @@ TOL = 1e-7
 """Continuous metrics agree to TOL x max(1, |value|).  The two engines round differently and the
 sampled closed loop amplifies rounding (the brake mode has an unstable real root for psi > 0).
 Measured on 20 000 of these runs (seed 1): over 300 s the worst is 1.3e-9 (3 runs above 1e-9); over
-600 s final_error_m reaches 2.3e-7 (1 076 runs above 1e-9), which is closer than the per-period
-engine is to itself when its step matrices move by one ulp (benchmarks/leap_600s.py: that changes a
-count in 181 runs and final_error_m by more than 1e-9 in 3 726).  TOL leaves room for another CPU's
+600 s final_error_m reaches 2.3e-7 (1 076 runs above 1e-9; benchmarks/leap_600s.py).  Against a
+long-double simulation of the same discrete system the leap is the more accurate engine
+(benchmarks/leap_xref.py: 31 against the per-period engine's 155 of 2 000 runs above 1e-9), so the
+1e-9 between the engines is mostly the per-period engine's own rounding.  TOL leaves room for another CPU's
 rounding; counts and event instants agree exactly."""
 
 
@@ -63,9 +64,10 @@ def random_runs(n: int, seed: int, horizon_s: float = 600.0):
 @contextlib.contextmanager
 def phi_one_ulp_up():
     """Inside the block the per-period engine steps with every entry of both modes' Phi (model.
-    exact_step_matrices) multiplied by 1 + 2^-52, i.e. moved by at most one unit in the last place,
-    as another float64 evaluation of the same matrix exponential might round it (Gamma unchanged).
-    Its programs are compiled afresh on entry and on exit."""
+    exact_step_matrices) multiplied by 1 + 2^-52, i.e. moved by one or two units in the last place
+    (Gamma unchanged): a probe of the engine's sensitivity to its matrices (benchmarks/leap_600s.py).
+    Accurate evaluations of the same exponential (scipy, long double) differ from the engine's far
+    less on the entries that matter.  Its programs are compiled afresh on entry and on exit."""
     exact = integrate.exact_step_matrices
 
     def rounded(p, released, dt_s):
@@ -121,29 +123,35 @@ def test_random_runs_agree():
 
 
 @pytest.mark.slow
-def test_over_600_s_the_leap_is_closer_than_one_rounding_of_phi():
-    """Over 600 s the leap and the per-period engine differ by more than 1e-9 in a few runs
-    (issue 12 asks for 1e-9).  There the per-period engine is no reference to 1e-9 itself: one
-    rounding of its step matrices moves it further, and changes counts where the leap changes none
-    (benchmarks/leap_600s.py on 20 000 runs: the leap's difference is a median 0.37 of that one)."""
-    p, steps = random_runs(1500, seed=5, horizon_s=600.0)
+def test_over_600_s_the_leap_is_closer_to_a_long_double_reference_than_the_per_period_engine():
+    """Over 600 s the two engines differ by more than 1e-9 in a few runs (issue 12 asks for 1e-9).
+    Measured against the same discrete system in long double (tests/xref_longdouble.py, an
+    independent port; run in float64 with the engine's matrices it reproduces the per-period
+    engine's counts), that difference is mostly the per-period engine's own rounding: fewer leap
+    runs miss X by 1e-9, and the leap is the closer engine in most runs
+    (benchmarks/leap_xref.py on 2 000 runs: 31 against 155 runs above 1e-9, closer in 80 %)."""
+    from xref_longdouble import simulate_ref
+
+    p, steps = random_runs(600, seed=5, horizon_s=600.0)
     a = integrate.simulate(p, n_periods=steps, leap=False)
     b = integrate.simulate(p, n_periods=steps, leap=True)
-    with phi_one_ulp_up():
-        d = integrate.simulate(p, n_periods=steps, leap=False)
-    for k in COUNTS:
-        np.testing.assert_array_equal(np.asarray(a[k], float), np.asarray(b[k], float), err_msg=k)
-    assert any(not np.array_equal(np.asarray(a[k], float), np.asarray(d[k], float)) for k in COUNTS)
+    dev = integrate.as_device_params(p, "float64", RunParams(*(True for _ in p)))
+    mats = [np.asarray(jax.vmap(lambda r, rel=rel: jnp.concatenate(
+        integrate.exact_step_matrices(r, rel, r.ts_s), axis=1))(dev)) for rel in (True, False)]
+    counts = ("switch_count", "brake_releases", "diverged")
+    port = simulate_ref(p, np.float64, mats)
+    for k in counts:  # the port is the per-period recurrence
+        np.testing.assert_array_equal(np.asarray(port[k]), np.asarray(a[k]), err_msg=k)
+    x = simulate_ref(p)
     same = np.ones(len(p.K2), bool)
-    for k in COUNTS:
-        same &= np.asarray(a[k], float) == np.asarray(d[k], float)
-    dl, dd = relative(a["final_error_m"], b["final_error_m"]), relative(a["final_error_m"], d["final_error_m"])
-    off = (dl > 1e-9) & same
-    assert off.sum() >= 20, off.sum()  # the sample holds runs the 1e-9 target misses
-    assert np.median(dl[off] / dd[off]) < 1.0
-    for k in mx.METRIC_NAMES:
-        if k not in COUNTS:
-            assert relative(a[k], b[k]).max() <= relative(a[k], d[k])[same].max() + 1e-12, k
+    for k in counts:
+        same &= (np.asarray(a[k]) == np.asarray(x[k])) & (np.asarray(b[k]) == np.asarray(x[k]))
+    ea = relative(x["final_error_m"], a["final_error_m"])[same]
+    eb = relative(x["final_error_m"], b["final_error_m"])[same]
+    assert (ea > 1e-9).sum() >= 10, (ea > 1e-9).sum()  # the sample holds runs the 1e-9 target misses
+    assert (eb > 1e-9).sum() < (ea > 1e-9).sum()
+    assert np.median(eb) <= np.median(ea)
+    assert np.mean(eb < ea) > 0.5
 
 
 def test_rows_do_not_depend_on_lanes_chunks_or_order():
@@ -199,6 +207,19 @@ def test_lane_machinery_alone_reproduces_the_per_period_engine_bit_for_bit():
     b = leap.simulate_batch(dev, cfg, 200, lanes=16, refill_every=8, leap_on=False)
     for k in mx.METRIC_NAMES:
         np.testing.assert_array_equal(np.asarray(b[k]), np.asarray(a[k]), err_msg=k)
+
+
+def test_a_batch_cut_short_by_n_periods_gives_the_per_period_engines_rows():
+    # the per-period engine stops every run at n_periods; the lane engine runs each to its horizon,
+    # so simulate() must not hand it a batch whose n_periods is shorter (found by the review)
+    p, _ = random_runs(40, seed=8, horizon_s=100.0)
+    p = p._replace(ts_s=np.full(40, 0.1))
+    a = integrate.simulate(p, n_periods=500, leap=False)
+    b = integrate.simulate(p, n_periods=500, leap=True)
+    for k in mx.METRIC_NAMES:
+        np.testing.assert_array_equal(np.asarray(a[k]), np.asarray(b[k]), err_msg=k)
+    full = integrate.simulate(p, n_periods=1000, leap=False)
+    assert not np.array_equal(np.asarray(full["final_error_m"]), np.asarray(a["final_error_m"]))
 
 
 def test_where_the_leap_does_not_apply_the_per_period_engine_runs():

@@ -435,7 +435,9 @@ def simulate(p: RunParams, *, n_periods: int, substeps: int = 1, method: str = "
 
     ``leap`` (default) serves the runs the exact period skipping applies to (:mod:`vbmsweep.leap`:
     VSC, exact stepping, exact state, constant or step disturbances) with the lane engine, the
-    others with the per-period engine; ``leap=False`` forces the per-period engine.  ``lanes``: lanes
+    others with the per-period engine; ``leap=False`` forces the per-period engine, and so does an
+    ``n_periods`` shorter than some run's horizon / ts (the per-period engine stops every run there;
+    the lane engine would not).  ``lanes``: lanes
     per device of the lane engine.  ``pad_to``: on the lane engine, a batch smaller than this is
     padded up to it (padding is never simulated there), so a sweep's short last chunk reuses the
     program compiled for the others instead of compiling its own.  ``lowered``: simulate nothing
@@ -453,7 +455,12 @@ def simulate(p: RunParams, *, n_periods: int, substeps: int = 1, method: str = "
     noise, quant = sensor_flags(p) if sensor is None else sensor
     cfg = SimConfig(n_periods=int(n_periods), substeps=int(substeps), method=method,
                     controller=controller, terms=terms, observer=bool(observer), noise=noise, quant=quant)
-    if pad_to and leap and lp.applies(cfg):
+    # the lane engine runs every run to its own horizon: a batch cut short by n_periods goes to the
+    # per-period engine, which stops there
+    real = np.float32 if dtype == "float32" else np.float64  # as _n_run rounds it on the device
+    runs_periods = np.round(np.asarray(p.horizon_s, real) / np.asarray(p.ts_s, real))
+    leap = leap and lp.applies(cfg) and int(n_periods) >= int(np.max(runs_periods, initial=0))
+    if pad_to and leap:
         size = max(size, -(-min(int(pad_to), int(chunk_size)) // n_dev) * n_dev)
     if lowered and n_dev > 1:
         raise ValueError("simulate(lowered=True) lowers the programs of one device: run it with one "
@@ -469,7 +476,7 @@ def simulate(p: RunParams, *, n_periods: int, substeps: int = 1, method: str = "
         chunk = RunParams(*(np.asarray(x)[idx] for x in p))
         mesh = None if sharding is None else sharding.mesh
         dev = as_device_params(chunk, dtype, varying, sharding)
-        if leap and lp.applies(cfg):
+        if leap:
             out = lp.simulate_batch(dev, cfg, size, mesh, lanes=lanes or lp.DEFAULT_LANES, n_real=n_real,
                                     lowered=lowered)
         else:

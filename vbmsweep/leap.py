@@ -261,7 +261,9 @@ def leap(c: ig._Carry, k, p: RunParams, tab: LeapTables, cfg: ig.SimConfig):
     moved = sp.k != k
     # Z is monotone from x_{s-1} to the last sample: the skipped samples' extremes are at its ends
     # (E at x_s..x_{s+L-1} for max |E|, the cycle-window max and the deepest Z; x_{s-1}..x_{s+L-1}
-    # for the excursion's peak, as a sample event)
+    # for the excursion's peak, as a sample event).  A run at rest (the V_REST waiver) is monotone
+    # only up to rounding: there the fold can miss an intermediate sample by ~1e-14 m (the review
+    # measured at most 1.1e-14 on 4 000 runs against folding every level's end)
     e_first, e_last = p.z_ref_m - c.x.z_m, sp.e_prev
     ends = jnp.maximum(jnp.abs(e_first), jnp.abs(e_last))
     outside = cy.exc_sign != 0

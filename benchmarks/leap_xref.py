@@ -1,0 +1,91 @@
+"""Both float64 engines against a long-double reference of the same discrete system, over 600 s
+(issue 12's 1e-9 target: which engine's rounding is it?).
+
+    python benchmarks/leap_xref.py [--runs 2000] [--seed 5] [--out benchmarks/LEAP_XREF.md]
+
+The reference is tests/xref_longdouble.py, an independent numpy port of the per-period recurrence written
+by the review, run in long double with long-double step matrices (X). The same port run in float64
+with the engine's own matrices must reproduce the per-period engine (A) first: that validates the
+port. Then the per-period engine (A) and the leap (B) are each measured against X on
+final_error_m, the metric where they differ most.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE.parent / "tests"))
+sys.path.insert(0, str(HERE))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--runs", type=int, default=2000)
+    ap.add_argument("--seed", type=int, default=5)
+    ap.add_argument("--out", default=str(HERE / "LEAP_XREF.md"))
+    args = ap.parse_args()
+
+    import jax
+    import jax.numpy as jnp
+    from test_leap import COUNTS, random_runs, relative
+    from xref_longdouble import simulate_ref
+
+    from vbmsweep import integrate, model
+    from vbmsweep.params import RunParams
+
+    t0 = time.perf_counter()
+    p, steps = random_runs(args.runs, seed=args.seed, horizon_s=600.0)
+    a = integrate.simulate(p, n_periods=steps, leap=False)
+    b = integrate.simulate(p, n_periods=steps, leap=True)
+    dev = integrate.as_device_params(p, "float64", RunParams(*(True for _ in p)))
+    mats = [np.asarray(jax.vmap(lambda r, rel=rel: jnp.concatenate(model.exact_step_matrices(r, rel, r.ts_s), axis=1))(dev))
+            for rel in (True, False)]
+    port = simulate_ref(p, np.float64, mats)
+    x = simulate_ref(p)
+    counts = ("switch_count", "brake_releases", "diverged")
+
+    def differs(y):
+        out = np.zeros(args.runs, bool)
+        for k in counts:
+            out |= np.asarray(y[k]) != np.asarray(x[k])
+        return out
+
+    port_vs_a = sum(int(np.sum(np.asarray(port[k]) != np.asarray(a[k]))) for k in counts)
+    port_fe = relative(a["final_error_m"], port["final_error_m"]).max()
+    lines = ["# Both engines against a long-double reference over 600 s", "",
+             f"Measured {time.strftime('%Y-%m-%d')} with `python benchmarks/leap_xref.py --runs {args.runs} "
+             f"--seed {args.seed}` ({time.perf_counter() - t0:.0f} s).", "",
+             f"{args.runs} random 600 s runs (tests/test_leap.py::random_runs). X: the independent port "
+             "`tests/xref_longdouble.py` in long double with long-double step matrices. Validation: the same port in "
+             f"float64 with the engine's matrices differs from the per-period engine in **{port_vs_a}** counts "
+             f"({', '.join(counts)}) and by at most {port_fe:.2g} in final_error_m.", "",
+             "final_error_m, relative difference from X (|x - y| / max(1, |x|)) over the runs whose counts "
+             "(switch_count, brake_releases, diverged) equal X's:", "",
+             "| engine | runs whose counts differ from X | runs > 1e-9 | runs > 1e-10 | worst | median |",
+             "|---|---:|---:|---:|---:|---:|"]
+    for name, y in (("per-period (A)", a), ("leap (B)", b)):
+        cd = differs(y)
+        d = relative(x["final_error_m"], y["final_error_m"])[~cd]
+        lines.append(f"| {name} | {int(cd.sum())} | {int((d > 1e-9).sum())} | {int((d > 1e-10).sum())} | "
+                     f"{d.max():.2g} | {np.median(d):.2g} |")
+    same = ~differs(a) & ~differs(b)
+    ea = relative(x["final_error_m"], a["final_error_m"])[same]
+    eb = relative(x["final_error_m"], b["final_error_m"])[same]
+    ab = relative(a["final_error_m"], b["final_error_m"])
+    lines += ["", f"Run by run (the {int(same.sum())} runs where both engines' counts equal X's): the leap is the "
+              f"closer one in {np.mean(eb < ea):.0%} of them, the per-period engine in {np.mean(ea < eb):.0%}. "
+              f"The two engines differ from each other by more than 1e-9 in {int((ab > 1e-9).sum())} runs "
+              f"(worst {ab.max():.2g}); counts ({', '.join(COUNTS)}) of the two engines differ in "
+              f"{int(sum(np.asarray(a[k]) != np.asarray(b[k]) for k in COUNTS).astype(bool).sum())} runs."]
+    Path(args.out).write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
