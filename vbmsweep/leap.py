@@ -151,7 +151,9 @@ def _last_sample(k, p: RunParams, cfg: ig.SimConfig):
     whether it was found exactly: the horizon; before the cycle window's first sample where x_k is
     outside it; before the first sample at which a load step not yet active at t_{k-1} is.  Each
     first sample is located with the engine's own test on ``k * ts`` (``in_cycle_window``,
-    ``f_dist_n``'s ``t >= step_time``), so the per-level check is one integer comparison."""
+    ``f_dist_n``'s ``t >= step_time``), so the per-level check is one integer comparison.  Where the
+    estimate misses by more than one sample (float32 beyond a few million periods) nothing is found
+    and the lane steps period by period: exact, only slower."""
     dtype = p.K2.dtype
     n_run, horizon = ig._n_run(p)
 
