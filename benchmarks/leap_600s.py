@@ -29,22 +29,6 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent / "tests"))
 
 
-def relative(x, y) -> np.ndarray:
-    """Per run: the largest |x - y| / max(1, |x|) over a metric's entries (NaN pairs count 0)."""
-    x, y = np.asarray(x, float), np.asarray(y, float)
-    d = np.where(np.isnan(x) | np.isnan(y), 0.0, np.abs(x - y) / np.maximum(1.0, np.abs(x)))
-    return d.reshape(len(d), -1).max(axis=1)
-
-
-def count_differs(a: dict, b: dict, names) -> np.ndarray:
-    """Per run: whether any of the count metrics ``names`` differs between ``a`` and ``b`` (NaN = NaN)."""
-    out = np.zeros(len(np.asarray(a[names[0]])), bool)
-    for k in names:
-        x, y = np.asarray(a[k], float), np.asarray(b[k], float)
-        out |= ~((x == y) | (np.isnan(x) & np.isnan(y)))
-    return out
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--runs", type=int, default=20_000)
@@ -52,7 +36,7 @@ def main() -> None:
     ap.add_argument("--out", default=str(HERE / "LEAP_600S.md"))
     args = ap.parse_args()
 
-    from test_leap import COUNTS, phi_one_ulp_up, random_runs
+    from test_leap import COUNTS, count_differs, phi_one_ulp_up, random_runs, relative
     from vbmsweep import integrate
     from vbmsweep import metrics as mx
 

@@ -113,8 +113,7 @@ def main() -> None:
     ap.add_argument("--out", default=str(HERE / "LEAP_FLIPS.md"))
     args = ap.parse_args()
 
-    from leap_600s import count_differs
-    from test_leap import COUNTS, random_runs
+    from test_leap import COUNTS, count_differs, random_runs
     from vbmsweep import integrate
     from vbmsweep.params import RunParams
 

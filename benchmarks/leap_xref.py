@@ -33,7 +33,7 @@ def main() -> None:
 
     import jax
     import jax.numpy as jnp
-    from test_leap import COUNTS, random_runs, relative
+    from test_leap import COUNTS, count_differs, random_runs, relative
     from xref_longdouble import simulate_ref
 
     from vbmsweep import integrate, model
@@ -50,12 +50,6 @@ def main() -> None:
     x = simulate_ref(p)
     counts = ("switch_count", "brake_releases", "diverged")
 
-    def differs(y):
-        out = np.zeros(args.runs, bool)
-        for k in counts:
-            out |= np.asarray(y[k]) != np.asarray(x[k])
-        return out
-
     port_vs_a = sum(int(np.sum(np.asarray(port[k]) != np.asarray(a[k]))) for k in counts)
     port_fe = relative(a["final_error_m"], port["final_error_m"]).max()
     lines = ["# Both engines against a long-double reference over 600 s", "",
@@ -70,11 +64,11 @@ def main() -> None:
              "| engine | runs whose counts differ from X | runs > 1e-9 | runs > 1e-10 | worst | median |",
              "|---|---:|---:|---:|---:|---:|"]
     for name, y in (("per-period (A)", a), ("leap (B)", b)):
-        cd = differs(y)
+        cd = count_differs(x, y, counts)
         d = relative(x["final_error_m"], y["final_error_m"])[~cd]
         lines.append(f"| {name} | {int(cd.sum())} | {int((d > 1e-9).sum())} | {int((d > 1e-10).sum())} | "
                      f"{d.max():.2g} | {np.median(d):.2g} |")
-    same = ~differs(a) & ~differs(b)
+    same = ~count_differs(x, a, counts) & ~count_differs(x, b, counts)
     ea = relative(x["final_error_m"], a["final_error_m"])[same]
     eb = relative(x["final_error_m"], b["final_error_m"])[same]
     ab = relative(a["final_error_m"], b["final_error_m"])
@@ -82,7 +76,7 @@ def main() -> None:
               f"closer one in {np.mean(eb < ea):.0%} of them, the per-period engine in {np.mean(ea < eb):.0%}. "
               f"The two engines differ from each other by more than 1e-9 in {int((ab > 1e-9).sum())} runs "
               f"(worst {ab.max():.2g}); counts ({', '.join(COUNTS)}) of the two engines differ in "
-              f"{int(sum(np.asarray(a[k]) != np.asarray(b[k]) for k in COUNTS).astype(bool).sum())} runs."]
+              f"{int(count_differs(a, b, COUNTS).sum())} runs."]
     Path(args.out).write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 

@@ -94,6 +94,15 @@ def relative(x, y) -> np.ndarray:
     return d.reshape(len(d), -1).max(axis=1)
 
 
+def count_differs(a: dict, b: dict, names) -> np.ndarray:
+    """Per run: whether any of the count metrics ``names`` differs between ``a`` and ``b`` (NaN = NaN)."""
+    out = np.zeros(len(np.asarray(a[names[0]])), bool)
+    for k in names:
+        x, y = np.asarray(a[k], float), np.asarray(b[k], float)
+        out |= ~((x == y) | (np.isnan(x) & np.isnan(y)))
+    return out
+
+
 def compare(a: dict, b: dict, tol: float = TOL) -> dict[str, float]:
     """Assert that the counts and events agree exactly and the continuous metrics to ``tol``;
     return the worst relative difference of each metric."""
@@ -143,9 +152,7 @@ def test_over_600_s_the_leap_is_closer_to_a_long_double_reference_than_the_per_p
     for k in counts:  # the port is the per-period recurrence
         np.testing.assert_array_equal(np.asarray(port[k]), np.asarray(a[k]), err_msg=k)
     x = simulate_ref(p)
-    same = np.ones(len(p.K2), bool)
-    for k in counts:
-        same &= (np.asarray(a[k]) == np.asarray(x[k])) & (np.asarray(b[k]) == np.asarray(x[k]))
+    same = ~count_differs(x, a, counts) & ~count_differs(x, b, counts)
     ea = relative(x["final_error_m"], a["final_error_m"])[same]
     eb = relative(x["final_error_m"], b["final_error_m"])[same]
     assert (ea > 1e-9).sum() >= 10, (ea > 1e-9).sum()  # the sample holds runs the 1e-9 target misses

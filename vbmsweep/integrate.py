@@ -420,6 +420,13 @@ def sensor_flags(p: RunParams) -> tuple[bool, bool]:
     return bool(np.any(np.asarray(p.depth_noise_m) > 0)), bool(np.any(np.asarray(p.depth_quant_m) > 0))
 
 
+def periods_needed(horizon_s, ts_s, dtype: str = "float64") -> int:
+    """Control periods the longest run of a (numpy) batch takes, round(horizon / ts) rounded in
+    ``dtype`` as :func:`_n_run` rounds it on the device (at least 1)."""
+    real = np.float32 if dtype == "float32" else np.float64
+    return max(1, int(np.max(np.round(np.asarray(horizon_s, real) / np.asarray(ts_s, real)))))
+
+
 def simulate(p: RunParams, *, n_periods: int, substeps: int = 1, method: str = "exact",
              controller: Controller = VSC, dtype: str = "float64", chunk_size: int = 16384,
              terms: DisturbanceTerms | None = None, varying: RunParams | None = None,
@@ -457,9 +464,7 @@ def simulate(p: RunParams, *, n_periods: int, substeps: int = 1, method: str = "
                     controller=controller, terms=terms, observer=bool(observer), noise=noise, quant=quant)
     # the lane engine runs every run to its own horizon: a batch cut short by n_periods goes to the
     # per-period engine, which stops there
-    real = np.float32 if dtype == "float32" else np.float64  # as _n_run rounds it on the device
-    runs_periods = np.round(np.asarray(p.horizon_s, real) / np.asarray(p.ts_s, real))
-    leap = leap and lp.applies(cfg) and int(n_periods) >= int(np.max(runs_periods, initial=0))
+    leap = leap and lp.applies(cfg) and int(n_periods) >= periods_needed(p.horizon_s, p.ts_s, dtype)
     if pad_to and leap:
         size = max(size, -(-min(int(pad_to), int(chunk_size)) // n_dev) * n_dev)
     if lowered and n_dev > 1:

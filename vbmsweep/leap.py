@@ -201,7 +201,7 @@ def leap(c: ig._Carry, k, p: RunParams, tab: LeapTables, cfg: ig.SimConfig):
     L replaces iterations k..k+L-1: periods k-1..k+L-2 accounted (E at x_k..x_{k+L-1}), sample
     events at x_{k-1}..x_{k+L-2}, decisions at x_k..x_{k+L-1}."""
     dtype = p.K2.dtype
-    n_run, horizon = ig._n_run(p)
+    _, horizon = ig._n_run(p)
     cy = c.m.cy
     t_prev = (k - 1).astype(dtype) * p.ts_s
     t_cur = k.astype(dtype) * p.ts_s

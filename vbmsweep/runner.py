@@ -72,7 +72,9 @@ def chunk_rows(exp: Experiment, index: int) -> dict[str, np.ndarray]:
 
 def _n_periods(horizon_s, ts_s) -> int:
     """Control periods a chunk's program runs: its longest run's (a static size of the program)."""
-    return max(1, int(np.max(np.round(np.asarray(horizon_s, float) / np.asarray(ts_s, float)))))
+    from .integrate import periods_needed
+
+    return periods_needed(horizon_s, ts_s)
 
 
 def chunk_layout(exp: Experiment, index: int) -> tuple[int, int]:
