@@ -277,6 +277,23 @@ def test_expm_matches_scipy_on_both_modes_and_on_random_matrices():
     assert np.array_equal(np.asarray(expm(np.zeros((3, 3)))), np.eye(3))
 
 
+def test_a_vmapped_expm_squares_each_matrix_as_often_as_it_would_alone():
+    # the squaring loop runs up to the batch's largest count with a select for the matrices already
+    # done: a batch mixing small and large norms (one and a dozen squarings) must give each matrix
+    # exactly what it gives alone
+    import jax
+    import jax.numpy as jnp
+
+    from vbmsweep.model import expm
+
+    rng = np.random.default_rng(3)
+    ms = rng.normal(size=(6, 5, 5)) * np.array([1e-6, 0.1, 1.0, 30.0, 1e3, 0.0])[:, None, None]
+    batch = np.asarray(jax.vmap(expm)(jnp.asarray(ms)))
+    for m, b in zip(ms, batch):
+        assert np.array_equal(np.asarray(expm(jnp.asarray(m))), b)
+    np.testing.assert_allclose(batch[3], scipy.linalg.expm(ms[3]), rtol=0, atol=1e-11 * np.abs(batch[3]).max())
+
+
 def test_no_program_calls_lapack():
     # a vmapped batch of LAPACK calls (jax.scipy.linalg.expm, jnp.linalg.solve) deadlocked XLA's
     # CPU thread pool with a few thousand per-run plants (model.expm); the per-run constants of

@@ -93,7 +93,10 @@ def expm(a):
     p = eye
     for k in range(EXPM_TAYLOR_DEGREE, 0, -1):
         p = eye + (x @ p) / k
-    return lax.fori_loop(0, EXPM_MAX_SQUARINGS, lambda i, p: jnp.where(i < s, p @ p, p), p)
+    # s squarings (vmapped: up to the batch's largest s, JAX keeping each matrix once its own s is
+    # reached; a fixed count of EXPM_MAX_SQUARINGS under a select did all 64 for every matrix)
+    return lax.while_loop(lambda ip: ip[0] < s, lambda ip: (ip[0] + 1, ip[1] @ ip[1]),
+                          (jnp.zeros((), jnp.int32), p))[1]
 
 
 def exact_step_matrices(p: RunParams, released: bool, dt_s):
