@@ -5,8 +5,8 @@ loop, in one run, on the shipped experiments; written to benchmarks/LEAP.md.
     python benchmarks/bench_leap.py --quick    # quickstart and uncertainty only
 
 Figures are simulated control periods per second (runs x periods per run / wall time) and runs per
-second, compile excluded (each engine runs once on the same runs before it is timed; the leap's
-figure is the best of three timed runs, a single one of 0.3-2 s varied by 10-25 %).  The
+second, compile excluded (each engine runs once on the same runs before it is timed; each figure
+is the best of three timed runs, a single one varied by 10-25 %).  The
 per-period engine costs the same for every run of an experiment (every run takes all its periods),
 so it is timed on a random sample of ``--sample`` runs; the leap's cost varies from run to run, so
 it runs the whole experiment except for the 1e6 grid (a random sample of ``--grid-sample`` runs; its
@@ -90,8 +90,8 @@ def main() -> None:
         periods_l = float(np.sum(np.round(np.asarray(p_leap.horizon_s) / np.asarray(p_leap.ts_s))))
         periods_p = float(np.sum(np.round(np.asarray(p_pp.horizon_s) / np.asarray(p_pp.ts_s))))
         for dtype in ("float64", "float32"):
-            t_l = timed(p_leap, steps, True, dtype, chunk, repeat=3)  # 0.3-2 s: one run varies by 10-25 %
-            t_p = timed(p_pp, steps, False, dtype, chunk)
+            t_l = timed(p_leap, steps, True, dtype, chunk, repeat=3)  # a single run varies by 10-25 %
+            t_p = timed(p_pp, steps, False, dtype, chunk, repeat=3)
             r = {"experiment": name, "chunk_size": chunk, "dtype": dtype, "runs_in_design": len(exp), "leap_runs": n_l, "leap_s": t_l,
                  "leap_runs_per_s": n_l / t_l, "leap_periods_per_s": periods_l / t_l,
                  "per_period_runs": n_p, "per_period_s": t_p, "per_period_runs_per_s": n_p / t_p,
@@ -108,12 +108,14 @@ def write(rows, mach, out: str) -> None:
         "# Exact period skipping: benchmark", "",
         f"Measured {time.strftime('%Y-%m-%d')} with `python benchmarks/bench_leap.py`.", "",
         "Machine: " + ", ".join(f"{k} {v}" for k, v in mach.items()), "",
-        "Control periods per second = runs x periods per run / wall time (compile excluded; the leap: "
-        "best of 3 runs); both "
+        "Control periods per second = runs x periods per run / wall time (compile excluded; best of 3 "
+        "timed runs for both engines); both "
         "engines shard over all cores. Per-period figures from a random sample of the design (its cost "
         "per run is the same for every run); leap figures from the whole design (the 1e6 grid: a "
-        "random sample). Numba: the per-period loop of `bench_engine.py` (float64, both cores, "
-        "10 000 runs; it carries 4 accumulators, not the 25 metrics). Chunk: runs per `simulate` batch (the "
+        "random sample). Numba: the per-period loop of `bench_engine.py` (float64, both cores, best of 5; "
+        "not the experiment's runs but 10 000 random runs x 3 000 periods of one shared plant, and it "
+        "carries 4 accumulators, not the 25 metrics: a machine-speed yardstick, the same for every row; "
+        "the leap's periods/s count the periods it skips). Chunk: runs per `simulate` batch (the "
         "experiment's chunk_size; the lane engine finishes every chunk's slowest runs on its own).", "",
         "| experiment | chunk | dtype | leap runs/s | per-period runs/s | leap / per-period | leap periods/s | "
         "per-period periods/s | Numba periods/s | leap / Numba |",

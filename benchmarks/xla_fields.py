@@ -1,12 +1,14 @@
 """What one loop-carried array costs XLA's CPU runtime per loop iteration: the measurement behind
 the README's "a period costs about its carried arrays"; written to benchmarks/XLA_FIELDS.md.
 
-    python benchmarks/xla_fields.py
+A ``fori_loop`` of 20 000 iterations updates K arrays of N float64 lanes, each with its own cheap
+elementwise expression (a compare, a multiply, a max and a select), either as K separate (N,)
+arrays or as one (N, K) array built with ``jnp.stack`` of the K expressions.  The time per
+iteration, against K and N, splits into a fixed cost per written array and a cost per lane.  (One
+broadcast expression over a whole (K, N) array is a single array to XLA, and cheap: what costs is
+the number of distinct expressions written, which is what the engine's carried fields are.)
 
-A ``fori_loop`` of 20 000 iterations updates K arrays of N float64 lanes with the same cheap
-elementwise expression (a compare, a multiply, a max and a select each), either as K separate
-(N,) arrays or packed into one (N, K) array.  The time per iteration, against K and N, splits
-into a fixed cost per written array and a cost per lane.
+    python benchmarks/xla_fields.py [--out FILE]
 """
 
 from __future__ import annotations
@@ -50,7 +52,13 @@ def per_iteration_us(n: int, k: int, packed: bool) -> float:
 
 
 def main() -> None:
+    import argparse
+
     import jax
+
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", default=str(HERE / "XLA_FIELDS.md"))
+    args = ap.parse_args()
 
     jax.config.update("jax_enable_x64", True)
     from bench_engine import machine
@@ -63,7 +71,7 @@ def main() -> None:
             rows.append((n, k, sep, pk))
             print(n, k, sep, pk, flush=True)
     by = {(n, k): sep for n, k, sep, _ in rows}
-    # cost of one more written array: (K=14 - K=1) / 13, at each N; its fixed part from N = 128 and 1 024
+    # cost of one more written array: (K=14 - K=1) / 13 at each N; fixed part and per-lane slope from N = 128 and 8 192
     per_field = {n: (by[(n, 14)] - by[(n, 1)]) / 13 for n in (128, 1024, 8192)}
     per_lane_ns = 1e3 * (per_field[8192] - per_field[128]) / (8192 - 128)
     fixed_us = per_field[128] - 128 * per_lane_ns / 1e3
@@ -77,10 +85,10 @@ def main() -> None:
         lines.append(f"| {n:,} | {k} | {sep:.2f} | {'—' if pk is None else f'{pk:.2f}'} |")
     lines += ["", f"One more written array costs {per_field[128]:.2f} µs per iteration at 128 lanes, "
               f"{per_field[1024]:.2f} at 1 024 and {per_field[8192]:.2f} at 8 192: about {fixed_us:.2f} µs fixed "
-              f"plus {per_lane_ns:.2f} ns per lane, for an expression of four cheap operations. Packing the "
-              "arrays into one (N, K) array is slower, not faster."]
-    (HERE / "XLA_FIELDS.md").write_text("\n".join(lines) + "\n")
-    print("written", HERE / "XLA_FIELDS.md")
+              f"plus {per_lane_ns:.2f} ns per lane, for an expression of four cheap operations. Packing "
+              "K different expressions into one (N, K) array with `jnp.stack` is slower, not faster."]
+    Path(args.out).write_text("\n".join(lines) + "\n")
+    print("written", args.out)
 
 
 if __name__ == "__main__":

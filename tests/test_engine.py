@@ -277,21 +277,24 @@ def test_expm_matches_scipy_on_both_modes_and_on_random_matrices():
     assert np.array_equal(np.asarray(expm(np.zeros((3, 3)))), np.eye(3))
 
 
-def test_a_vmapped_expm_squares_each_matrix_as_often_as_it_would_alone():
-    # the squaring loop runs up to the batch's largest count with a select for the matrices already
-    # done: a batch mixing small and large norms (one and a dozen squarings) must give each matrix
-    # exactly what it gives alone
+def test_a_vmapped_expm_squares_each_matrix_as_often_as_its_own_norm_needs():
+    # the squaring loop runs up to the batch's largest count, each matrix stopping at its own: in a
+    # batch mixing norms from 1e-6 to 3e3 (no squaring to a dozen), each exponential must still be
+    # scipy's.  Rotations (exp of a skew-symmetric matrix) keep every result O(1) whatever the
+    # norm, so one squaring too many or too few is off by O(1), far above the rounding tolerance.
     import jax
     import jax.numpy as jnp
 
     from vbmsweep.model import expm
 
     rng = np.random.default_rng(3)
-    ms = rng.normal(size=(6, 5, 5)) * np.array([1e-6, 0.1, 1.0, 30.0, 1e3, 0.0])[:, None, None]
-    batch = np.asarray(jax.vmap(expm)(jnp.asarray(ms)))
-    for m, b in zip(ms, batch):
-        assert np.array_equal(np.asarray(expm(jnp.asarray(m))), b)
-    np.testing.assert_allclose(batch[3], scipy.linalg.expm(ms[3]), rtol=0, atol=1e-11 * np.abs(batch[3]).max())
+    s = rng.normal(size=(7, 5, 5))
+    scales = np.array([1e-6, 0.1, 1.0, 3.0, 30.0, 3e3, 0.0])
+    ms = (s - np.swapaxes(s, 1, 2)) * scales[:, None, None]
+    for batch in (ms, ms[::-1], ms[5:6]):
+        out = np.asarray(jax.jit(jax.vmap(expm))(jnp.asarray(batch)))
+        for m, e in zip(batch, out):
+            np.testing.assert_allclose(e, scipy.linalg.expm(m), rtol=0, atol=1e-9)
 
 
 def test_no_program_calls_lapack():

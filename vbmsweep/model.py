@@ -83,7 +83,8 @@ def expm(a):
     thread pool from inside that pool and deadlocks there (jaxlib 0.10.2, 2 threads: every thread
     waits in ParallelBatchMap).  With ||a / 2^s||_1 <= 1/2 the truncation error is below
     0.5^19/19! ~ 2e-23 relative, so the result is exp(a) to rounding (tests/test_engine.py checks
-    it against scipy)."""
+    it against scipy).  The squarings are a while loop (each matrix stops at its own count), so
+    expm is not reverse-mode differentiable; nothing in vbmsweep differentiates it."""
     n = a.shape[-1]
     eye = jnp.eye(n, dtype=a.dtype)
     norm = jnp.max(jnp.sum(jnp.abs(a), axis=-2), axis=-1)
