@@ -279,7 +279,7 @@ def test_expm_matches_scipy_on_both_modes_and_on_random_matrices():
 
 def test_a_vmapped_expm_squares_each_matrix_as_often_as_its_own_norm_needs():
     # the squaring loop runs up to the batch's largest count, each matrix stopping at its own: in a
-    # batch mixing norms from 1e-6 to 3e3 (no squaring to a dozen), each exponential must still be
+    # batch mixing norms from 1e-6 to 3e3 (0, 1, 5, 6, 9 and 16 squarings), each exponential must be
     # scipy's.  Rotations (exp of a skew-symmetric matrix) keep every result O(1) whatever the
     # norm, so one squaring too many or too few is off by O(1), far above the rounding tolerance.
     import jax
