@@ -281,7 +281,8 @@ def test_a_leaps_last_sample_is_where_a_scan_of_the_engines_own_tests_puts_it(dt
 
 
 def test_brake_tables_are_the_powers_and_sums_they_claim():
-    # against numpy: Phi^(2^i) by repeated multiplication, Q_i by the explicit sum
+    # against numpy: D_i = Phi^(2^i) - I by repeated multiplication (and, for its small entries,
+    # against scipy's expm of the scaled matrix less I), Q_i by the explicit sum
     from vbmsweep.params import RunParams
 
     p, _ = make_params()
@@ -289,12 +290,21 @@ def test_brake_tables_are_the_powers_and_sums_they_claim():
     integrate._enable_x64()
     tab = leap.leap_tables(p1)
     from scipy.linalg import expm
+    from xref_longdouble import expm_longdouble
 
     a = np.asarray(leap.brake_matrix(p1))
     phi = expm(a * 0.1)
-    for i in (0, 3, 7):
+    for i in (0, 3, 7, 14):
         n = 2 ** i
-        np.testing.assert_allclose(np.asarray(tab.phi[i]), np.linalg.matrix_power(phi, n)[:2], rtol=1e-10, atol=1e-14)
+        d = np.linalg.matrix_power(phi, n)[:2] - np.eye(3)[:2]
+        np.testing.assert_allclose(np.asarray(tab.d[i]), d, rtol=1e-9, atol=1e-14 * np.abs(d).max())
+        # entry by entry, the smallest included (D_00 ~ 4e-7 at i = 0): D, not Phi rounded near 1
+        # less I, against a long-double exponential (tests/xref_longdouble.py)
+        exact = (expm_longdouble(a * 0.1 * n) - np.eye(3))[:2]
+        nonzero = exact != 0
+        np.testing.assert_allclose(np.asarray(tab.d[i])[nonzero], exact[nonzero].astype(float), rtol=1e-11)
+        if i > 7:
+            continue
         q = sum(np.linalg.matrix_power(phi, l).T @ np.diag([1.0, 0, 0]) @ np.linalg.matrix_power(phi, l)
                 for l in range(n))
         np.testing.assert_allclose(np.asarray(tab.q[i]), q, rtol=1e-10, atol=1e-12)

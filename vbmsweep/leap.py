@@ -17,7 +17,8 @@ divergence test are intervals of Z too.  So over a monotone stretch whose two en
 U = 0, lie on the same side of the band and inside the envelope, every sample between does.
 
 A leap advances such a run by 2^i whole periods at once with the exact brake-mode matrix
-Phi^(2^i) (one table per plant, :func:`leap_tables`) and folds the skipped samples into the
+Phi^(2^i), applied as its displacement x + (Phi^(2^i) - I) x (one table per plant,
+:func:`leap_tables`), and folds the skipped samples into the
 metrics in closed form: sum E^2 through the quadratic form Q_i = sum_{l < 2^i} (Phi^l)' e1 e1' Phi^l;
 max |E|, the cycle-window max, the excursion peak and the deepest Z from the end samples (Z is
 monotone); on-time, volt-seconds, energy, hydraulic work, switches, alpha events and band exits
@@ -46,7 +47,7 @@ from . import integrate as ig
 from . import metrics as mx
 from .controllers import VSC, Observation, vsc_voltage
 from .disturbances import f_dist_n
-from .model import expm, net_force_n
+from .model import expm_minus_identity, net_force_n
 from .params import N_STEPS_MAX, PlantState, RunParams, rho_g
 
 J_LEVELS = 14
@@ -76,10 +77,10 @@ def applies(cfg: ig.SimConfig) -> bool:
 
 
 class LeapTables(NamedTuple):
-    """Brake-mode powers of one plant: rows (e, V) of Phi^(2^i) on (e, V, n0), shape (J+1, 2, 3);
-    the quadratic forms Q_i (J+1, 3, 3); and which levels are usable (J+1,)."""
+    """Brake-mode powers of one plant: rows (e, V) of D_i = Phi^(2^i) - I on (e, V, n0), shape
+    (J+1, 2, 3); the quadratic forms Q_i (J+1, 3, 3); and which levels are usable (J+1,)."""
 
-    phi: Any
+    d: Any
     q: Any
     ok: Any
 
@@ -97,18 +98,24 @@ def brake_matrix(p: RunParams):
 
 
 def leap_tables(p: RunParams) -> LeapTables:
-    """Phi^(2^i) and Q_i for i = 0..J by repeated squaring: Q_{i+1} = Q_i + Phi_i' Q_i Phi_i."""
-    phi = expm(brake_matrix(p) * p.ts_s)
-    phi = phi.at[2].set(jnp.array([0.0, 0.0, 1.0], dtype=phi.dtype))  # n0 frozen exactly
-    q = jnp.zeros((3, 3), dtype=phi.dtype).at[0, 0].set(1.0)
-    phis, qs = [phi], [q]
+    """D_i = Phi^(2^i) - I and Q_i for i = 0..J by repeated squaring: D_{i+1} = D_i^2 + 2 D_i,
+    Q_{i+1} = Q_i + Phi_i' Q_i Phi_i.  A leap adds D x to x (the displacement, not the whole new
+    state), so a run at rest, where the per-period step rounds to no change, stays put to rounding
+    of its displacement instead of moving by the rounding of entries near 1 (a start at rest on the
+    band edge then leaps as far as any other run)."""
+    d = expm_minus_identity(brake_matrix(p) * p.ts_s)
+    d = d.at[2].set(jnp.zeros(3, dtype=d.dtype))  # n0 frozen exactly
+    eye = jnp.eye(3, dtype=d.dtype)
+    q = jnp.zeros((3, 3), dtype=d.dtype).at[0, 0].set(1.0)
+    ds, qs = [d], [q]
     for _ in range(J_LEVELS):
+        phi = d + eye
         q = q + phi.T @ q @ phi
-        phi = phi @ phi
-        phis.append(phi)
+        d = d @ d + 2.0 * d
+        ds.append(d)
         qs.append(q)
-    phis, qs = jnp.stack(phis), jnp.stack(qs)
-    ok = jnp.all(jnp.isfinite(phis) & (jnp.abs(phis) < TABLE_LIMIT), axis=(1, 2)) & jnp.all(
+    ds, qs = jnp.stack(ds), jnp.stack(qs)
+    ok = jnp.all(jnp.isfinite(ds) & (jnp.abs(ds) < TABLE_LIMIT), axis=(1, 2)) & jnp.all(
         jnp.isfinite(qs) & (jnp.abs(qs) < TABLE_LIMIT), axis=(1, 2))
     ok = jnp.cumprod(ok.astype(jnp.int32)).astype(bool)  # a level is usable only if all below are
     # unusable levels are zeroed, and so are entries below 1e-200 (a decayed mode): denormal and
@@ -117,7 +124,7 @@ def leap_tables(p: RunParams) -> LeapTables:
         x = jnp.where(ok[:, None, None], x, 0.0)
         return jnp.where(jnp.abs(x) < 1e-200, 0.0, x)
 
-    return LeapTables(clean(phis[:, :2, :]), clean(qs), ok)
+    return LeapTables(clean(ds[:, :2, :]), clean(qs), ok)
 
 
 def _sigma(e, a):
@@ -216,9 +223,9 @@ def leap(c: ig._Carry, k, p: RunParams, tab: LeapTables, cfg: ig.SimConfig):
                start_ok & cur_ok & barriers_found,
                c.m.sum_e2)
 
-    def advance(phi, e, v):
-        return (phi[0, 0] * e + phi[0, 1] * v + phi[0, 2] * n0,
-                phi[1, 0] * e + phi[1, 1] * v + phi[1, 2] * n0)
+    def advance(d, e, v):  # x + (Phi^L - I) x
+        return (e + (d[0, 0] * e + d[0, 1] * v + d[0, 2] * n0),
+                v + (d[1, 0] * e + d[1, 1] * v + d[1, 2] * n0))
 
     def propose(j, sp: _Span):
         # Checked at the far end x_{s+L} only: with Z monotone over x_{s-1}..x_{s+L} every sample
@@ -226,9 +233,9 @@ def leap(c: ig._Carry, k, p: RunParams, tab: LeapTables, cfg: ig.SimConfig):
         # and x_{s-1}, x_s are known to (start_ok, cur_ok).
         i = J_LEVELS - j
         length = jnp.left_shift(jnp.int32(1), jnp.asarray(i, jnp.int32))
-        phi, q = tab.phi[i], tab.q[i]
-        e_np, v_np = advance(phi, sp.e_prev, sp.v_prev)  # x_{s+L-1}
-        e_nc, v_nc = advance(phi, sp.e, sp.v)  # x_{s+L}
+        d, q = tab.d[i], tab.q[i]
+        e_np, v_np = advance(d, sp.e_prev, sp.v_prev)  # x_{s+L-1}
+        e_nc, v_nc = advance(d, sp.e, sp.v)  # x_{s+L}
         z_nc = p.z_ref_m - e_nc
         k_end = sp.k + length  # x_{s+L} is the sample of iteration k_end
         t_end = k_end.astype(dtype) * p.ts_s

@@ -75,6 +75,30 @@ EXPM_TAYLOR_DEGREE = 18
 EXPM_MAX_SQUARINGS = 64
 
 
+def _scaled(a):
+    """The scaling of :func:`expm`: ``(a / 2^s, s)`` with ||a / 2^s||_1 <= 1/2 (2^-s is exact)."""
+    norm = jnp.max(jnp.sum(jnp.abs(a), axis=-2), axis=-1)
+    s = jnp.clip(jnp.ceil(jnp.log2(norm / 0.5)), 0, EXPM_MAX_SQUARINGS)
+    s = jnp.where(jnp.isfinite(s), s, EXPM_MAX_SQUARINGS).astype(jnp.int32)
+    return a * jnp.exp2(-s.astype(a.dtype)), s
+
+
+def _taylor_tail(x):
+    """I + x/2! + x^2/3! + ... (degree EXPM_TAYLOR_DEGREE - 1), so exp(x) = I + x @ this."""
+    eye = jnp.eye(x.shape[-1], dtype=x.dtype)
+    p = eye
+    for k in range(EXPM_TAYLOR_DEGREE, 1, -1):
+        p = eye + (x @ p) / k
+    return p
+
+
+def _square_s_times(p, s, step):
+    # s squarings (vmapped: up to the batch's largest s, JAX keeping each matrix once its own s is
+    # reached; a fixed count of EXPM_MAX_SQUARINGS under a select did all 64 for every matrix)
+    return lax.while_loop(lambda ip: ip[0] < s, lambda ip: (ip[0] + 1, step(ip[1])),
+                          (jnp.zeros((), jnp.int32), p))[1]
+
+
 def expm(a):
     """exp(a) of one small square matrix: scaling and squaring with a degree-18 Taylor polynomial.
 
@@ -85,19 +109,18 @@ def expm(a):
     0.5^19/19! ~ 2e-23 relative, so the result is exp(a) to rounding (tests/test_engine.py checks
     it against scipy).  The squarings are a while loop (each matrix stops at its own count), so
     expm is not reverse-mode differentiable; nothing in vbmsweep differentiates it."""
-    n = a.shape[-1]
-    eye = jnp.eye(n, dtype=a.dtype)
-    norm = jnp.max(jnp.sum(jnp.abs(a), axis=-2), axis=-1)
-    s = jnp.clip(jnp.ceil(jnp.log2(norm / 0.5)), 0, EXPM_MAX_SQUARINGS)
-    s = jnp.where(jnp.isfinite(s), s, EXPM_MAX_SQUARINGS).astype(jnp.int32)
-    x = a * jnp.exp2(-s.astype(a.dtype))  # a power of two: exact
-    p = eye
-    for k in range(EXPM_TAYLOR_DEGREE, 0, -1):
-        p = eye + (x @ p) / k
-    # s squarings (vmapped: up to the batch's largest s, JAX keeping each matrix once its own s is
-    # reached; a fixed count of EXPM_MAX_SQUARINGS under a select did all 64 for every matrix)
-    return lax.while_loop(lambda ip: ip[0] < s, lambda ip: (ip[0] + 1, ip[1] @ ip[1]),
-                          (jnp.zeros((), jnp.int32), p))[1]
+    x, s = _scaled(a)
+    eye = jnp.eye(a.shape[-1], dtype=a.dtype)
+    p = eye + (x @ _taylor_tail(x)) / 1
+    return _square_s_times(p, s, lambda p: p @ p)
+
+
+def expm_minus_identity(a):
+    """exp(a) - I, without forming exp(a) (which would round its entries near 1 and lose the small
+    ones): the same scaling and Taylor polynomial less its constant term, squared as
+    D(2x) = D(x)^2 + 2 D(x)."""
+    x, s = _scaled(a)
+    return _square_s_times(x @ _taylor_tail(x), s, lambda d: d @ d + 2.0 * d)
 
 
 def exact_step_matrices(p: RunParams, released: bool, dt_s):
