@@ -24,8 +24,8 @@ EVENTS = ("diverged_at_s", "alpha_errors_m", "peak_errors_m", "exit_f_net_n", "a
 TOL = 1e-7
 """Continuous metrics agree to TOL x max(1, |value|).  The two engines round differently and the
 sampled closed loop amplifies rounding (the brake mode has an unstable real root for psi > 0).
-Measured on 20 000 of these runs (seed 1): over 300 s the worst is 1.3e-9 (3 runs above 1e-9); over
-600 s final_error_m reaches 2.3e-7 (1 076 runs above 1e-9; benchmarks/leap_600s.py).  Against a
+Measured on 20 000 of these runs (seed 1): over 300 s the worst is 1.3e-9 (alpha_errors_m); over
+600 s final_error_m reaches 2.3e-7 (1 073 runs above 1e-9; benchmarks/leap_600s.py).  Against a
 long-double simulation of the same discrete system the leap is the more accurate engine
 (benchmarks/leap_xref.py: 31 against the per-period engine's 155 of 2 000 runs above 1e-9), so the
 1e-9 between the engines is mostly the per-period engine's own rounding.  TOL leaves room for another CPU's
@@ -138,7 +138,7 @@ def test_over_600_s_the_leap_is_closer_to_a_long_double_reference_than_the_per_p
     independent port; run in float64 with the engine's matrices it reproduces the per-period
     engine's counts), that difference is mostly the per-period engine's own rounding: fewer leap
     runs miss X by 1e-9, and the leap is the closer engine in most runs
-    (benchmarks/leap_xref.py on 2 000 runs: 31 against 155 runs above 1e-9, closer in 80 %)."""
+    (benchmarks/leap_xref.py on 2 000 runs: 31 against 155 runs above 1e-9, closer in 82 %)."""
     from xref_longdouble import simulate_ref
 
     p, steps = random_runs(600, seed=5, horizon_s=600.0)
