@@ -21,7 +21,6 @@ import numpy as np
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent / "tests"))
-sys.path.insert(0, str(HERE))
 
 
 def main() -> None:
@@ -31,22 +30,16 @@ def main() -> None:
     ap.add_argument("--out", default=str(HERE / "LEAP_XREF.md"))
     args = ap.parse_args()
 
-    import jax
-    import jax.numpy as jnp
-    from test_leap import COUNTS, count_differs, random_runs, relative
+    from test_leap import COUNTS, count_differs, engine_step_matrices, random_runs, relative
     from xref_longdouble import simulate_ref
 
-    from vbmsweep import integrate, model
-    from vbmsweep.params import RunParams
+    from vbmsweep import integrate
 
     t0 = time.perf_counter()
     p, steps = random_runs(args.runs, seed=args.seed, horizon_s=600.0)
     a = integrate.simulate(p, n_periods=steps, leap=False)
     b = integrate.simulate(p, n_periods=steps, leap=True)
-    dev = integrate.as_device_params(p, "float64", RunParams(*(True for _ in p)))
-    mats = [np.asarray(jax.vmap(lambda r, rel=rel: jnp.concatenate(model.exact_step_matrices(r, rel, r.ts_s), axis=1))(dev))
-            for rel in (True, False)]
-    port = simulate_ref(p, np.float64, mats)
+    port = simulate_ref(p, np.float64, engine_step_matrices(p))
     x = simulate_ref(p)
     counts = ("switch_count", "brake_releases", "diverged")
 

@@ -103,6 +103,14 @@ def count_differs(a: dict, b: dict, names) -> np.ndarray:
     return out
 
 
+def engine_step_matrices(p) -> list[np.ndarray]:
+    """The per-period engine's [Phi | Gamma] of each run, brake released then engaged, as numpy
+    (the matrices tests/xref_longdouble.py's port steps with to reproduce the engine)."""
+    dev = integrate.as_device_params(p, "float64", RunParams(*(True for _ in p)))
+    return [np.asarray(jax.vmap(lambda r, rel=rel: jnp.concatenate(
+        integrate.exact_step_matrices(r, rel, r.ts_s), axis=1))(dev)) for rel in (True, False)]
+
+
 def compare(a: dict, b: dict, tol: float = TOL) -> dict[str, float]:
     """Assert that the counts and events agree exactly and the continuous metrics to ``tol``;
     return the worst relative difference of each metric."""
@@ -144,9 +152,7 @@ def test_over_600_s_the_leap_is_closer_to_a_long_double_reference_than_the_per_p
     p, steps = random_runs(600, seed=5, horizon_s=600.0)
     a = integrate.simulate(p, n_periods=steps, leap=False)
     b = integrate.simulate(p, n_periods=steps, leap=True)
-    dev = integrate.as_device_params(p, "float64", RunParams(*(True for _ in p)))
-    mats = [np.asarray(jax.vmap(lambda r, rel=rel: jnp.concatenate(
-        integrate.exact_step_matrices(r, rel, r.ts_s), axis=1))(dev)) for rel in (True, False)]
+    mats = engine_step_matrices(p)
     counts = ("switch_count", "brake_releases", "diverged")
     port = simulate_ref(p, np.float64, mats)
     for k in counts:  # the port is the per-period recurrence

@@ -111,8 +111,7 @@ def expm(a):
     expm is not reverse-mode differentiable; nothing in vbmsweep differentiates it."""
     x, s = _scaled(a)
     eye = jnp.eye(a.shape[-1], dtype=a.dtype)
-    p = eye + (x @ _taylor_tail(x)) / 1
-    return _square_s_times(p, s, lambda p: p @ p)
+    return _square_s_times(eye + x @ _taylor_tail(x), s, lambda p: p @ p)
 
 
 def expm_minus_identity(a):
