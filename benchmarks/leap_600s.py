@@ -5,15 +5,14 @@
 
 Four simulations of the same random runs (tests/test_leap.py::random_runs, 600 s): the
 per-period engine (A), the leap (B), the per-period engine with every entry of both modes' step
-matrices Phi (MODEL.md's exact discretisation, model.exact_step_matrices) multiplied by 1 + 2^-52,
-i.e. moved by one or two units in the last place (D), and the per-period engine with E0 moved by
-one unit in the last place of Z_ref (C).  For each metric it reports the largest relative
-difference |x - y| / max(1, |x|) and how many runs exceed 1e-9, for B, D and C against A, and how
-many runs differ in a count (switch_count, brake_releases, on_time_s, volt_seconds, diverged).
-D and C probe how sensitive the per-period engine's own answer is to its matrices and to its
-input.  D is not what another accurate expm gives: those differ from the engine's matrices far less
-on the entries that matter (the review measured scipy's and a long-double expm).  Which engine's
-rounding the 1e-9 misses are is measured against a long-double reference in leap_xref.py.
+matrices Phi moved up by Phi_ij * 2^-52 (D: one or two units in the last place of a float64 Phi,
+about the error the engine made when it stepped with Phi rather than its displacement Phi - I;
+tests/test_leap.py::phi_one_ulp_up), and the per-period engine with E0 moved by one unit in the last
+place of Z_ref (C).  For each metric it reports the largest relative difference
+|x - y| / max(1, |x|) and how many runs exceed 1e-9, for B, D and C against A, and how many runs
+differ in a count (switch_count, brake_releases, on_time_s, volt_seconds, diverged).  D and C
+probe how sensitive the per-period engine's own answer is to its matrices and to its input.  Which
+engine's rounding a 1e-9 miss is is measured against a long-double reference in leap_xref.py.
 """
 
 from __future__ import annotations
@@ -54,8 +53,9 @@ def main() -> None:
              f"--seed {args.seed}` ({time.perf_counter() - t0:.0f} s).", "",
              f"{args.runs} random 600 s runs (tests/test_leap.py::random_runs), each simulated four times: the "
              "per-period engine (A); the leap (B); the per-period engine with every entry of both modes' step "
-             "matrices Phi multiplied by 1 + 2^-52, i.e. moved by one or two units in the last place (D, a "
-             "probe of the engine's sensitivity to its matrices); the per-period engine with E0 "
+             "matrices Phi moved up by Phi_ij 2^-52, one or two units in the last place of a float64 Phi (D, a "
+             "probe of the engine's sensitivity to its matrices: about the error of stepping with Phi "
+             "rather than its displacement Phi - I); the per-period engine with E0 "
              "moved by one ulp of Z_ref (C).", "",
              f"Runs differing from A in a count ({', '.join(COUNTS)}): leap **{int(leap_counts.sum())}**; "
              f"Phi one ulp up **{int(phi_counts.sum())}**; E0 one ulp **{int(ulp_counts.sum())}**.", "",

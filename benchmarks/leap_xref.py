@@ -39,7 +39,7 @@ def main() -> None:
     p, steps = random_runs(args.runs, seed=args.seed, horizon_s=600.0)
     a = integrate.simulate(p, n_periods=steps, leap=False)
     b = integrate.simulate(p, n_periods=steps, leap=True)
-    port = simulate_ref(p, np.float64, engine_step_matrices(p))
+    port = simulate_ref(p, np.float64, engine_step_matrices(p), displacement=True)
     x = simulate_ref(p)
     counts = ("switch_count", "brake_releases", "diverged")
 

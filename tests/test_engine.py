@@ -197,9 +197,26 @@ def test_every_sweepable_parameter_changes_the_result(name):
     base = dict(STABLE, horizon_s=300.0)
     x0 = base.get(name, PARAMETERS[name].default)
     bumped = x0 * (0.6 if name == "u_switch_v" else 1.5) if x0 != 0 else 0.01
+    if name == "f_dist_n":  # the trimmed start absorbs a constant F_dist unless F meets a stop
+        bumped = -3.2
     a, _ = run_traj(**base)
     b, _ = run_traj(**{**base, name: bumped})
     assert a["final_error_m"] != b["final_error_m"] or a["switch_count"] != b["switch_count"]
+
+
+@pytest.mark.parametrize("f_dist_n", [1.0, 3.0, -3.0])
+def test_a_constant_disturbance_is_absorbed_by_the_trimmed_start(f_dist_n):
+    # MODEL.md: the run starts at rest with F_net = 0, F(0) = psi rho g Z(0) - F_dist, and the
+    # closed loop sees F only through F_net = F + F_dist - psi rho g Z: a constant F_dist shifts F
+    # and changes nothing else, to rounding, while F stays off the VBM stops (|F| < 3.43 N here;
+    # at -3.2 N it meets one and the run changes, see the test above)
+    base = dict(STABLE, horizon_s=300.0)
+    a, ta = run_traj(**base)
+    b, tb = run_traj(**{**base, "f_dist_n": f_dist_n})
+    np.testing.assert_allclose(tb.f_vbm_n, ta.f_vbm_n - f_dist_n, rtol=0, atol=1e-12)
+    for k in a:
+        x, y = np.asarray(a[k], float), np.asarray(b[k], float)
+        np.testing.assert_allclose(y, x, rtol=1e-12, atol=1e-12, equal_nan=True, err_msg=k)
 
 
 def test_float32_is_selectable_and_close():

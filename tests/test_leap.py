@@ -1,7 +1,7 @@
 """The exact period skipping (vbmsweep.leap) against the per-period engine, run for run.
 
 The two engines share the per-period code; the leap replaces whole brake-mode stretches by
-Phi^(2^i) and folds the skipped samples in closed form.  Independent checks of the per-period
+x + (Phi^(2^i) - I) x and folds the skipped samples in closed form.  Independent checks of the per-period
 engine itself (DOP853 references, closed-form linear modes) are in test_engine.py and
 test_cycle.py and run through the leap by default.
 """
@@ -21,15 +21,18 @@ from vbmsweep.params import N_STEPS_MAX, RunParams, make_params
 
 COUNTS = ("diverged", "switch_count", "brake_releases", "on_time_s", "volt_seconds")
 EVENTS = ("diverged_at_s", "alpha_errors_m", "peak_errors_m", "exit_f_net_n", "alpha_e_m", "alpha_f_net_n")
-TOL = 1e-7
+TOL = 1e-8
 """Continuous metrics agree to TOL x max(1, |value|).  The two engines round differently and the
 sampled closed loop amplifies rounding (the brake mode has an unstable real root for psi > 0).
-Measured on 20 000 of these runs (seed 1): over 300 s the worst is 1.3e-9 (alpha_errors_m); over
-600 s final_error_m reaches 2.3e-7 (1 073 runs above 1e-9; benchmarks/leap_600s.py).  Against a
-long-double simulation of the same discrete system the leap is the more accurate engine
-(benchmarks/leap_xref.py: 31 against the per-period engine's 155 of 2 000 runs above 1e-9), so the
-1e-9 between the engines is mostly the per-period engine's own rounding.  TOL leaves room for another CPU's
-rounding; counts and event instants agree exactly."""
+Measured on 20 000 of these runs (seed 1, 600 s; benchmarks/leap_600s.py): worst 1.4e-9
+(final_error_m), and 2 runs above 1e-9 in any metric (ONE_E9_RUNS_MAX bounds how many may be).
+Stepping with Phi instead of its displacement Phi - I (model.exact_step_displacement), the worst
+was 2.3e-7 with 1 073 runs above 1e-9.  TOL leaves room for another CPU's rounding; counts and
+event instants agree exactly."""
+
+ONE_E9_RUNS_MAX = 20
+"""At most this many of test_random_runs_agree's 20 000 runs (0.1 %) may differ by more than 1e-9 in
+a continuous metric (issue 12's figure; measured: 2)."""
 
 
 def random_runs(n: int, seed: int, horizon_s: float = 600.0):
@@ -63,27 +66,27 @@ def random_runs(n: int, seed: int, horizon_s: float = 600.0):
 
 @contextlib.contextmanager
 def phi_one_ulp_up():
-    """Inside the block the per-period engine steps with every entry of both modes' Phi (model.
-    exact_step_matrices) multiplied by 1 + 2^-52, i.e. moved by one or two units in the last place
-    (Gamma unchanged): a probe of the engine's sensitivity to its matrices (benchmarks/leap_600s.py).
-    Accurate evaluations of the same exponential (scipy, long double) differ from the engine's far
-    less on the entries that matter.  Its programs are compiled afresh on entry and on exit."""
-    exact = integrate.exact_step_matrices
+    """Inside the block the per-period engine steps with every entry of both modes' Phi moved up by
+    Phi_ij * 2^-52, i.e. by one or two units in the last place of a float64 Phi (its displacement
+    Phi - I, model.exact_step_displacement, by the same amount; Gamma unchanged): a probe of the
+    engine's sensitivity to its matrices (benchmarks/leap_600s.py).  Its programs are compiled
+    afresh on entry and on exit."""
+    exact = integrate.exact_step_displacement
 
     def rounded(p, released, dt_s):
-        phi, gamma = exact(p, released, dt_s)
-        return phi * (1.0 + 2.0 ** -52), gamma
+        d, gamma = exact(p, released, dt_s)
+        return d + (d + jnp.eye(3, dtype=d.dtype)) * 2.0 ** -52, gamma
 
     def fresh():
         integrate._batched.cache_clear()
         jax.clear_caches()
 
     fresh()
-    integrate.exact_step_matrices = rounded
+    integrate.exact_step_displacement = rounded
     try:
         yield
     finally:
-        integrate.exact_step_matrices = exact
+        integrate.exact_step_displacement = exact
         fresh()
 
 
@@ -104,11 +107,12 @@ def count_differs(a: dict, b: dict, names) -> np.ndarray:
 
 
 def engine_step_matrices(p) -> list[np.ndarray]:
-    """The per-period engine's [Phi | Gamma] of each run, brake released then engaged, as numpy
-    (the matrices tests/xref_longdouble.py's port steps with to reproduce the engine)."""
+    """The per-period engine's [Phi - I | Gamma] of each run, brake released then engaged, as numpy
+    (the matrices tests/xref_longdouble.py's port steps with, ``displacement=True``, to reproduce
+    the engine)."""
     dev = integrate.as_device_params(p, "float64", RunParams(*(True for _ in p)))
     return [np.asarray(jax.vmap(lambda r, rel=rel: jnp.concatenate(
-        integrate.exact_step_matrices(r, rel, r.ts_s), axis=1))(dev)) for rel in (True, False)]
+        integrate.exact_step_displacement(r, rel, r.ts_s), axis=1))(dev)) for rel in (True, False)]
 
 
 def compare(a: dict, b: dict, tol: float = TOL) -> dict[str, float]:
@@ -129,24 +133,29 @@ def compare(a: dict, b: dict, tol: float = TOL) -> dict[str, float]:
 
 @pytest.mark.slow
 def test_random_runs_agree():
-    """20 000 random runs of 300 s (up to 30 000 periods each): identical switch counts, brake
+    """20 000 random runs of 600 s (up to 60 000 periods each): identical switch counts, brake
     releases, on-time, divergence (and its instant), alpha and cycle points, every continuous
-    metric to TOL."""
-    p, steps = random_runs(20_000, seed=1, horizon_s=300.0)
+    metric to TOL, and all but ONE_E9_RUNS_MAX runs to 1e-9."""
+    p, steps = random_runs(20_000, seed=1, horizon_s=600.0)
     a = integrate.simulate(p, n_periods=steps, leap=False)
     b = integrate.simulate(p, n_periods=steps, leap=True)
     assert 0.01 < np.mean(a["diverged"]) < 0.9  # the sample holds diverging and bounded runs
     compare(a, b)
+    above = np.zeros(len(p.K2), bool)
+    for k in mx.METRIC_NAMES:
+        if k not in COUNTS:
+            above |= relative(a[k], b[k]) > 1e-9
+    assert above.sum() <= ONE_E9_RUNS_MAX, above.sum()
 
 
 @pytest.mark.slow
-def test_over_600_s_the_leap_is_closer_to_a_long_double_reference_than_the_per_period_engine():
-    """Over 600 s the two engines differ by more than 1e-9 in a few runs (issue 12 asks for 1e-9).
-    Measured against the same discrete system in long double (tests/xref_longdouble.py, an
-    independent port; run in float64 with the engine's matrices it reproduces the per-period
-    engine's counts), that difference is mostly the per-period engine's own rounding: fewer leap
-    runs miss X by 1e-9, and the leap is the closer engine in most runs
-    (benchmarks/leap_xref.py on 2 000 runs: 31 against 155 runs above 1e-9, closer in 82 %)."""
+def test_over_600_s_both_engines_match_a_long_double_reference():
+    """Both float64 engines against the same discrete system in long double (tests/xref_longdouble.py,
+    an independent port; run in float64 with the engine's displacement matrices it reproduces the
+    per-period engine's counts), over 600 s, on final_error_m (the metric where they differ most).
+    Measured on 2 000 runs (benchmarks/leap_xref.py): median error 2.9e-13 (per-period) and 1.2e-13
+    (leap), none above 1e-9.  Stepping with Phi rather than Phi - I the per-period engine's median was
+    3.3e-11 with 155 runs above 1e-9, and the leap's 2.2e-12 with 31: this test fails for that form."""
     from xref_longdouble import simulate_ref
 
     p, steps = random_runs(600, seed=5, horizon_s=600.0)
@@ -154,17 +163,16 @@ def test_over_600_s_the_leap_is_closer_to_a_long_double_reference_than_the_per_p
     b = integrate.simulate(p, n_periods=steps, leap=True)
     mats = engine_step_matrices(p)
     counts = ("switch_count", "brake_releases", "diverged")
-    port = simulate_ref(p, np.float64, mats)
+    port = simulate_ref(p, np.float64, mats, displacement=True)
     for k in counts:  # the port is the per-period recurrence
         np.testing.assert_array_equal(np.asarray(port[k]), np.asarray(a[k]), err_msg=k)
     x = simulate_ref(p)
     same = ~count_differs(x, a, counts) & ~count_differs(x, b, counts)
-    ea = relative(x["final_error_m"], a["final_error_m"])[same]
-    eb = relative(x["final_error_m"], b["final_error_m"])[same]
-    assert (ea > 1e-9).sum() >= 10, (ea > 1e-9).sum()  # the sample holds runs the 1e-9 target misses
-    assert (eb > 1e-9).sum() < (ea > 1e-9).sum()
-    assert np.median(eb) <= np.median(ea)
-    assert np.mean(eb < ea) > 0.5
+    assert same.mean() > 0.98  # counts of a few chaotic runs depend on the last bit
+    for engine in (a, b):
+        err = relative(x["final_error_m"], engine["final_error_m"])[same]
+        assert np.median(err) < 1e-12, np.median(err)
+        assert (err > 1e-9).sum() <= len(err) // 100, (err > 1e-9).sum()
 
 
 def test_rows_do_not_depend_on_lanes_chunks_or_order():
@@ -315,3 +323,29 @@ def test_brake_tables_are_the_powers_and_sums_they_claim():
                 for l in range(n))
         np.testing.assert_allclose(np.asarray(tab.q[i]), q, rtol=1e-10, atol=1e-12)
     assert bool(np.all(np.asarray(tab.ok)))
+
+
+@pytest.mark.parametrize("ts_s", [0.01, 0.1, 2.0])
+def test_the_engines_step_is_phi_less_identity_to_its_smallest_entry(ts_s):
+    # [Phi - I | Gamma] of both modes, entry by entry (the smallest ~4e-12 at ts = 0.01 s), against
+    # a long-double exp(a) - I of the augmented matrix (tests/xref_longdouble.py).  Phi itself,
+    # rounded near 1 and less I, misses its small diagonal entries by up to ~1e-8 relative.
+    from vbmsweep.model import exact_step_displacement, exact_step_matrices
+    from xref_longdouble import _mode_aug, expm_minus_identity_longdouble
+
+    p, _ = make_params()
+    p1 = RunParams(*(np.asarray(x, float) for x in p))
+    batch = RunParams(*(np.asarray(x, float)[None] for x in p))
+    integrate._enable_x64()
+    for released in (True, False):
+        d, gamma = (np.asarray(m) for m in exact_step_displacement(p1, released, ts_s))
+        exact = expm_minus_identity_longdouble(_mode_aug(batch, 0, released, ts_s))[:3]
+        got = np.concatenate([d, gamma], axis=1)
+        nonzero = exact != 0
+        assert np.all(got[~nonzero] == 0)
+        np.testing.assert_allclose(got[nonzero], exact[nonzero].astype(float), rtol=1e-14)  # measured 6e-16
+        phi, _ = (np.asarray(m) for m in exact_step_matrices(p1, released, ts_s))
+        rounded = phi - np.eye(3)
+        worst = np.max(np.abs(rounded - exact[:, :3].astype(float))[nonzero[:, :3]]
+                       / np.abs(exact[:, :3][nonzero[:, :3]].astype(float)))
+        assert worst > 1e-12  # the test tells the two forms apart (measured 2e-12 to 1.4e-5)

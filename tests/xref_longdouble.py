@@ -3,8 +3,9 @@ disturbances, exact state), written by the independent review of issue 12 withou
 code: run in long double (80-bit) with long-double step matrices, it is a reference for the exact
 discrete system against which both float64 engines' rounding error can be measured.
 
-    simulate_ref(p)                       # long double, long-double Phi
+    simulate_ref(p)                       # long double, long-double Phi - I (displacement form)
     simulate_ref(p, np.float64, mats)     # the same port in float64 with given (Phi | Gamma) matrices
+    simulate_ref(p, np.float64, mats, displacement=True)  # ... given (Phi - I | Gamma): the engine's form
 
 Returns final_error_m, switch_count, brake_releases, diverged, diverged_at_s per run.
 """
@@ -29,6 +30,24 @@ def expm_longdouble(a) -> np.ndarray:
     return out
 
 
+def expm_minus_identity_longdouble(a) -> np.ndarray:
+    """exp(a) - I in long double without forming exp(a) (whose entries near 1 would hold their small
+    part to 5e-20 absolute only): the Taylor series less its constant term, degree 30, on
+    a / 2^s, then s doublings D(2x) = D(x)^2 + 2 D(x)."""
+    a = np.asarray(a, np.longdouble)
+    nrm = float(np.max(np.sum(np.abs(a), axis=0)))
+    s = max(0, int(np.ceil(np.log2(nrm / 0.25)))) if nrm > 0 else 0
+    x = a / np.longdouble(2.0) ** s
+    eye = np.eye(a.shape[0], dtype=np.longdouble)
+    tail = eye.copy()  # I + x/2! + x^2/3! + ...
+    for k in range(30, 1, -1):
+        tail = eye + (x @ tail) / np.longdouble(k)
+    d = x @ tail
+    for _ in range(s):
+        d = d @ d + 2 * d
+    return d
+
+
 def _mode_aug(p, i, released: bool, dt) -> np.ndarray:
     """Augmented matrix of one mode (state Z, V, F; inputs U, F_dist) times dt, in long double
     (MODEL.md's signs)."""
@@ -47,12 +66,15 @@ def _mode_aug(p, i, released: bool, dt) -> np.ndarray:
     return a * ld(dt)
 
 
-def simulate_ref(p, dtype=np.longdouble, mats=None) -> dict[str, np.ndarray]:
+def simulate_ref(p, dtype=np.longdouble, mats=None, displacement: bool = False) -> dict[str, np.ndarray]:
     n = len(p.K2)
     P = {f: np.asarray(getattr(p, f), np.float64) for f in p._fields}
-    if mats is None:
-        m1 = np.stack([expm_longdouble(_mode_aug(p, i, True, P["ts_s"][i])) for i in range(n)]).astype(dtype)
-        m0 = np.stack([expm_longdouble(_mode_aug(p, i, False, P["ts_s"][i])) for i in range(n)]).astype(dtype)
+    if mats is None:  # long-double [Phi - I | Gamma]: Phi's small diagonal parts kept to long double
+        m1 = np.stack([expm_minus_identity_longdouble(_mode_aug(p, i, True, P["ts_s"][i]))
+                       for i in range(n)]).astype(dtype)
+        m0 = np.stack([expm_minus_identity_longdouble(_mode_aug(p, i, False, P["ts_s"][i]))
+                       for i in range(n)]).astype(dtype)
+        displacement = True
     else:
         m1, m0 = (m.astype(dtype) for m in mats)
     n_run = np.round(P["horizon_s"] / P["ts_s"]).astype(np.int64)
@@ -90,6 +112,8 @@ def simulate_ref(p, dtype=np.longdouble, mats=None) -> dict[str, np.ndarray]:
         released = (u != 0) & ~blocked
         m = np.where(released[:, None, None], m1, m0)
         xn = np.einsum("nij,nj->ni", m[:, :3, :], np.stack([z, v, f, u, fdist(kk, True)], axis=1))
+        if displacement:  # mats are [Phi - I | Gamma] (the engine's form)
+            xn = np.stack([z, v, f], axis=1) + xn
         zn, vn, fn = xn[:, 0], xn[:, 1], np.clip(np.where(released, xn[:, 2], f), -f_lim, f_lim)
         switches += (live & (u != u_prev)).astype(np.int64)
         releases += (live & (u_prev == 0) & (u != 0)).astype(np.int64)

@@ -28,7 +28,7 @@ from . import metrics as mx
 from . import observer as obsv
 from .controllers import VSC, Controller, Observation
 from .disturbances import DisturbanceTerms, f_dist_n
-from .model import (actuator_released, clip_to_stops, exact_step_matrices, net_force_n, rhs)
+from .model import (actuator_released, clip_to_stops, exact_step_displacement, net_force_n, rhs)
 from .params import PlantState, RunParams, initial_depth_m, rho_g
 
 METHODS = ("rk4", "exact")
@@ -114,17 +114,19 @@ def _rk4_period(x: PlantState, u, released, t0, p: RunParams, cfg: SimConfig) ->
 
 
 def _exact_period(x: PlantState, u, released, fd, mats) -> PlantState:
+    """x + ((Phi - I) x + Gamma [U, F_dist]) with ``mats`` from model.exact_step_displacement
+    (released, engaged): the displacement is added to x last, so no entry near 1 is rounded."""
     # Written out row by row: a vmapped 3x3 matmul lowers to a batched dot that is far slower on
     # the CPU than these fused multiply-adds.
-    (phi1, gam1), (phi0, gam0) = mats
+    (d1, gam1), (d0, gam0) = mats
     xs = (x.z_m, x.v_mps, x.f_vbm_n)
     rows = []
     for i in range(3):
-        r1 = sum(phi1[i, j] * xs[j] for j in range(3)) + gam1[i, 0] * u + gam1[i, 1] * fd
+        r1 = xs[i] + (sum(d1[i, j] * xs[j] for j in range(3)) + gam1[i, 0] * u + gam1[i, 1] * fd)
         if i == 2:  # brake engaged: F is frozen exactly, not to the rounding of expm
             r0 = xs[2]
         else:
-            r0 = sum(phi0[i, j] * xs[j] for j in range(3)) + gam0[i, 1] * fd
+            r0 = xs[i] + (sum(d0[i, j] * xs[j] for j in range(3)) + gam0[i, 1] * fd)
         rows.append(jnp.where(released, r1, r0))
     return PlantState(*rows)
 
@@ -132,7 +134,7 @@ def _exact_period(x: PlantState, u, released, fd, mats) -> PlantState:
 def _step_matrices(p: RunParams, cfg: SimConfig):
     """Loop invariants of one run: the exact per-period matrices of both modes (None for RK4), and
     the observer's matrices and gain (None without observer)."""
-    mats = (exact_step_matrices(p, True, p.ts_s), exact_step_matrices(p, False, p.ts_s)) \
+    mats = (exact_step_displacement(p, True, p.ts_s), exact_step_displacement(p, False, p.ts_s)) \
         if cfg.method == "exact" else None
     obs = (obsv.observer_mats(p), obsv.gain(p)) if cfg.observer else None
     return mats, obs

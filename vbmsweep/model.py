@@ -122,13 +122,31 @@ def expm_minus_identity(a):
     return _square_s_times(x @ _taylor_tail(x), s, lambda d: d @ d + 2.0 * d)
 
 
+def _augmented(p: RunParams, released: bool, dt_s):
+    """[[A, B], [0, 0]] * dt of one mode: its exponential is [[Phi, Gamma], [0, I]]."""
+    a, b = mode_matrices(p, released)
+    aug = jnp.zeros((5, 5), dtype=a.dtype)
+    return aug.at[:3, :3].set(a).at[:3, 3:].set(b) * dt_s
+
+
 def exact_step_matrices(p: RunParams, released: bool, dt_s):
     """Exact zero-order-hold discretisation over ``dt_s`` of one linear mode.
 
     Returns ``(Phi, Gamma)`` with x(t+dt) = Phi x(t) + Gamma [U, F_dist] for U and F_dist held
     constant over the period, from the matrix exponential of the augmented system."""
-    a, b = mode_matrices(p, released)
-    aug = jnp.zeros((5, 5), dtype=a.dtype)
-    aug = aug.at[:3, :3].set(a).at[:3, 3:].set(b)
-    e = expm(aug * dt_s)
+    e = expm(_augmented(p, released, dt_s))
     return e[:3, :3], e[:3, 3:]
+
+
+def exact_step_displacement(p: RunParams, released: bool, dt_s):
+    """The same discretisation as its displacement: ``(Phi - I, Gamma)`` with
+    x(t+dt) = x(t) + ((Phi - I) x(t) + Gamma [U, F_dist]), from :func:`expm_minus_identity`.
+
+    This is the form the engines step with.  Phi's diagonal is 1 + O(ts/T2, K2 psi ts^2), and a
+    float64 Phi holds that 1 + delta to 1.1e-16 absolute: an error of up to 1e-9 relative in delta,
+    the same in every period, which the unstable brake mode (psi > 0) amplifies over a run.  Phi - I
+    holds delta to its own rounding.  Measured on 2 000 random 600 s runs against a long-double
+    reference (benchmarks/leap_xref.py): final_error_m median error 3.3e-11 with Phi, 2.9e-13 with
+    the displacement."""
+    d = expm_minus_identity(_augmented(p, released, dt_s))
+    return d[:3, :3], d[:3, 3:]
