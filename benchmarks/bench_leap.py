@@ -80,8 +80,10 @@ def main() -> None:
                       ("paper-fig9, 8 192-run chunks", "paper-fig9", None, 8192),
                       ("grid-1e6", "grid-1e6", args.grid_sample, None)]
     rows = []
-    nb = numba_loop(10_000, 3000)
     for name, file, leap_sample, chunk in cases:
+        # timed next to each experiment's rows: this machine's speed drifts between minutes
+        # (the Numba yardstick measured 1.95e8 and 3.0e8 periods/s within one afternoon)
+        nb = numba_loop(10_000, 3000)
         path = REPO / "experiments" / f"{file}.toml"
         exp, p_leap, steps = experiment_params(path, leap_sample)
         exp, p_pp, _ = experiment_params(path, args.sample)
@@ -114,7 +116,8 @@ def write(rows, mach, out: str) -> None:
         "per run is the same for every run); leap figures from the whole design (the 1e6 grid: a "
         "random sample). Numba: the per-period loop of `bench_engine.py` (float64, both cores, best of 5; "
         "not the experiment's runs but 10 000 random runs x 3 000 periods of one shared plant, and it "
-        "carries 4 accumulators, not the 25 metrics: a machine-speed yardstick, the same for every row; "
+        "carries 4 accumulators, not the 25 metrics: a machine-speed yardstick, timed again just before "
+        "each experiment's rows, since this machine's speed drifts between minutes; "
         "the leap's periods/s count the periods it skips). Chunk: runs per `simulate` batch (the "
         "experiment's chunk_size; the lane engine finishes every chunk's slowest runs on its own).", "",
         "| experiment | chunk | dtype | leap runs/s | per-period runs/s | leap / per-period | leap periods/s | "

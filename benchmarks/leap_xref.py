@@ -4,7 +4,7 @@
     python benchmarks/leap_xref.py [--runs 2000] [--seed 5] [--out benchmarks/LEAP_XREF.md]
 
 The reference is tests/xref_longdouble.py, an independent numpy port of the per-period recurrence written
-by the review, run in long double with long-double step matrices (X). The same port run in float64
+by the review, run in long double stepping with its long-double Phi - I (X). The same port run in float64
 with the engine's own matrices must reproduce the per-period engine (A) first: that validates the
 port. Then the per-period engine (A) and the leap (B) are each measured against X on
 final_error_m, the metric where they differ most.
@@ -49,7 +49,7 @@ def main() -> None:
              f"Measured {time.strftime('%Y-%m-%d')} with `python benchmarks/leap_xref.py --runs {args.runs} "
              f"--seed {args.seed}` ({time.perf_counter() - t0:.0f} s).", "",
              f"{args.runs} random 600 s runs (tests/test_leap.py::random_runs). X: the independent port "
-             "`tests/xref_longdouble.py` in long double with long-double step matrices. Validation: the same port in "
+             "`tests/xref_longdouble.py` in long double, stepping with its long-double Phi - I. Validation: the same port in "
              f"float64 with the engine's matrices differs from the per-period engine in **{port_vs_a}** counts "
              f"({', '.join(counts)}) and by at most {port_fe:.2g} in final_error_m.", "",
              "final_error_m, relative difference from X (|x - y| / max(1, |x|)) over the runs whose counts "
