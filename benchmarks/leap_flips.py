@@ -2,7 +2,7 @@
 
     python benchmarks/leap_flips.py [--runs 1000] [--seed 11] [--out benchmarks/LEAP_FLIPS.md]
 
-The two engines round differently (Phi^(2^i) against 2^i products of Phi) and the sampled closed
+The two engines round differently (one leap x + (Phi^(2^i) - I) x against 2^i steps) and the sampled closed
 loop amplifies rounding, so over an hour a late Table 1 decision may move by a sample.  For every
 random 1 h run (tests/test_leap.py::random_runs: the parameter table's ranges, ts 0.01-2 s, Monte
 Carlo plants, load steps, diverging runs) whose counts differ between the engines, this finds the
