@@ -153,8 +153,8 @@ def test_over_600_s_both_engines_match_a_long_double_reference():
     """Both float64 engines against the same discrete system in long double (tests/xref_longdouble.py,
     an independent port; run in float64 with the engine's displacement matrices it reproduces the
     per-period engine's counts), over 600 s, on final_error_m (the metric where they differ most).
-    Measured on 2 000 runs (benchmarks/leap_xref.py): median error 2.9e-13 (per-period) and 1.2e-13
-    (leap), none above 1e-9.  Stepping with Phi rather than Phi - I the per-period engine's median was
+    Measured on 2 000 runs (benchmarks/leap_xref.py): median error 2.8e-13 (per-period) and 1.0e-13
+    (leap), none above 1e-9 where the counts match.  Stepping with Phi rather than Phi - I the per-period engine's median was
     3.3e-11 with 155 runs above 1e-9, and the leap's 2.2e-12 with 31: this test fails for that form."""
     from xref_longdouble import simulate_ref
 
@@ -304,7 +304,7 @@ def test_brake_tables_are_the_powers_and_sums_they_claim():
     integrate._enable_x64()
     tab = leap.leap_tables(p1)
     from scipy.linalg import expm
-    from xref_longdouble import expm_longdouble
+    from xref_longdouble import expm_minus_identity_longdouble
 
     a = np.asarray(leap.brake_matrix(p1))
     phi = expm(a * 0.1)
@@ -313,8 +313,8 @@ def test_brake_tables_are_the_powers_and_sums_they_claim():
         d = np.linalg.matrix_power(phi, n)[:2] - np.eye(3)[:2]
         np.testing.assert_allclose(np.asarray(tab.d[i]), d, rtol=1e-9, atol=1e-14 * np.abs(d).max())
         # entry by entry, the smallest included (D_00 ~ 4e-7 at i = 0): D, not Phi rounded near 1
-        # less I, against a long-double exponential (tests/xref_longdouble.py)
-        exact = (expm_longdouble(a * 0.1 * n) - np.eye(3))[:2]
+        # less I, against a long-double exp(a) - I (tests/xref_longdouble.py)
+        exact = expm_minus_identity_longdouble(a * 0.1 * n)[:2]
         nonzero = exact != 0
         np.testing.assert_allclose(np.asarray(tab.d[i])[nonzero], exact[nonzero].astype(float), rtol=1e-11)
         if i > 7:
@@ -329,7 +329,7 @@ def test_brake_tables_are_the_powers_and_sums_they_claim():
 def test_the_engines_step_is_phi_less_identity_to_its_smallest_entry(ts_s):
     # [Phi - I | Gamma] of both modes, entry by entry (the smallest ~4e-12 at ts = 0.01 s), against
     # a long-double exp(a) - I of the augmented matrix (tests/xref_longdouble.py).  Phi itself,
-    # rounded near 1 and less I, misses its small diagonal entries by up to ~1e-8 relative.
+    # rounded near 1 and less I, misses its small entries by up to 1.4e-5 relative (ts = 0.01 s).
     from vbmsweep.model import exact_step_displacement, exact_step_matrices
     from xref_longdouble import _mode_aug, expm_minus_identity_longdouble
 

@@ -15,21 +15,6 @@ from __future__ import annotations
 import numpy as np
 
 
-def expm_longdouble(a) -> np.ndarray:
-    """exp(a) in long double by scaling and squaring with a degree-30 Taylor polynomial."""
-    a = np.asarray(a, np.longdouble)
-    nrm = float(np.max(np.sum(np.abs(a), axis=0)))
-    s = max(0, int(np.ceil(np.log2(nrm / 0.25)))) if nrm > 0 else 0
-    x = a / np.longdouble(2.0) ** s
-    eye = np.eye(a.shape[0], dtype=np.longdouble)
-    out = eye.copy()
-    for k in range(30, 0, -1):
-        out = eye + (x @ out) / np.longdouble(k)
-    for _ in range(s):
-        out = out @ out
-    return out
-
-
 def expm_minus_identity_longdouble(a) -> np.ndarray:
     """exp(a) - I in long double without forming exp(a) (whose entries near 1 would hold their small
     part to 5e-20 absolute only): the Taylor series less its constant term, degree 30, on

@@ -143,10 +143,10 @@ def exact_step_displacement(p: RunParams, released: bool, dt_s):
     x(t+dt) = x(t) + ((Phi - I) x(t) + Gamma [U, F_dist]), from :func:`expm_minus_identity`.
 
     This is the form the engines step with.  Phi's diagonal is 1 + O(ts/T2, K2 psi ts^2), and a
-    float64 Phi holds that 1 + delta to 1.1e-16 absolute: an error of up to 1e-9 relative in delta,
-    the same in every period, which the unstable brake mode (psi > 0) amplifies over a run.  Phi - I
-    holds delta to its own rounding.  Measured on 2 000 random 600 s runs against a long-double
-    reference (benchmarks/leap_xref.py): final_error_m median error 3.3e-11 with Phi, 2.9e-13 with
-    the displacement."""
+    float64 Phi holds that 1 + delta to 1.1e-16 absolute: up to 1.4e-5 relative in the smallest delta
+    (ts = 0.01 s; tests/test_leap.py), the same error in every period, which the unstable brake mode
+    (psi > 0) accumulates over a run.  Phi - I holds every entry to its own rounding.  Measured on
+    2 000 random 600 s runs against a long-double reference (benchmarks/leap_xref.py): final_error_m
+    median error 3.3e-11 with Phi, 2.8e-13 with the displacement."""
     d = expm_minus_identity(_augmented(p, released, dt_s))
     return d[:3, :3], d[:3, 3:]
