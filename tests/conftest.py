@@ -1,7 +1,24 @@
-import jax
-import pytest
+import atexit
+import os
+import shutil
+import tempfile
+
+# One JAX compilation cache for the session, its subprocesses included (they inherit the
+# environment): the CLI tests start fresh processes that compile the programs the suite has already
+# compiled, and the module fixture below drops the in-memory ones.  A temporary folder, so a clean
+# checkout starts cold and no stale entry outlives the session; a user's own cache folder is kept.
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+    _CACHE = tempfile.mkdtemp(prefix="vbmsweep-test-xla-")
+    atexit.register(shutil.rmtree, _CACHE, ignore_errors=True)
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = _CACHE
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
+
+import jax  # noqa: E402
+import pytest  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
+jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
 
 
 @pytest.fixture(autouse=True, scope="module")

@@ -64,6 +64,38 @@ def random_runs(n: int, seed: int, horizon_s: float = 600.0):
     return p, int(np.max(np.round(horizon_s / ts)))
 
 
+LEAP_600S = dict(n_periods=60_000, chunk_size=16_384, pad_to=16_384)
+"""The lane engine's layout for random_runs over 600 s (60 000 periods at the smallest ts): every
+600 s test runs the programs test_random_runs_agree compiled (the per-run-plant programs take
+~15 s to compile; a layout's rows do not depend on it)."""
+
+PERIOD_BINS = (1_000, 3_000, 10_000, 20_000)
+"""Upper edges of :func:`per_period_binned`'s groups of runs (control periods per run)."""
+
+
+def per_period_binned(p) -> dict[str, np.ndarray]:
+    """The per-period engine's metrics of every run of ``p``, simulated in groups of runs that need
+    similar numbers of periods (edges PERIOD_BINS), each group for its own longest run: the
+    per-period engine steps every run of a batch for the batch's ``n_periods`` (masked once a run
+    is done), so one batch of random_runs' log-uniform ts costs 60 000 periods per run where they
+    need 11 000 on average.  Rows are the full batch's to the last bit of a few F_net metrics
+    (measured on 20 000 runs: counts, events and every other metric identical)."""
+    need = np.round(np.asarray(p.horizon_s) / np.asarray(p.ts_s)).astype(np.int64)
+    n = len(need)
+    group = np.searchsorted(np.asarray(PERIOD_BINS), need, side="left")
+    out: dict[str, np.ndarray] = {}
+    for g in np.unique(group):
+        rows = np.flatnonzero(group == g)
+        part = type(p)(*(np.asarray(x)[rows] if np.ndim(x) and np.shape(x)[0] == n else x for x in p))
+        res = integrate.simulate(part, n_periods=int(need[rows].max()), leap=False)
+        for k, v in res.items():
+            v = np.asarray(v)
+            if k not in out:
+                out[k] = np.zeros((n,) + v.shape[1:], v.dtype)
+            out[k][rows] = v
+    return out
+
+
 @contextlib.contextmanager
 def phi_one_ulp_up():
     """Inside the block the per-period engine steps with every entry of both modes' Phi moved up by
@@ -136,9 +168,9 @@ def test_random_runs_agree():
     """20 000 random runs of 600 s (up to 60 000 periods each): identical switch counts, brake
     releases, on-time, divergence (and its instant), alpha and cycle points, every continuous
     metric to TOL, and all but ONE_E9_RUNS_MAX runs to 1e-9."""
-    p, steps = random_runs(20_000, seed=1, horizon_s=600.0)
-    a = integrate.simulate(p, n_periods=steps, leap=False)
-    b = integrate.simulate(p, n_periods=steps, leap=True)
+    p, _ = random_runs(20_000, seed=1, horizon_s=600.0)
+    a = per_period_binned(p)
+    b = integrate.simulate(p, leap=True, **LEAP_600S)
     assert 0.01 < np.mean(a["diverged"]) < 0.9  # the sample holds diverging and bounded runs
     compare(a, b)
     above = np.zeros(len(p.K2), bool)
@@ -160,7 +192,7 @@ def test_over_600_s_both_engines_match_a_long_double_reference():
 
     p, steps = random_runs(600, seed=5, horizon_s=600.0)
     a = integrate.simulate(p, n_periods=steps, leap=False)
-    b = integrate.simulate(p, n_periods=steps, leap=True)
+    b = integrate.simulate(p, leap=True, **LEAP_600S)
     mats = engine_step_matrices(p)
     counts = ("switch_count", "brake_releases", "diverged")
     port = simulate_ref(p, np.float64, mats, displacement=True)

@@ -51,6 +51,10 @@ def _mode_aug(p, i, released: bool, dt) -> np.ndarray:
     return a * ld(dt)
 
 
+COMPACT_EVERY = 1000
+"""Periods between compactions of simulate_ref's working set."""
+
+
 def simulate_ref(p, dtype=np.longdouble, mats=None, displacement: bool = False) -> dict[str, np.ndarray]:
     n = len(p.K2)
     P = {f: np.asarray(getattr(p, f), np.float64) for f in p._fields}
@@ -63,49 +67,64 @@ def simulate_ref(p, dtype=np.longdouble, mats=None, displacement: bool = False) 
     else:
         m1, m0 = (m.astype(dtype) for m in mats)
     n_run = np.round(P["horizon_s"] / P["ts_s"]).astype(np.int64)
-    st, sn = P["step_times_s"], P["step_n"]
-
-    def fdist(k, half):
-        t = k * P["ts_s"] + (0.5 * P["ts_s"] if half else 0.0)
-        return (P["f_dist_n"] + np.sum(np.where(t[:, None] >= st, sn, 0.0), axis=1)).astype(dtype)
-
     rg = P["rho"] * P["g"]
     z0 = P["z_ref_m"] - P["e0_m"]
-    fd0 = P["f_dist_n"] + np.sum(np.where(0.0 >= st, sn, 0.0), axis=1)
-    z, v, f = z0.astype(dtype), np.zeros(n, dtype), (P["psi"] * rg * z0 - fd0).astype(dtype)
-    rg_d, psi, zref = rg.astype(dtype), P["psi"].astype(dtype), P["z_ref_m"].astype(dtype)
-    a, b = P["a_m"].astype(dtype), P["b_n"].astype(dtype)
-    u_sw = np.minimum(P["u_switch_v"], P["battery_v"]).astype(dtype)
-    f_lim = (P["rho"] * P["g"] * P["vbm_volume_m3"]).astype(dtype)
-    kf = rg_d * P["K1"].astype(dtype) * P["A_m2"].astype(dtype)
-    kz = P["kz_ku"].astype(dtype)
-    live, u_prev = np.ones(n, bool), np.zeros(n, dtype)
-    switches, releases = np.zeros(n, np.int64), np.zeros(n, np.int64)
-    div_at = np.full(n, np.nan)
-    div_depth, div_err, surf = P["div_depth_m"].astype(dtype), P["div_error_m"].astype(dtype), P["div_surface"] > 0.5
+    fd0 = P["f_dist_n"] + np.sum(np.where(0.0 >= P["step_times_s"], P["step_n"], 0.0), axis=1)
+    # per-run arrays: the constants, then the state; every COMPACT_EVERY periods the finished runs
+    # are written out and dropped (the loop runs to the longest run: most are done long before)
+    r = dict(idx=np.arange(n), n_run=n_run, ts=P["ts_s"], f_dist=P["f_dist_n"], st=P["step_times_s"],
+             sn=P["step_n"], m1=m1, m0=m0, rg_d=rg.astype(dtype), psi=P["psi"].astype(dtype),
+             zref=P["z_ref_m"].astype(dtype), a=P["a_m"].astype(dtype), b=P["b_n"].astype(dtype),
+             u_sw=np.minimum(P["u_switch_v"], P["battery_v"]).astype(dtype),
+             f_lim=(P["rho"] * P["g"] * P["vbm_volume_m3"]).astype(dtype),
+             kf=rg.astype(dtype) * P["K1"].astype(dtype) * P["A_m2"].astype(dtype), kz=P["kz_ku"].astype(dtype),
+             div_depth=P["div_depth_m"].astype(dtype), div_err=P["div_error_m"].astype(dtype),
+             surf=P["div_surface"] > 0.5,
+             z=z0.astype(dtype), v=np.zeros(n, dtype), f=(P["psi"] * rg * z0 - fd0).astype(dtype),
+             live=np.ones(n, bool), u_prev=np.zeros(n, dtype), switches=np.zeros(n, np.int64),
+             releases=np.zeros(n, np.int64), div_at=np.full(n, np.nan))
+    out = dict(final_error_m=np.zeros(n), switch_count=np.zeros(n, np.int64), brake_releases=np.zeros(n, np.int64),
+               diverged_at_s=np.full(n, np.nan))
+
+    def write(rows):
+        i = r["idx"][rows]
+        out["final_error_m"][i] = (r["zref"] - r["z"])[rows].astype(np.float64)
+        out["switch_count"][i], out["brake_releases"][i] = r["switches"][rows], r["releases"][rows]
+        out["diverged_at_s"][i] = r["div_at"][rows]
+
+    def fdist(k, half):
+        t = k * r["ts"] + (0.5 * r["ts"] if half else 0.0)
+        return (r["f_dist"] + np.sum(np.where(t[:, None] >= r["st"], r["sn"], 0.0), axis=1)).astype(dtype)
+
     for k in range(int(n_run.max())):
-        kk = np.full(n, float(k))
-        live &= k < n_run
-        if not live.any():
+        r["live"] &= k < r["n_run"]
+        if k % COMPACT_EVERY == 0:
+            write(~r["live"])
+            r = {name: x[r["live"]] for name, x in r.items()}
+        if not r["live"].any():
             break
+        z, v, f, live, u_prev = r["z"], r["v"], r["f"], r["live"], r["u_prev"]
+        zref, a, b, u_sw, f_lim = r["zref"], r["a"], r["b"], r["u_sw"], r["f_lim"]
+        kk = np.full(len(z), float(k))
         fd = fdist(kk, False)
-        f_net = f + fd - psi * rg_d * z
+        f_net = f + fd - r["psi"] * r["rg_d"] * z
         e = zref - z
         u = np.where((e > a) & (f_net >= -b), -u_sw, np.where((e < -a) & (f_net <= b), u_sw, 0.0)).astype(dtype)
-        rate = kf * (u - kz * z)
+        rate = r["kf"] * (u - r["kz"] * z)
         blocked = ((f >= f_lim) & (rate > 0)) | ((f <= -f_lim) & (rate < 0))
         released = (u != 0) & ~blocked
-        m = np.where(released[:, None, None], m1, m0)
+        m = np.where(released[:, None, None], r["m1"], r["m0"])
         xn = np.einsum("nij,nj->ni", m[:, :3, :], np.stack([z, v, f, u, fdist(kk, True)], axis=1))
         if displacement:  # mats are [Phi - I | Gamma] (the engine's form)
             xn = np.stack([z, v, f], axis=1) + xn
         zn, vn, fn = xn[:, 0], xn[:, 1], np.clip(np.where(released, xn[:, 2], f), -f_lim, f_lim)
-        switches += (live & (u != u_prev)).astype(np.int64)
-        releases += (live & (u_prev == 0) & (u != 0)).astype(np.int64)
+        r["switches"] += (live & (u != u_prev)).astype(np.int64)
+        r["releases"] += (live & (u_prev == 0) & (u != 0)).astype(np.int64)
         z, v, f = np.where(live, zn, z), np.where(live, vn, v), np.where(live, fn, f)
-        u_prev = np.where(live, u, u_prev)
-        out = ((z < 0) & surf) | (z > div_depth) | (np.abs(zref - z) > div_err) | ~np.isfinite(z)
-        div_at = np.where(live & out, (k + 1) * P["ts_s"], div_at)
-        live &= ~out
-    return dict(final_error_m=(zref - z).astype(np.float64), switch_count=switches, brake_releases=releases,
-                diverged=np.isfinite(div_at), diverged_at_s=div_at)
+        r["z"], r["v"], r["f"], r["u_prev"] = z, v, f, np.where(live, u, u_prev)
+        gone = ((z < 0) & r["surf"]) | (z > r["div_depth"]) | (np.abs(zref - z) > r["div_err"]) | ~np.isfinite(z)
+        r["div_at"] = np.where(live & gone, (k + 1) * r["ts"], r["div_at"])
+        r["live"] = live & ~gone
+    write(np.ones(len(r["z"]), bool))
+    out["diverged"] = np.isfinite(out["diverged_at_s"])
+    return out

@@ -117,29 +117,44 @@ def simulate_chunk(exp: Experiment, index: int, varying: RunParams | None = None
     return cols
 
 
-def simulate_table(rows, ts_factor: int = 1, controller=None, chunk_size: int = 4096, observer: bool = False):
+def simulate_table(rows, ts_factor: int = 1, controller=None, chunk_size: int = 4096, observer: bool = False,
+                   pad_to: int | None = None, vary: tuple[str, ...] = ()):
     """Simulate the runs a table describes (one row per run, columns named as the simulator's
     inputs; missing inputs take their defaults) with ts divided by ``ts_factor`` (exact stepping,
     float64): a DataFrame of the given inputs and every metric, on the table's index.  The
     controller follows ``controller_id`` unless given; ``observer``: it sees the disturbance
-    observer's estimates (the depth sensor's noise and quantisation follow the table)."""
+    observer's estimates (the depth sensor's noise and quantisation follow the table).
 
-    from .integrate import simulate
-    from .params import PARAMETERS
+    ``pad_to`` and ``vary`` let many small tables share one compiled program (an optimiser's
+    successive populations): a table shorter than ``pad_to`` rows is simulated with copies of its
+    last row appended (their results dropped), and the inputs named in ``vary`` are passed per run
+    even where the table holds one value (a program is compiled per batch size and per set of
+    inputs that vary; the results do not depend on either)."""
 
+    import pandas as pd
+
+    from .integrate import simulate, varying_leaves
+    from .params import PARAMETERS, RunParams
+
+    n = len(rows)
+    if pad_to and n < pad_to:
+        rows = pd.concat([rows, rows.iloc[[n - 1] * (int(pad_to) - n)]])
     names = [k for k in rows.columns if k in PARAMETERS and not PARAMETERS[k].static]
     values = {k: rows[k].to_numpy(float) for k in names}
     values["ts_s"] = np.asarray(values.get("ts_s", np.full(len(rows), PARAMETERS["ts_s"].default))) / ts_factor
     params, _ = make_params(values)
     if controller is None:
         controller = for_batch(np.unique(np.asarray(params.controller_id)).tolist())
+    varying = varying_leaves(params)
+    varying = varying._replace(**{k: True for k in vary if k in RunParams._fields and len(rows) > 1})
     steps = int(np.max(np.round(np.asarray(params.horizon_s) / np.asarray(params.ts_s))))
     m = simulate(params, n_periods=max(1, steps), method="exact", dtype="float64", chunk_size=chunk_size,
-                 controller=controller, observer=observer)
-    out = rows[names].copy()
-    out["ts_s"] = values["ts_s"]
+                 controller=controller, observer=observer, varying=varying)
+    out = rows[names].iloc[:n].copy()
+    out["ts_s"] = values["ts_s"][:n]
     for k in METRIC_NAMES:
-        out[k] = list(m[k]) if np.ndim(m[k]) > 1 else m[k]
+        v = np.asarray(m[k])[:n]
+        out[k] = list(v) if np.ndim(v) > 1 else v
     return out
 
 

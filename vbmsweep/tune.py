@@ -63,7 +63,9 @@ def tune_pid(condition: dict, rms_max_m: float, plain: bool = False, budget: int
                              **{k: x[i] for i, k in enumerate(names)}, "controller_id": np.ones(n)})
         if plain:
             rows["pid_kf"] = 0.0
-        sim = simulate_table(rows, observer=observer)
+        # every population of every condition, plain or not, in one program shape: pop rows, every gain
+        # per run (without this an energy report compiled ten programs, 2.5 s each)
+        sim = simulate_table(rows, observer=observer, pad_to=pop, vary=tuple(PID_BOX))
         seen.append(sim)
         return _objective(sim, rms_max_m)
 
