@@ -298,3 +298,22 @@ def test_de_tuner_improves_on_the_grid_optimum():
     assert best["feasible"] and best["rms_error_m"] <= ref["rms_error_m"] and len(runs) == best["evaluated"]
     assert len(ok) and best["energy_j"] <= g_best["energy_j"] + 1e-9
     assert runs["pid_kp"].nunique() > 100
+
+
+def test_a_padded_table_gives_the_same_rows():
+    # the tuner pads each population to one batch shape and passes every gain per run, so that all
+    # its batches share one program; the rows must be those of the table simulated as it is
+    import pandas as pd
+
+    from vbmsweep.metrics import METRIC_NAMES
+    from vbmsweep.runner import simulate_table
+
+    rows = pd.DataFrame({"pid_kp": [1.0, 4.0, 2.0], "pid_kd": [50.0, 25.0, 100.0], "pid_kf": [0.0, 0.0, 0.0],
+                         "controller_id": [1.0, 1.0, 1.0], "z_ref_m": [50.0] * 3, "e0_m": [5.0, -3.0, 2.0],
+                         "horizon_s": [300.0] * 3}, index=[7, 3, 5])
+    plain = simulate_table(rows)
+    padded = simulate_table(rows, pad_to=8, vary=("pid_kp", "pid_kd", "pid_kf", "pid_u_min_v"))
+    assert list(padded.index) == [7, 3, 5] and list(padded.columns) == list(plain.columns)
+    for k in METRIC_NAMES:
+        x, y = np.asarray(plain[k].tolist(), float), np.asarray(padded[k].tolist(), float)
+        np.testing.assert_allclose(y, x, rtol=1e-9, atol=1e-12, err_msg=k)
