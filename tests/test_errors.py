@@ -93,7 +93,7 @@ def test_a_damaged_or_lost_manifest_is_rebuilt_from_the_chunks(workdir, damage):
 
 
 def test_ctrl_c_exits_130_with_one_line(tmp_path):
-    # slow on purpose (~55 h per run, per-period engine, 3 chunks of 3-6 s each): the signal comes once the
+    # slow on purpose (~55 h per run, per-period engine, 3 chunks; the test takes 16-19 s): the signal comes once the
     # first chunk is on disk, so the run is still simulating the second
     (tmp_path / "slow.toml").write_text(OK.replace("horizon_s = 30.0", "horizon_s = 200000.0")
                                         .replace("[10.0, 14.0, 12.0]", "[10.0, 14.0, 12.0, 11.0, 13.0, 9.0]"))

@@ -86,8 +86,8 @@ def per_period_binned(p) -> dict[str, np.ndarray]:
     out: dict[str, np.ndarray] = {}
     for g in np.unique(group):
         rows = np.flatnonzero(group == g)
-        part = type(p)(*(np.asarray(x)[rows] if np.ndim(x) and np.shape(x)[0] == n else x for x in p))
-        res = integrate.simulate(part, n_periods=int(need[rows].max()), leap=False)
+        part = type(p)(*(np.asarray(x)[rows] for x in p))
+        res = integrate.simulate(part, n_periods=integrate.periods_needed(part.horizon_s, part.ts_s), leap=False)
         for k, v in res.items():
             v = np.asarray(v)
             if k not in out:

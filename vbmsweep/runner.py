@@ -134,7 +134,7 @@ def simulate_table(rows, ts_factor: int = 1, controller=None, chunk_size: int = 
     import pandas as pd
 
     from .integrate import simulate, varying_leaves
-    from .params import PARAMETERS, RunParams
+    from .params import PARAMETERS
 
     n = len(rows)
     if pad_to and n < pad_to:
@@ -146,7 +146,7 @@ def simulate_table(rows, ts_factor: int = 1, controller=None, chunk_size: int = 
     if controller is None:
         controller = for_batch(np.unique(np.asarray(params.controller_id)).tolist())
     varying = varying_leaves(params)
-    varying = varying._replace(**{k: True for k in vary if k in RunParams._fields and len(rows) > 1})
+    varying = varying._replace(**{k: True for k in vary if len(rows) > 1})
     steps = int(np.max(np.round(np.asarray(params.horizon_s) / np.asarray(params.ts_s))))
     m = simulate(params, n_periods=max(1, steps), method="exact", dtype="float64", chunk_size=chunk_size,
                  controller=controller, observer=observer, varying=varying)
