@@ -225,17 +225,28 @@ def test_rows_do_not_depend_on_lanes_chunks_or_order():
             np.testing.assert_array_equal(np.asarray(out[k])[inv], ref[k], err_msg=f"{kw} {k}")
 
 
-def test_chunk_slots_spread_the_real_runs_evenly_and_in_order():
-    for start, stop, size, n_dev in [(0, 10, 10, 1), (0, 7, 8, 2), (8, 9, 8, 2), (0, 5, 8, 2), (16, 19, 16, 4),
-                                     (0, 8191, 8192, 2), (3, 1700, 8192, 2), (0, 5, 8, 4), (0, 6, 12, 3)]:
-        idx, real, n_real = integrate.chunk_slots(start, stop, size, n_dev)
+CHUNK_LAYOUTS = [(0, 10, 10, 1), (0, 7, 8, 2), (8, 9, 8, 2), (0, 5, 8, 2), (16, 19, 16, 4), (0, 8191, 8192, 2),
+                 (3, 1700, 8192, 2), (0, 5, 8, 4), (0, 6, 12, 3)]
+
+
+@pytest.mark.parametrize("interleave", [False, True])
+def test_chunk_slots_spread_the_real_runs_evenly(interleave):
+    for start, stop, size, n_dev in CHUNK_LAYOUTS:
+        idx, real, n_real = integrate.chunk_slots(start, stop, size, n_dev, interleave=interleave)
         assert idx.shape == real.shape == (size,)
-        np.testing.assert_array_equal(idx[real], np.arange(start, stop))
+        np.testing.assert_array_equal(np.sort(idx[real]), np.arange(start, stop))  # each run once
         assert np.all(idx[~real] == stop - 1)
         share = real.reshape(n_dev, size // n_dev)
         np.testing.assert_array_equal(share.sum(axis=1), n_real)
         for d in range(n_dev):  # each device's real runs are a prefix of its share
             assert not np.any(share[d, n_real[d]:])
+            runs = idx.reshape(n_dev, -1)[d, :n_real[d]]
+            if interleave:  # round-robin: device d holds start + d, start + d + n_dev, ...
+                np.testing.assert_array_equal(runs, start + d + n_dev * np.arange(n_real[d]))
+            else:  # contiguous blocks, in run order
+                np.testing.assert_array_equal(np.diff(runs), 1)
+        if not interleave:
+            np.testing.assert_array_equal(idx[real], np.arange(start, stop))
         assert n_real.max() - n_real.min() <= 1 and n_real.sum() == stop - start
 
 
@@ -381,3 +392,38 @@ def test_the_engines_step_is_phi_less_identity_to_its_smallest_entry(ts_s):
         worst = np.max(np.abs(rounded - exact[:, :3].astype(float))[nonzero[:, :3]]
                        / np.abs(exact[:, :3][nonzero[:, :3]].astype(float)))
         assert worst > 1e-12  # the test tells the two forms apart (measured 2e-12 to 1.4e-5)
+
+
+TWO_DEVICES = """
+import sys
+sys.path.insert(0, sys.argv[1])
+import numpy as np
+import vbmsweep
+assert vbmsweep.use_cpu_devices(2) == 2
+import jax
+jax.config.update("jax_enable_x64", True)
+from test_leap import random_runs
+from vbmsweep import integrate, metrics as mx
+p, steps = random_runs(301, seed=12, horizon_s=300.0)
+out = integrate.simulate(p, n_periods=steps, leap=True, chunk_size=128, lanes=16)
+np.savez(sys.argv[2], **{k: np.asarray(out[k]) for k in mx.METRIC_NAMES})
+"""
+
+
+def test_rows_do_not_depend_on_the_device_count(tmp_path):
+    """Two CPU devices deal each chunk's runs round-robin (integrate.chunk_slots(interleave=True)),
+    one device holds them in order: the rows are the same, in the same order, bit for bit (301 runs
+    in chunks of 128: a short last chunk, padding, and devices with one run more than the other)."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    f = tmp_path / "two.npz"
+    proc = subprocess.run([sys.executable, "-c", TWO_DEVICES, str(Path(__file__).parent), str(f)],
+                          capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    two = np.load(f)
+    p, steps = random_runs(301, seed=12, horizon_s=300.0)
+    one = integrate.simulate(p, n_periods=steps, leap=True, chunk_size=128, lanes=16)
+    for k in mx.METRIC_NAMES:
+        np.testing.assert_array_equal(two[k], np.asarray(one[k]), err_msg=k)

@@ -479,7 +479,9 @@ def simulate(p: RunParams, *, n_periods: int, substeps: int = 1, method: str = "
     if lowered:  # every chunk but a short last one runs the first one's programs
         starts = sorted({0, starts[-1]})
     for start in starts:
-        idx, real, n_real = chunk_slots(start, min(n, start + size), size, n_dev)
+        # the lane engine's cost varies from run to run and a design groups similar runs: dealt
+        # round-robin, every device gets a like share of the expensive ones
+        idx, real, n_real = chunk_slots(start, min(n, start + size), size, n_dev, interleave=leap)
         chunk = RunParams(*(np.asarray(x)[idx] for x in p))
         mesh = None if sharding is None else sharding.mesh
         dev = as_device_params(chunk, dtype, varying, sharding)
@@ -492,25 +494,27 @@ def simulate(p: RunParams, *, n_periods: int, substeps: int = 1, method: str = "
         if lowered:
             programs += out
             continue
-        parts.append({k: np.asarray(out[k])[real] for k in mx.METRIC_NAMES})
+        slots = np.flatnonzero(real)[np.argsort(idx[real], kind="stable")]  # in run order
+        parts.append({k: np.asarray(out[k])[slots] for k in mx.METRIC_NAMES})
     if lowered:
         return programs
     return {k: np.concatenate([q[k] for q in parts]) for k in mx.METRIC_NAMES}
 
 
-def chunk_slots(start: int, stop: int, size: int, n_dev: int):
+def chunk_slots(start: int, stop: int, size: int, n_dev: int, interleave: bool = False):
     """Where runs ``start..stop-1`` sit in a chunk of ``size`` slots split evenly over ``n_dev``
     devices: ``(idx, real, n_real)``.  Slot s holds run ``idx[s]``; the real runs are spread evenly
     over the devices, each device's share first (the lane engine never simulates the padding
     after it, so a short last chunk costs what its runs cost, on every device); padding slots
-    repeat run ``stop - 1``.  ``real`` marks the real slots, in run order; ``n_real`` counts them
-    per device."""
+    repeat run ``stop - 1``.  ``real`` marks the real slots; ``n_real`` counts them per device.
+    Device d holds runs start + d, start + d + n_dev, ... with ``interleave``, else a contiguous
+    block (the real slots then are in run order)."""
     m, local = stop - start, size // n_dev
     n_real = (m // n_dev + (np.arange(n_dev) < m % n_dev)).astype(np.int32)  # differ by at most one
     first = np.concatenate([[0], np.cumsum(n_real)[:-1]])
     dev, j = np.divmod(np.arange(size), local)
     real = j < n_real[dev]
-    idx = np.where(real, start + first[dev] + j, stop - 1)
+    idx = np.where(real, start + (dev + n_dev * j if interleave else first[dev] + j), stop - 1)
     return idx, real, n_real
 
 

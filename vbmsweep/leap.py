@@ -127,6 +127,10 @@ def leap_tables(p: RunParams) -> LeapTables:
     return LeapTables(clean(ds[:, :2, :]), clean(qs), ok)
 
 
+def _level_entries(tab: LeapTables, i: int):
+    return tab.d[i], tab.q[i], tab.ok[i]
+
+
 def _sigma(e, a):
     return jnp.where(jnp.abs(e) > a, jnp.sign(e), 0.0)
 
@@ -233,7 +237,14 @@ def leap(c: ig._Carry, k, p: RunParams, tab: LeapTables, cfg: ig.SimConfig):
         # and x_{s-1}, x_s are known to (start_ok, cur_ok).
         i = J_LEVELS - j
         length = jnp.left_shift(jnp.int32(1), jnp.asarray(i, jnp.int32))
-        d, q = tab.d[i], tab.q[i]
+        if jnp.ndim(tab.ok) > 1:
+            # per-run tables: a switch over static slices copies level i's entries out once; a
+            # dynamic slice is fused into each of the level's consumers, and there it loads slowly
+            # (a micro-benchmark at 1 024 lanes, per level: dynamic slice 5.6 us, switch 4.1 us,
+            # static slice 2.4 us; uncertainty 0.371 -> 0.357 s, rows identical)
+            d, q, ok_i = lax.switch(i, [functools.partial(_level_entries, tab, l) for l in range(J_LEVELS + 1)])
+        else:
+            d, q, ok_i = tab.d[i], tab.q[i], tab.ok[i]
         e_np, v_np = advance(d, sp.e_prev, sp.v_prev)  # x_{s+L-1}
         e_nc, v_nc = advance(d, sp.e, sp.v)  # x_{s+L}
         z_nc = p.z_ref_m - e_nc
@@ -242,7 +253,7 @@ def leap(c: ig._Carry, k, p: RunParams, tab: LeapTables, cfg: ig.SimConfig):
         z_np = p.z_ref_m - e_np
         # both new samples are checked as the engine will see them (E from the rounded Z): at rest,
         # or within rounding of a boundary, the monotone-Z argument alone does not settle them
-        ok = (sp.cur_ok & tab.ok[i] & (k_end <= k_last)
+        ok = (sp.cur_ok & ok_i & (k_end <= k_last)
               & ((sp.v_prev * v_nc >= 0) | ((jnp.abs(sp.v_prev) < V_REST) & (jnp.abs(v_nc) < V_REST)))
               & _holds_brake(PlantState(z_nc, v_nc, c.x.f_vbm_n), t_end, fd, p) & ~ig.diverged_at(z_nc, p)
               & _holds_brake(PlantState(z_np, v_np, c.x.f_vbm_n), t_end - p.ts_s, fd, p) & ~ig.diverged_at(z_np, p)
