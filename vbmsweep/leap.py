@@ -242,7 +242,7 @@ def leap(c: ig._Carry, k, p: RunParams, tab: LeapTables, cfg: ig.SimConfig):
             # dynamic slice is fused into each of the level's consumers, and there it loads slowly
             # (a micro-benchmark at 1 024 lanes, per level: dynamic slice 5.6 us, switch 4.1 us,
             # static slice 2.4 us; uncertainty 0.371 -> 0.357 s, rows identical)
-            d, q, ok_i = lax.switch(i, [functools.partial(_level_entries, tab, l) for l in range(J_LEVELS + 1)])
+            d, q, ok_i = lax.switch(i, [functools.partial(_level_entries, tab, lev) for lev in range(J_LEVELS + 1)])
         else:
             d, q, ok_i = tab.d[i], tab.q[i], tab.ok[i]
         e_np, v_np = advance(d, sp.e_prev, sp.v_prev)  # x_{s+L-1}
