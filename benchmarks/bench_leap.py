@@ -43,17 +43,21 @@ def experiment_params(path: Path, sample: int | None, seed: int = 0):
     return exp, params, steps
 
 
-def timed(params, steps, leap: bool, dtype: str, chunk_size: int, repeat: int = 1) -> float:
-    """Best of ``repeat`` timed runs after one that compiles."""
+def timed(params, steps, leap: bool, dtype: str, chunk_size: int, repeat: int = 1, yardstick=None):
+    """Best of ``repeat`` timed runs after one that compiles: ``(best_s, yardstick values)``, with
+    ``yardstick()`` (the Numba loop's periods/s) measured just before each timed run, so that each
+    ratio compares two measurements of the same minute."""
     from vbmsweep.integrate import simulate
 
     simulate(params, n_periods=steps, leap=leap, dtype=dtype, chunk_size=chunk_size)  # compile
-    best = float("inf")
+    times, ys = [], []
     for _ in range(repeat):
+        if yardstick is not None:
+            ys.append(yardstick())
         t0 = time.perf_counter()
         simulate(params, n_periods=steps, leap=leap, dtype=dtype, chunk_size=chunk_size)
-        best = min(best, time.perf_counter() - t0)
-    return best
+        times.append(time.perf_counter() - t0)
+    return times, ys
 
 
 def main() -> None:
@@ -81,9 +85,10 @@ def main() -> None:
                       ("grid-1e6", "grid-1e6", args.grid_sample, None)]
     rows = []
     for name, file, leap_sample, chunk in cases:
-        # timed next to each experiment's rows: this machine's speed drifts between minutes
-        # (the Numba yardstick measured 1.95e8 and 3.0e8 periods/s within one afternoon)
-        nb = numba_loop(10_000, 3000)
+        # the Numba yardstick is timed just before each timed leap run: this machine's speed drifts
+        # between minutes (1.95e8 and 3.0e8 periods/s within one afternoon; 2.1e8 to 4.1e8 on
+        # 2026-12-21), so each ratio pairs two measurements of the same minute
+        yard = (lambda: numba_loop(10_000, 3000, repeat=3)) if numba_loop(1024, 10, repeat=1) else None
         path = REPO / "experiments" / f"{file}.toml"
         exp, p_leap, steps = experiment_params(path, leap_sample)
         exp, p_pp, _ = experiment_params(path, args.sample)
@@ -92,14 +97,18 @@ def main() -> None:
         periods_l = float(np.sum(np.round(np.asarray(p_leap.horizon_s) / np.asarray(p_leap.ts_s))))
         periods_p = float(np.sum(np.round(np.asarray(p_pp.horizon_s) / np.asarray(p_pp.ts_s))))
         for dtype in ("float64", "float32"):
-            t_l = timed(p_leap, steps, True, dtype, chunk, repeat=3)  # a single run varies by 10-25 %
-            t_p = timed(p_pp, steps, False, dtype, chunk, repeat=3)
+            times_l, nbs = timed(p_leap, steps, True, dtype, chunk, repeat=3, yardstick=yard)  # one run varies 10-25 %
+            t_l, t_p = min(times_l), min(timed(p_pp, steps, False, dtype, chunk, repeat=3)[0])
+            nb = max(nbs) if nbs else None
             r = {"experiment": name, "chunk_size": chunk, "dtype": dtype, "runs_in_design": len(exp), "leap_runs": n_l, "leap_s": t_l,
                  "leap_runs_per_s": n_l / t_l, "leap_periods_per_s": periods_l / t_l,
                  "per_period_runs": n_p, "per_period_s": t_p, "per_period_runs_per_s": n_p / t_p,
-                 "per_period_periods_per_s": periods_p / t_p, "numba_periods_per_s": nb}
+                 "per_period_periods_per_s": periods_p / t_p, "numba_periods_per_s": nb,
+                 "numba_each": nbs, "leap_each_s": times_l}
             r["speedup_runs"] = r["leap_runs_per_s"] / r["per_period_runs_per_s"]
-            r["vs_numba"] = r["leap_periods_per_s"] / nb if nb else None
+            # the median of the paired ratios (each timed leap run against the yardstick just before it)
+            r["vs_numba"] = float(np.median([periods_l / t / y for t, y in zip(times_l, nbs)])) if nbs else None
+            r["vs_numba_best"] = (periods_l / t_l) / nb if nb else None
             print(json.dumps(r), flush=True)
             rows.append(r)
     write(rows, machine(), args.out)
@@ -116,20 +125,24 @@ def write(rows, mach, out: str) -> None:
         "per run is the same for every run); leap figures from the whole design (the 1e6 grid: a "
         "random sample). Numba: the per-period loop of `bench_engine.py` (float64, both cores, best of 5; "
         "not the experiment's runs but 10 000 random runs x 3 000 periods of one shared plant, and it "
-        "carries 4 accumulators, not the 25 metrics: a machine-speed yardstick, timed again just before "
-        "each experiment's rows, since this machine's speed drifts between minutes; "
+        "carries 4 accumulators, not the 25 metrics: a machine-speed yardstick, best of 3, timed just "
+        "before each of the leap's 3 timed runs, since this machine's speed drifts between minutes; "
+        "leap / Numba is the median of the three paired ratios, best / best the leap's best time "
+        "against the fastest yardstick; "
         "the leap's periods/s count the periods it skips). Chunk: runs per `simulate` batch (the "
         "experiment's chunk_size; the lane engine finishes every chunk's slowest runs on its own).", "",
         "| experiment | chunk | dtype | leap runs/s | per-period runs/s | leap / per-period | leap periods/s | "
-        "per-period periods/s | Numba periods/s | leap / Numba |",
-        "|---|---:|---|---:|---:|---:|---:|---:|---:|---:|",
+        "per-period periods/s | Numba periods/s (each) | leap / Numba (paired, median) | best / best |",
+        "|---|---:|---|---:|---:|---:|---:|---:|---|---:|---:|",
     ]
     for r in rows:
-        vs = "—" if r["vs_numba"] is None else f"{r['vs_numba']:.1f}x"
+        vs = "—" if r["vs_numba"] is None else f"{r['vs_numba']:.2f}x"
+        best = "—" if r.get("vs_numba_best") is None else f"{r['vs_numba_best']:.2f}x"
+        each = ", ".join(f"{y:.2g}" for y in r.get("numba_each") or []) or "—"
         lines.append(
             f"| {r['experiment']} | {r['chunk_size']:,} | {r['dtype']} | {r['leap_runs_per_s']:,.0f} | {r['per_period_runs_per_s']:,.0f} | "
             f"{r['speedup_runs']:.1f}x | {r['leap_periods_per_s']:.3g} | {r['per_period_periods_per_s']:.3g} | "
-            f"{r['numba_periods_per_s'] or float('nan'):.3g} | {vs} |")
+            f"{each} | {vs} | {best} |")
     Path(out).write_text("\n".join(lines) + "\n")
     print(f"written {out}")
 
