@@ -16,6 +16,7 @@ end-to-end figure through ``vbmsweep run`` is measured separately, see LEAP.md).
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import sys
 import time
@@ -44,7 +45,7 @@ def experiment_params(path: Path, sample: int | None, seed: int = 0):
 
 
 def timed(params, steps, leap: bool, dtype: str, chunk_size: int, repeat: int = 1, yardstick=None):
-    """Best of ``repeat`` timed runs after one that compiles: ``(best_s, yardstick values)``, with
+    """``repeat`` timed runs after one that compiles: ``(seconds of each, yardstick values)``, with
     ``yardstick()`` (the Numba loop's periods/s) measured just before each timed run, so that each
     ratio compares two measurements of the same minute."""
     from vbmsweep.integrate import simulate
@@ -88,7 +89,7 @@ def main() -> None:
         # the Numba yardstick is timed just before each timed leap run: this machine's speed drifts
         # between minutes (1.95e8 and 3.0e8 periods/s within one afternoon; 2.1e8 to 4.1e8 on
         # 2026-12-21), so each ratio pairs two measurements of the same minute
-        yard = (lambda: numba_loop(10_000, 3000, repeat=3)) if numba_loop(1024, 10, repeat=1) else None
+        yard = (lambda: numba_loop(10_000, 3000, repeat=3)) if importlib.util.find_spec("numba") else None
         path = REPO / "experiments" / f"{file}.toml"
         exp, p_leap, steps = experiment_params(path, leap_sample)
         exp, p_pp, _ = experiment_params(path, args.sample)

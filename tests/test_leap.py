@@ -240,12 +240,10 @@ def test_chunk_slots_spread_the_real_runs_evenly(interleave):
         np.testing.assert_array_equal(share.sum(axis=1), n_real)
         for d in range(n_dev):  # each device's real runs are a prefix of its share
             assert not np.any(share[d, n_real[d]:])
-            runs = idx.reshape(n_dev, -1)[d, :n_real[d]]
             if interleave:  # round-robin: device d holds start + d, start + d + n_dev, ...
-                np.testing.assert_array_equal(runs, start + d + n_dev * np.arange(n_real[d]))
-            else:  # contiguous blocks, in run order
-                np.testing.assert_array_equal(np.diff(runs), 1)
-        if not interleave:
+                np.testing.assert_array_equal(idx.reshape(n_dev, -1)[d, :n_real[d]],
+                                              start + d + n_dev * np.arange(n_real[d]))
+        if not interleave:  # contiguous blocks, the real slots in run order
             np.testing.assert_array_equal(idx[real], np.arange(start, stop))
         assert n_real.max() - n_real.min() <= 1 and n_real.sum() == stop - start
 
