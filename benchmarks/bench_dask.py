@@ -60,7 +60,8 @@ def timed_run(exp: Path, out: Path, extra: list[str]) -> float:
     cmd = [sys.executable, "-m", "vbmsweep.cli", "run", str(exp), "--out", str(out), "--no-figure",
            "--no-progress", *extra]
     t = time.perf_counter()
-    proc = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "PYTHONWARNINGS": "ignore"})
+    proc = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "PYTHONWARNINGS": "ignore",
+                                                                      "VBMSWEEP_COMPILE_CACHE": "off"})
     dt = time.perf_counter() - t
     if proc.returncode != 0:
         raise SystemExit(f"{' '.join(cmd)} failed:\n{proc.stderr[-2000:]}")
@@ -106,7 +107,10 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=2, help="measurements of each (runner, engine); the best is kept")
     ap.add_argument("--out", default=str(HERE / "DASK.md"))
     args = ap.parse_args()
-    if os.environ.pop("JAX_COMPILATION_CACHE_DIR", None):  # else every repeat after the first is warm
+    # no compile cache kept between measurements (VBMSWEEP_COMPILE_CACHE=off in timed_run), else
+    # every repeat after the first is warm; a local cluster then shares its compile through a
+    # temporary folder, as it does for a user who turns the cache off
+    if os.environ.pop("JAX_COMPILATION_CACHE_DIR", None):
         print("JAX_COMPILATION_CACHE_DIR is ignored here: each measurement compiles", file=sys.stderr)
     from bench_engine import machine
 

@@ -1,4 +1,8 @@
 import json
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 
@@ -109,3 +113,34 @@ def test_every_command_and_option_has_help_and_the_top_level_lists_every_command
     with pytest.raises(SystemExit):
         main(["bounds", "--help"])
     assert "required" in capsys.readouterr().out
+
+
+def test_compiled_programs_are_kept_between_runs(tmp_path):
+    """The installed command keeps its compiled programs in ~/.cache/vbmsweep/xla (here under
+    XDG_CACHE_HOME): a second run loads every program instead of compiling it, with the same rows
+    bit for bit; VBMSWEEP_COMPILE_CACHE=off keeps nothing."""
+    from vbmsweep import load
+
+    exe = str(Path(sys.executable).with_name("vbmsweep"))
+    (tmp_path / "c.toml").write_text('name = "c"\nhorizon_s = 60.0\nchunk_size = 4\n[design.axes]\n'
+                                     'u_switch_v = [6.0, 10.0, 14.0]\n')
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("JAX_COMPILATION_CACHE", "JAX_PERSISTENT_CACHE"))}
+    env.update(JAX_PLATFORMS="cpu", XDG_CACHE_HOME=str(tmp_path / "xdg"), JAX_LOGGING_LEVEL="DEBUG")
+
+    def run(out, **extra):
+        r = subprocess.run([exe, "run", "c.toml", "--out", out, "--no-progress", "--no-figure"], cwd=tmp_path,
+                           capture_output=True, text=True, timeout=300, env={**env, **extra})
+        assert r.returncode == 0, r.stderr
+        return r.stderr
+
+    folder = tmp_path / "xdg" / "vbmsweep" / "xla"
+    cold = run("a")
+    entries = sorted(p.name for p in folder.iterdir())
+    assert entries and "PERSISTENT COMPILATION CACHE MISS" in cold
+    warm = run("b")
+    assert "Persistent compilation cache hit" in warm and "PERSISTENT COMPILATION CACHE MISS" not in warm, warm
+    assert sorted(p.name for p in folder.iterdir()) == entries
+    a, b = load(tmp_path / "a"), load(tmp_path / "b")
+    assert len(a) == 3 and a.equals(b)
+    off = run("c", VBMSWEEP_COMPILE_CACHE="off", XDG_CACHE_HOME=str(tmp_path / "xdg2"))
+    assert "Persistent compilation cache hit" not in off and not (tmp_path / "xdg2").exists()

@@ -13,7 +13,8 @@ Costs, and what keeps them small (measured in ``benchmarks/bench_dask.py``):
   ones, which matched one process on both cores), with one JAX CPU device per worker thread;
 * a local cluster compiles each program once, not once per worker: before the chunks, its
   workers split the chunks' programs between them, each compiles its share on its own core into
-  a JAX compilation cache (a temporary folder, or the user's ``JAX_COMPILATION_CACHE_DIR``), and
+  a JAX compilation cache (``JAX_COMPILATION_CACHE_DIR``, which the CLI sets to its compile
+  cache, :func:`vbmsweep.cli.use_compile_cache`; else a temporary folder), and
   then every worker loads all of them from there in a fraction of a second (measured, the leap's
   five programs for one device: 9.6 s to compile on one core, 0.3 s to load);
 * a task is one chunk: size chunks so a task computes for a second or more (Dask's own cost is
