@@ -86,10 +86,11 @@ def _scaled(a):
 def _taylor_tail(x):
     """I + x/2! + x^2/3! + ... (degree EXPM_TAYLOR_DEGREE - 1), so exp(x) = I + x @ this."""
     eye = jnp.eye(x.shape[-1], dtype=x.dtype)
-    p = eye
-    for k in range(EXPM_TAYLOR_DEGREE, 1, -1):
-        p = eye + (x @ p) / k
-    return p
+
+    def term(i, p):  # k = DEGREE - i: a rolled loop compiles one matrix product, not 17
+        return eye + (x @ p) / (EXPM_TAYLOR_DEGREE - i).astype(x.dtype)
+
+    return lax.fori_loop(0, EXPM_TAYLOR_DEGREE - 1, term, eye)
 
 
 def _square_s_times(p, s, step):
