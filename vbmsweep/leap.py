@@ -107,15 +107,14 @@ def leap_tables(p: RunParams) -> LeapTables:
     d = d.at[2].set(jnp.zeros(3, dtype=d.dtype))  # n0 frozen exactly
     eye = jnp.eye(3, dtype=d.dtype)
     q = jnp.zeros((3, 3), dtype=d.dtype).at[0, 0].set(1.0)
-
-    def square(dq, _):  # rolled: one level's products compile once, not J_LEVELS times
-        d, q = dq
+    ds, qs = [d], [q]
+    for _ in range(J_LEVELS):
         phi = d + eye
-        dq = (d @ d + 2.0 * d, q + phi.T @ q @ phi)
-        return dq, dq
-
-    _, (ds, qs) = lax.scan(square, (d, q), None, length=J_LEVELS)
-    ds, qs = jnp.concatenate([d[None], ds]), jnp.concatenate([q[None], qs])
+        q = q + phi.T @ q @ phi
+        d = d @ d + 2.0 * d
+        ds.append(d)
+        qs.append(q)
+    ds, qs = jnp.stack(ds), jnp.stack(qs)
     ok = jnp.all(jnp.isfinite(ds) & (jnp.abs(ds) < TABLE_LIMIT), axis=(1, 2)) & jnp.all(
         jnp.isfinite(qs) & (jnp.abs(qs) < TABLE_LIMIT), axis=(1, 2))
     ok = jnp.cumprod(ok.astype(jnp.int32)).astype(bool)  # a level is usable only if all below are

@@ -86,11 +86,10 @@ def _scaled(a):
 def _taylor_tail(x):
     """I + x/2! + x^2/3! + ... (degree EXPM_TAYLOR_DEGREE - 1), so exp(x) = I + x @ this."""
     eye = jnp.eye(x.shape[-1], dtype=x.dtype)
-
-    def term(i, p):  # k = DEGREE - i: a rolled loop compiles one matrix product, not 17
-        return eye + (x @ p) / (EXPM_TAYLOR_DEGREE - i).astype(x.dtype)
-
-    return lax.fori_loop(0, EXPM_TAYLOR_DEGREE - 1, term, eye)
+    p = eye
+    for k in range(EXPM_TAYLOR_DEGREE, 1, -1):
+        p = eye + (x @ p) / k
+    return p
 
 
 def _square_s_times(p, s, step):
