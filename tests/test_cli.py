@@ -118,7 +118,7 @@ def test_every_command_and_option_has_help_and_the_top_level_lists_every_command
 def test_compiled_programs_are_kept_between_runs(tmp_path):
     """The installed command keeps its compiled programs in ~/.cache/vbmsweep/xla (here under
     XDG_CACHE_HOME): a second run loads every program instead of compiling it, with the same rows
-    bit for bit; VBMSWEEP_COMPILE_CACHE=off keeps nothing."""
+    bit for bit; VBMSWEEP_COMPILE_CACHE=off keeps nothing, not even in a JAX_COMPILATION_CACHE_DIR."""
     from vbmsweep import load
 
     exe = str(Path(sys.executable).with_name("vbmsweep"))
@@ -144,3 +144,9 @@ def test_compiled_programs_are_kept_between_runs(tmp_path):
     assert len(a) == 3 and a.equals(b)
     off = run("c", VBMSWEEP_COMPILE_CACHE="off", XDG_CACHE_HOME=str(tmp_path / "xdg2"))
     assert "Persistent compilation cache hit" not in off and not (tmp_path / "xdg2").exists()
+    mine = tmp_path / "jax-cache"  # off overrides JAX's own variable too
+    mine.mkdir()
+    run("d", VBMSWEEP_COMPILE_CACHE="off", JAX_COMPILATION_CACHE_DIR=str(mine))
+    assert not any(mine.iterdir())
+    run("e", JAX_COMPILATION_CACHE_DIR=str(mine))  # and without off, that folder is the cache
+    assert any(p.name.startswith("jit_advance") for p in mine.iterdir())

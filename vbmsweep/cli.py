@@ -804,8 +804,10 @@ def use_compile_cache() -> str | None:
     so that a second run of a layout loads its programs instead of compiling them (the quickstart's
     `vbmsweep run`: 20.9 s cold, 11.0 s warm; 2026-12-22, 2 cores).  The folder is
     ``$JAX_COMPILATION_CACHE_DIR`` where set, else :func:`default_compile_cache_dir`; every program is
-    kept, whatever its compile time.  ``VBMSWEEP_COMPILE_CACHE=off``, or a folder that cannot be
-    written, keeps none.  Returns the folder in use, or None.
+    kept, whatever its compile time.  ``VBMSWEEP_COMPILE_CACHE=off`` keeps none (JAX's own
+    ``JAX_COMPILATION_CACHE_DIR`` included); so does a default folder that cannot be written (a
+    ``JAX_COMPILATION_CACHE_DIR`` you set is left to JAX as it is: a read-only one is still read).
+    Returns the folder in use, or None.
 
     Set through the environment, so that the processes this one starts (a local Dask cluster's
     workers) share the folder; also through ``jax.config`` where JAX is already imported.  A cached
@@ -815,27 +817,44 @@ def use_compile_cache() -> str | None:
     import os
 
     if os.environ.get(COMPILE_CACHE_ENV, "").strip().lower() in ("off", "0", "false", "no"):
+        if os.environ.pop("JAX_COMPILATION_CACHE_DIR", None) and "jax" in sys.modules:
+            import jax
+
+            jax.config.update("jax_compilation_cache_dir", None)
         return None
-    folder = os.environ.get("JAX_COMPILATION_CACHE_DIR") or str(default_compile_cache_dir())
+    if os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+        folder = os.environ["JAX_COMPILATION_CACHE_DIR"]
+        os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+        os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
+        _configure_jax_cache()
+        return folder
+    folder = str(default_compile_cache_dir())
     try:
         os.makedirs(folder, exist_ok=True)
     except OSError:
         return None
     if not os.access(folder, os.W_OK | os.X_OK):
         return None
-    settings = {"JAX_COMPILATION_CACHE_DIR": folder, "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
-                "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0"}
-    for name, value in settings.items():
-        os.environ.setdefault(name, value)
-    if "jax" in sys.modules:
-        import jax
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = folder
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
+    _configure_jax_cache()
+    return folder
 
-        jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
-        jax.config.update("jax_persistent_cache_min_compile_time_secs",
-                          float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"]))
-        jax.config.update("jax_persistent_cache_min_entry_size_bytes",
-                          int(os.environ["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"]))
-    return os.environ["JAX_COMPILATION_CACHE_DIR"]
+
+def _configure_jax_cache() -> None:
+    """Pass the cache's environment on to a JAX already imported (it reads the variables at import)."""
+    import os
+
+    if "jax" not in sys.modules:
+        return
+    import jax
+
+    jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
+    jax.config.update("jax_persistent_cache_min_compile_time_secs",
+                      float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"]))
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes",
+                      int(os.environ["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"]))
 
 
 def main(argv: Sequence[str] | None = None) -> int:
