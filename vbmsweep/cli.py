@@ -822,39 +822,24 @@ def use_compile_cache() -> str | None:
 
             jax.config.update("jax_compilation_cache_dir", None)
         return None
-    if os.environ.get("JAX_COMPILATION_CACHE_DIR"):
-        folder = os.environ["JAX_COMPILATION_CACHE_DIR"]
-        os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
-        os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
-        _configure_jax_cache()
-        return folder
-    folder = str(default_compile_cache_dir())
-    try:
-        os.makedirs(folder, exist_ok=True)
-    except OSError:
-        return None
-    if not os.access(folder, os.W_OK | os.X_OK):
-        return None
-    os.environ["JAX_COMPILATION_CACHE_DIR"] = folder
+    folder = os.environ.get("JAX_COMPILATION_CACHE_DIR")
+    if not folder:  # the default folder: created here, and skipped where it cannot be written
+        folder = str(default_compile_cache_dir())
+        try:
+            os.makedirs(folder, exist_ok=True)
+        except OSError:
+            return None
+        if not os.access(folder, os.W_OK | os.X_OK):
+            return None
+        os.environ["JAX_COMPILATION_CACHE_DIR"] = folder
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
-    _configure_jax_cache()
+    if "jax" in sys.modules:  # JAX reads the variables when it is imported: tell one already imported
+        from . import use_compile_cache_dir
+
+        use_compile_cache_dir(folder, float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"]),
+                              int(os.environ["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"]))
     return folder
-
-
-def _configure_jax_cache() -> None:
-    """Pass the cache's environment on to a JAX already imported (it reads the variables at import)."""
-    import os
-
-    if "jax" not in sys.modules:
-        return
-    import jax
-
-    jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
-    jax.config.update("jax_persistent_cache_min_compile_time_secs",
-                      float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"]))
-    jax.config.update("jax_persistent_cache_min_entry_size_bytes",
-                      int(os.environ["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"]))
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -77,13 +77,11 @@ def _import_engine() -> None:
 
 
 def _use_compile_cache(folder: str) -> None:
-    """Read and write compiled programs in ``folder`` (JAX's persistent compilation cache), every
-    program whatever its compile time.  Must run before this process compiles its first program."""
-    import jax
+    """Read and write compiled programs in ``folder``, every program whatever its compile time.
+    Must run before this process compiles its first program."""
+    from . import use_compile_cache_dir
 
-    jax.config.update("jax_compilation_cache_dir", folder)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    use_compile_cache_dir(folder)
 
 
 def _setup_worker(devices_per_worker: int, cores: dict | None, compile_cache: str | None = None) -> dict:
