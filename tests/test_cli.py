@@ -150,3 +150,11 @@ def test_compiled_programs_are_kept_between_runs(tmp_path):
     assert not any(mine.iterdir())
     run("e", JAX_COMPILATION_CACHE_DIR=str(mine))  # and without off, that folder is the cache
     assert any(p.name.startswith("jit_advance") for p in mine.iterdir())
+
+
+def test_a_compile_cache_switch_that_is_neither_on_nor_off_is_refused(monkeypatch, capsys):
+    monkeypatch.setenv("VBMSWEEP_COMPILE_CACHE", "/tmp/somewhere")
+    assert main(["bounds", "--b-n", "0.035", "--e-alpha-m", "1", "--json"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "VBMSWEEP_COMPILE_CACHE = '/tmp/somewhere' must be on or off" in err[0], err
+

@@ -807,7 +807,8 @@ def use_compile_cache() -> str | None:
     kept, whatever its compile time.  ``VBMSWEEP_COMPILE_CACHE=off`` keeps none (JAX's own
     ``JAX_COMPILATION_CACHE_DIR`` included); so does a default folder that cannot be written (a
     ``JAX_COMPILATION_CACHE_DIR`` you set is left to JAX as it is: a read-only one is still read).
-    Returns the folder in use, or None.
+    Returns the folder in use, or None; any other value of ``VBMSWEEP_COMPILE_CACHE`` than on or
+    off (or unset) is a :class:`CliError`.
 
     Set through the environment, so that the processes this one starts (a local Dask cluster's
     workers) share the folder; also through ``jax.config`` where JAX is already imported.  A cached
@@ -816,7 +817,11 @@ def use_compile_cache() -> str | None:
     and its instruction sets, so a node with another CPU compiles for itself."""
     import os
 
-    if os.environ.get(COMPILE_CACHE_ENV, "").strip().lower() in ("off", "0", "false", "no"):
+    switch = os.environ.get(COMPILE_CACHE_ENV, "").strip().lower()
+    if switch not in ("", "on", "1", "true", "yes", "off", "0", "false", "no"):
+        raise CliError(f"{COMPILE_CACHE_ENV} = {os.environ[COMPILE_CACHE_ENV]!r} must be on or off "
+                       "(set JAX_COMPILATION_CACHE_DIR to choose the folder)")
+    if switch in ("off", "0", "false", "no"):
         if os.environ.pop("JAX_COMPILATION_CACHE_DIR", None) and "jax" in sys.modules:
             import jax
 
@@ -845,7 +850,11 @@ def use_compile_cache() -> str | None:
 def main(argv: Sequence[str] | None = None) -> int:
     ap = build_parser()
     args = ap.parse_args(argv)
-    use_compile_cache()
+    try:
+        use_compile_cache()
+    except CliError as exc:
+        print(f"vbmsweep {args.command}: error: {exc}", file=sys.stderr)
+        return 2
     if getattr(args, "devices", None) is not None:
         try:
             _devices(args.devices)
