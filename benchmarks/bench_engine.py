@@ -3,6 +3,10 @@ model in the same run (ratios), written to benchmarks/RESULTS.md.
 
     python benchmarks/bench_engine.py            # N = 1e2 ... 1e6 runs x 1 h at ts = 0.1 s
     python benchmarks/bench_engine.py --quick    # N = 1e3 only, 60 s simulated
+    python benchmarks/bench_engine.py --sizes 100,10000   # chosen N only
+
+The engine here is the per-period one (``vbmsweep bench --no-leap``): the leap engine, the default
+for VSC runs, has its own benchmark (bench_leap.py), in control periods per second.
 
 Baselines: a NumPy loop vectorised over runs; a Numba loop with the batch as the inner SIMD axis
 and ``prange`` over blocks of runs (optional: skipped without numba); scipy ``solve_ivp`` per run
@@ -207,7 +211,7 @@ def flops_per_step() -> float:
 def engine(n: int, steps: int, dtype: str, method: str = "exact", repeat: int = 3) -> dict:
     out = subprocess.run(
         [sys.executable, "-m", "vbmsweep.cli", "bench", "--runs", str(n), "--horizon-s", str(steps * 0.1),
-         "--ts-s", "0.1", "--dtype", dtype, "--method", method, "--repeat", str(repeat), "--json"],
+         "--ts-s", "0.1", "--dtype", dtype, "--method", method, "--repeat", str(repeat), "--json", "--no-leap"],
         check=True, capture_output=True, text=True)
     return json.loads(out.stdout.strip().splitlines()[-1])
 
@@ -222,8 +226,11 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--out", default=str(HERE / "RESULTS.md"))
+    ap.add_argument("--sizes", help="comma-separated run counts (default 100 ... 1e6; --quick: 1000)")
     args = ap.parse_args()
     sizes = [1000] if args.quick else [100, 1000, 10_000, 100_000, 1_000_000]
+    if args.sizes:
+        sizes = [int(x) for x in args.sizes.split(",")]
     steps = 600 if args.quick else 36_000
     np_steps = 600 if args.quick else 3_600
     rows = []
@@ -244,9 +251,11 @@ def main() -> None:
     m = machine()
     lines = [
         "# Engine throughput", "",
-        f"Measured {time.strftime('%Y-%m-%d')} with `python benchmarks/bench_engine.py{' --quick' if args.quick else ''}`.",
+        f"Measured {time.strftime('%Y-%m-%d')} with `python benchmarks/bench_engine.py{' --quick' if args.quick else ''}"
+        f"{' --sizes ' + args.sizes if args.sizes else ''}`.",
         "", "Machine: " + ", ".join(f"{k} {v}" for k, v in m.items()), "",
-        f"Each engine figure is `vbmsweep bench --runs N --horizon-s {steps * 0.1:g} --ts-s 0.1` (a fresh process, "
+        f"Each engine figure is `vbmsweep bench --runs N --horizon-s {steps * 0.1:g} --ts-s 0.1 --no-leap` (the per-period "
+        "engine; a fresh process, "
         "sharded over all cores, compile excluded); the NumPy loop is the same model, controller and metrics "
         "vectorised over runs in one process on one core (timed over a shorter horizon).",
         f"Peak resident memory of the largest engine process: {peak_rss_mb():.0f} MB.", "",
@@ -266,14 +275,15 @@ def main() -> None:
                      f"{'—' if not r['numba'] else f'{f64 / r[chr(110) + chr(117) + chr(109) + chr(98) + chr(97)]:.2f}x'} | "
                      f"{r['float64']['compile_s']:.2f} |")
     best = max(r["float64"]["steps_per_s"] for r in rows)
-    peak = (os.cpu_count() or 1) * 2.6e9 * 8 * 2 * 2
+    lanes = 8 if m["avx512"] else 4  # float64 lanes of a 512-bit or a 256-bit (AVX2) vector
+    peak = (os.cpu_count() or 1) * 2.6e9 * lanes * 2 * 2
     lines += ["", f"scipy `solve_ivp` (RK45 defaults) per run and per control period: {sc:.3g} equivalent steps/s, "
               f"i.e. the engine at N = 1e4 is {rows[[r['n'] for r in rows].index(10_000)]['float64']['steps_per_s'] / sc:,.0f}x "
               "faster" if 10_000 in [r["n"] for r in rows] else f"scipy: {sc:.3g} steps/s",
               "", f"One simulated step of one run is {fl:.0f} flops by XLA's cost analysis (every elementwise op, compares and "
               f"selects included). At the best float64 rate ({best:.3g} steps/s) that is {fl * best / 1e9:.1f} GFLOP/s, "
               f"{100 * fl * best / peak:.0f} % of an assumed peak of {peak / 1e9:.0f} GFLOP/s "
-              "(cores x 2.6 GHz x 8 float64 lanes x 2 FMA units x 2 flops; the cloud CPU's FMA unit count is not reported).",
+              f"(cores x 2.6 GHz x {lanes} float64 lanes x 2 FMA units x 2 flops; the cloud CPU's FMA unit count is not reported).",
               "N = 1e5 and 1e6 are single timed runs; RK4 and NumPy are skipped at 1e6 (minutes each)."]
     lines += ["", "Reading: the target of issue 2 is >= 1e8 simulated steps/s in float64 at N = 1e4 on this 2-core "
               "machine (exact per-period step, the default method). The engine shards the batch over one JAX CPU device "
