@@ -275,6 +275,12 @@ def main() -> None:
                      f"{'—' if not r['numba'] else f'{f64 / r[chr(110) + chr(117) + chr(109) + chr(98) + chr(97)]:.2f}x'} | "
                      f"{r['float64']['compile_s']:.2f} |")
     best = max(r["float64"]["steps_per_s"] for r in rows)
+    notes = []
+    if any(n > 10_000 for n in sizes):
+        notes.append("N = " + ", ".join(f"{n:,}" for n in sizes if n > 10_000) + ": single timed runs")
+    if 1_000_000 in sizes:
+        notes.append("RK4 and NumPy are skipped at 1e6 (minutes each)")
+    timing_note = "; ".join(notes) + "." if notes else ""
     lanes = 8 if m["avx512"] else 4  # float64 lanes of a 512-bit or a 256-bit (AVX2) vector
     peak = (os.cpu_count() or 1) * 2.6e9 * lanes * 2 * 2
     lines += ["", f"scipy `solve_ivp` (RK45 defaults) per run and per control period: {sc:.3g} equivalent steps/s, "
@@ -284,7 +290,7 @@ def main() -> None:
               f"selects included). At the best float64 rate ({best:.3g} steps/s) that is {fl * best / 1e9:.1f} GFLOP/s, "
               f"{100 * fl * best / peak:.0f} % of an assumed peak of {peak / 1e9:.0f} GFLOP/s "
               f"(cores x 2.6 GHz x {lanes} float64 lanes x 2 FMA units x 2 flops; the cloud CPU's FMA unit count is not reported).",
-              "N = 1e5 and 1e6 are single timed runs; RK4 and NumPy are skipped at 1e6 (minutes each)."]
+              timing_note]
     lines += ["", "Reading: the target of issue 2 is >= 1e8 simulated steps/s in float64 at N = 1e4 on this 2-core "
               "machine (exact per-period step, the default method). The engine shards the batch over one JAX CPU device "
               "per core and accumulates 14 metrics per run (alpha points and energy included). The NumPy loop uses one "
