@@ -2,6 +2,7 @@
 
 import json
 import shlex
+from itertools import pairwise
 
 import numpy as np
 import pandas as pd
@@ -113,3 +114,81 @@ def test_audit_cli_prints_both_tables(capsys):
     row = json.loads(capsys.readouterr().out)[0]
     # the small-E_alpha start grows (3(a) broken), while the paper's eq. 95 predicts a positive margin
     assert row["outcome_3a_m"] > 0.1 and row["margin_i_eq95_paper_m"] > 0 > row["margin_i_measured_m"]
+
+
+def test_reproduce_lines_name_every_non_default_input_with_its_exact_value():
+    from vbmsweep.cli import _parse_sets
+    from vbmsweep.params import PARAMETERS
+
+    rng = np.random.default_rng(3)
+    n = 50
+    df = pd.DataFrame({"run_id": np.arange(n), "u_switch_v": rng.uniform(1, 14.8, n),
+                       "a_m": np.linspace(0.2, 1.5, n), "b_n": np.full(n, 0.035), "z_ref_m": rng.uniform(10, 95, n),
+                       "e0_m": np.where(np.arange(n) % 5 == 0, -0.0, rng.uniform(-10, 10, n)),
+                       "ts_s": np.where(np.arange(n) % 2 == 0, 0.1, 0.3), "horizon_s": np.full(n, 600.0),
+                       "K2": np.where(np.arange(n) % 3 == 0, PARAMETERS["K2"].default, 8100.0 + np.arange(n) / 7),
+                       "motor_r_ohm": np.full(n, 3.0)})  # an energy input: never in the line
+    for factor in (1, 10):
+        lines = theorem.reproduce_lines(df, ts_factor=factor)
+        assert len(lines) == n
+        for (_, row), line in zip(df.iterrows(), lines):
+            words = shlex.split(line)
+            assert words[:2] == ["vbmsweep", "simulate"] and words[-1] == "--json"
+            sets = _parse_sets([w for prev, w in pairwise(words) if prev == "--set"])
+            want = {k: row[k] / (factor if k == "ts_s" else 1) for k in
+                    ("u_switch_v", "a_m", "b_n", "z_ref_m", "e0_m", "ts_s", "horizon_s")}
+            if row["K2"] != PARAMETERS["K2"].default:
+                want["K2"] = row["K2"]
+            assert sets.keys() == want.keys()
+            for k, v in want.items():  # the same float64, sign of zero included
+                assert np.float64(sets[k]).tobytes() == np.float64(v).tobytes(), (k, sets[k], v)
+        assert theorem.reproduce_line(df.iloc[7], ts_factor=factor) == lines[7]
+
+
+def test_same_side_pairs_pair_successive_turning_points_on_each_side():
+    from vbmsweep.compare import same_side_pairs
+
+    rng = np.random.default_rng(5)
+    peaks = []
+    for n in rng.integers(0, 9, 300):  # ragged, NaN- and inf-padded, zeros on neither side
+        r = rng.normal(size=n)
+        r[rng.random(n) < 0.2] = np.nan
+        r[rng.random(n) < 0.05] = np.inf
+        r[rng.random(n) < 0.05] = 0.0
+        peaks.append(np.r_[r, np.full(rng.integers(0, 3), np.nan)])
+    want = []
+    for r in peaks:  # one run at a time: the finite points of each side, in order
+        r = r[np.isfinite(r)]
+        for side in (r[r > 0], -r[r < 0]):
+            want += list(zip(side[:-1], side[1:]))
+    x, y = same_side_pairs(peaks)
+    assert sorted(zip(x, y)) == sorted(want) and len(want) > 100
+    assert [len(v) for v in same_side_pairs([])] == [0, 0]
+
+
+def test_lowest_bounded_is_the_bottom_of_each_groups_all_bounded_top():
+    from vbmsweep.compare import lowest_bounded
+
+    rng = np.random.default_rng(9)
+    n = 2000
+    ev = pd.DataFrame({"e0_m": rng.choice([-2.0, 0.6, 4.0], n), "z_ref_m": rng.choice([20.0, 50.0, 90.0], n),
+                       "b_n": rng.choice([0.0175, 0.035], n), "a_m": np.full(n, 0.5),
+                       "u_switch_v": rng.uniform(1, 14.8, n), "has_alpha": rng.random(n) < 0.9,
+                       "bounded": rng.random(n) < 0.85, "admissible_paper": rng.choice([0.0, 1.0, np.nan], n),
+                       "kz_ku": np.full(n, 0.0331)})
+    ev.loc[(ev.e0_m == 4.0) & (ev.z_ref_m == 90.0) & (ev.b_n == 0.035), "bounded"] = True  # a group bounded throughout
+    got = lowest_bounded(ev).set_index(["e0_m", "z_ref_m", "b_n", "a_m"])
+    want = {}
+    for key, g in ev[ev.has_alpha].groupby(["e0_m", "z_ref_m", "b_n", "a_m"]):  # the definition, run by run
+        g = g.sort_values("u_switch_v")
+        u, ok = g.u_switch_v.to_numpy(), g.bounded.to_numpy()
+        tops = [u[i] for i in range(len(u)) if ok[i:].all()]
+        adm = u[g.admissible_paper.to_numpy() == 1.0]
+        want[key] = (tops[0] if tops else np.nan, adm[0] if len(adm) else np.nan, 0.0331 * key[1])
+    assert len(got) == len(want) == 18
+    for key, (lo, la, load) in want.items():
+        r = got.loc[key]
+        np.testing.assert_equal([r.lowest_bounded_u_v, r.lowest_admissible_paper_v], [lo, la])
+        assert r.pressure_load_v == pytest.approx(load)
+    assert got["lowest_bounded_u_v"].isna().any() and got["lowest_bounded_u_v"].notna().any()
+    assert lowest_bounded(ev.assign(has_alpha=False)).empty

@@ -342,7 +342,7 @@ def cmd_run(args) -> int:
             fig = overview_figure(out, Path(out) / "stability.png")
             if fig is not None:
                 print(f"stability figure: {fig}")
-            print(f"report: not written for {len(exp):,} runs (about 3 min per 10^6); write it with "
+            print(f"report: not written for {len(exp):,} runs (about 35 s per 10^6); write it with "
                   f"'vbmsweep report {out}'")
     return 0
 
@@ -468,8 +468,9 @@ def cmd_compare(args) -> int:
         keep = ["run_id", *[k for k in cex.columns if k in _input_names()], "e_alpha_m", "growth_3a_m",
                 "growth_3b_n", "confirmed", "reproduce"]
         keep += [k for k in cex.columns if k.startswith(("counterexample_", "confirmed_"))]
+        records = cex[[k for k in dict.fromkeys(keep) if k in cex]].to_dict("records")
         rep = {**rep, "report": str(path),
-               "counterexamples": [{k: _jsonable(r[k]) for k in keep if k in r} for _, r in cex.iterrows()]}
+               "counterexamples": [{k: _jsonable(v) for k, v in r.items()} for r in records]}
         print(json.dumps(rep))
     else:
         for v in ("paper", "consistent"):

@@ -39,32 +39,48 @@ def lowest_bounded(ev: pd.DataFrame) -> pd.DataFrame:
     """Per (E0, Z_ref, b, a) with a point alpha: the lowest simulated U_switch from which every
     higher one stays bounded, against the lowest simulated U_switch the bounds admit (each run at its
     own |E(alpha)| and deepest point; paper variant) and the pressure load (kz/ku) Z_ref."""
-    rows = []
     keys = [k for k in ("e0_m", "z_ref_m", "b_n", "a_m") if k in ev]
-    for key, g in ev[ev["has_alpha"]].groupby(keys):
-        g = g.sort_values("u_switch_v")
-        u = g["u_switch_v"].to_numpy()
-        ok = g["bounded"].to_numpy(bool)
-        above = np.flip(np.cumprod(np.flip(ok))).astype(bool)
-        adm = g["admissible_paper"].to_numpy() == 1.0
-        rec = dict(zip(keys, key))
-        rec.update(lowest_bounded_u_v=float(u[above][0]) if above.any() else np.nan,
-                   lowest_admissible_paper_v=float(u[adm][0]) if adm.any() else np.nan,
-                   pressure_load_v=float(g["kz_ku"].iloc[0] * rec["z_ref_m"]) if "kz_ku" in g else np.nan)
-        rows.append(rec)
-    return pd.DataFrame(rows)
+    g = ev[ev["has_alpha"]]
+    g = g.iloc[np.lexsort([g["u_switch_v"].to_numpy(float)] + [g[k].to_numpy() for k in reversed(keys)])]
+    gid = g.groupby(keys, sort=True).ngroup().to_numpy() if keys else np.zeros(len(g), int)
+    g, gid = g[gid >= 0], gid[gid >= 0]  # a run with a NaN key belongs to no group
+    if not len(g):
+        return pd.DataFrame()
+    u = g["u_switch_v"].to_numpy(float)
+    pos = np.arange(len(g))
+    start = np.flatnonzero(np.r_[True, gid[1:] != gid[:-1]])
+    end = np.r_[start[1:], len(g)]
+    # the all-bounded top of each group begins after its last unbounded run
+    top = np.maximum(np.maximum.reduceat(np.where(g["bounded"].to_numpy(bool), -1, pos), start) + 1, start)
+    adm = np.minimum.reduceat(np.where(g["admissible_paper"].to_numpy() == 1.0, pos, len(g)), start)
+    first = g.iloc[start]
+    out = {k: first[k].to_numpy() for k in keys}
+    out["lowest_bounded_u_v"] = np.where(top < end, u[np.minimum(top, len(g) - 1)], np.nan)
+    out["lowest_admissible_paper_v"] = np.where(adm < end, u[np.minimum(adm, len(g) - 1)], np.nan)
+    out["pressure_load_v"] = (first["kz_ku"].to_numpy(float) * first["z_ref_m"].to_numpy(float)
+                              if "kz_ku" in g else np.full(len(start), np.nan))
+    return pd.DataFrame(out)
 
 
 def same_side_pairs(peaks) -> tuple[np.ndarray, np.ndarray]:
-    """(|P_j|, |P_j+1|) for successive turning points on the same side, from ``peak_errors_m``."""
+    """(|P_j|, |P_j+1|) for successive turning points on the same side, from ``peak_errors_m``
+    (one sequence per run, NaN-padded; the pairs in no particular order)."""
+    rows = [np.asarray(r, float).reshape(-1) for r in peaks]
+    width = max((len(r) for r in rows), default=0)
+    if width < 2:
+        return np.zeros(0), np.zeros(0)
+    a = np.full((len(rows), width), np.nan)
+    for i, r in enumerate(rows):
+        a[i, :len(r)] = r
     xs, ys = [], []
-    for row in peaks:
-        r = np.asarray(row, float)
-        r = r[np.isfinite(r)]
-        for side in (r[r > 0], -r[r < 0]):
-            xs.append(side[:-1])
-            ys.append(side[1:])
-    return (np.concatenate(xs), np.concatenate(ys)) if xs else (np.zeros(0), np.zeros(0))
+    for side in (a, -a):
+        on = np.isfinite(side) & (side > 0)
+        # each run's turning points on this side, moved to the front in their order
+        packed = np.take_along_axis(np.where(on, side, np.nan), np.argsort(~on, axis=1, kind="stable"), axis=1)
+        pair = np.arange(width - 1) < (on.sum(axis=1) - 1)[:, None]
+        xs.append(packed[:, :-1][pair])
+        ys.append(packed[:, 1:][pair])
+    return np.concatenate(xs), np.concatenate(ys)
 
 
 def return_map_figure(ev: pd.DataFrame, path: Path) -> Path:

@@ -13,7 +13,7 @@ from . import bounds
 
 REPORT_FILE = "report.md"
 AUTO_REPORT_MAX_RUNS = 100_000
-"""``vbmsweep run`` writes the report itself up to this many runs (the analysis takes ~3 min per 10^6)."""
+"""``vbmsweep run`` writes the report itself up to this many runs (the analysis takes ~35 s per 10^6 on 2 cores)."""
 INPUTS = ("u_switch_v", "e0_m", "z_ref_m", "b_n", "a_m", "f_dist_n", "ts_s", "horizon_s", "controller_id")
 
 

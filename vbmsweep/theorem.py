@@ -210,18 +210,32 @@ def clopper_pearson(k: int, n: int, confidence: float = 0.95) -> dict[str, float
     return {"rate": k / n, "ci_low": float(two.low), "ci_high": float(two.high), "upper": float(one.high)}
 
 
-def reproduce_line(row: pd.Series, ts_factor: int = 1) -> str:
-    """A ``vbmsweep simulate`` command that re-runs a dataset row (inputs that differ from the
-    defaults only; the energy model's inputs left out)."""
-    sets = []
+ALWAYS_SET = ("u_switch_v", "a_m", "b_n", "z_ref_m", "e0_m", "ts_s", "horizon_s")
+"""Inputs a reproduce line names even at their default (the ones a reader looks for first)."""
+
+
+def reproduce_lines(df: pd.DataFrame, ts_factor: int = 1) -> list[str]:
+    """For each row of ``df``, a ``vbmsweep simulate`` command that re-runs it: the inputs that
+    differ from the defaults (and :data:`ALWAYS_SET`), each value written so that it parses back to
+    the same float64 (``repr``), ``ts_s`` divided by ``ts_factor``; the energy model's inputs left
+    out.  Each column's distinct values are formatted once (a 10^6-row grid has a few hundred)."""
+    pieces = []
     for k in INPUT_NAMES:
-        if k not in row or k in ENERGY_INPUTS:
+        if k not in df or k in ENERGY_INPUTS:
             continue
-        v = float(row[k]) / (ts_factor if k == "ts_s" else 1)
+        v = df[k].to_numpy(dtype=np.float64) / (ts_factor if k == "ts_s" else 1)
         default = PARAMETERS[k].default if k in PARAMETERS else 0.0
-        if v != default or k in ("u_switch_v", "a_m", "b_n", "z_ref_m", "e0_m", "ts_s", "horizon_s"):
-            sets.append(f"--set {k}={v:.12g}")
-    return "vbmsweep simulate " + " ".join(sets) + " --json"
+        bits, inverse = np.unique(v.view(np.uint64), return_inverse=True)  # bit patterns: -0.0 stays -0.0
+        text = np.array([f" --set {k}={u!r}" if (k in ALWAYS_SET or u != default) else ""
+                         for u in bits.view(np.float64).tolist()], dtype=object)
+        pieces.append(text[inverse.reshape(-1)])
+    return ["vbmsweep simulate" + "".join(t) + " --json" for t in zip(*pieces)] if pieces else \
+        ["vbmsweep simulate --json"] * len(df)
+
+
+def reproduce_line(row: pd.Series, ts_factor: int = 1) -> str:
+    """:func:`reproduce_lines` of one dataset row."""
+    return reproduce_lines(row.to_frame().T, ts_factor)[0]
 
 
 def summary(df: pd.DataFrame, tol: Tolerances = Tolerances(), confirm_runs: bool = True,
@@ -294,5 +308,5 @@ def summary(df: pd.DataFrame, tol: Tolerances = Tolerances(), confirm_runs: bool
         checked = ~conf[cc].isna().all(axis=1).reindex(rows.index).to_numpy()
         hit = conf[cc].eq(1.0).any(axis=1).reindex(rows.index).to_numpy()
         rows["confirmed"] = np.where(checked, hit.astype(float), np.nan)
-    rows["reproduce"] = [reproduce_line(r) for _, r in rows.iterrows()]
+    rows["reproduce"] = reproduce_lines(rows)
     return rep, rows.reset_index(drop=True)
