@@ -222,6 +222,10 @@ def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024.0
 
 
+MAX_SIZE = 4_000_000
+"""The largest --sizes entry: an experiment's largest chunk (vbmsweep.config)."""
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
@@ -230,7 +234,12 @@ def main() -> None:
     args = ap.parse_args()
     sizes = [1000] if args.quick else [100, 1000, 10_000, 100_000, 1_000_000]
     if args.sizes:
-        sizes = [int(x) for x in args.sizes.split(",")]
+        try:
+            sizes = [int(x) for x in args.sizes.split(",")]
+        except ValueError:
+            ap.error(f"--sizes: comma-separated whole run counts from 1 to {MAX_SIZE:,}, got {args.sizes!r}")
+        if not all(1 <= n <= MAX_SIZE for n in sizes):
+            ap.error(f"--sizes: each run count must be from 1 to {MAX_SIZE:,}, got {args.sizes!r}")
     steps = 600 if args.quick else 36_000
     np_steps = 600 if args.quick else 3_600
     rows = []
