@@ -173,7 +173,7 @@ def test_lowest_bounded_is_the_bottom_of_each_groups_all_bounded_top():
     n = 2000
     ev = pd.DataFrame({"e0_m": rng.choice([-2.0, 0.6, 4.0], n), "z_ref_m": rng.choice([20.0, 50.0, 90.0], n),
                        "b_n": rng.choice([0.0175, 0.035], n), "a_m": np.full(n, 0.5),
-                       "u_switch_v": rng.uniform(1, 14.8, n), "has_alpha": rng.random(n) < 0.9,
+                       "u_switch_v": rng.choice(np.linspace(1, 14.8, 60), n), "has_alpha": rng.random(n) < 0.9,
                        "bounded": rng.random(n) < 0.85, "admissible_paper": rng.choice([0.0, 1.0, np.nan], n),
                        "kz_ku": np.full(n, 0.0331)})
     ev.loc[(ev.e0_m == 4.0) & (ev.z_ref_m == 90.0) & (ev.b_n == 0.035), "bounded"] = True  # a group bounded throughout
@@ -182,7 +182,7 @@ def test_lowest_bounded_is_the_bottom_of_each_groups_all_bounded_top():
     for key, g in ev[ev.has_alpha].groupby(["e0_m", "z_ref_m", "b_n", "a_m"]):  # the definition, run by run
         g = g.sort_values("u_switch_v")
         u, ok = g.u_switch_v.to_numpy(), g.bounded.to_numpy()
-        tops = [u[i] for i in range(len(u)) if ok[i:].all()]
+        tops = [u[i] for i in range(len(u)) if ok[u >= u[i]].all()]  # ties in U_switch: all of them
         adm = u[g.admissible_paper.to_numpy() == 1.0]
         want[key] = (tops[0] if tops else np.nan, adm[0] if len(adm) else np.nan, 0.0331 * key[1])
     assert len(got) == len(want) == 18
@@ -192,3 +192,10 @@ def test_lowest_bounded_is_the_bottom_of_each_groups_all_bounded_top():
         assert r.pressure_load_v == pytest.approx(load)
     assert got["lowest_bounded_u_v"].isna().any() and got["lowest_bounded_u_v"].notna().any()
     assert lowest_bounded(ev.assign(has_alpha=False)).empty
+    # the review's case: one run at 2 V is unbounded, whichever row it is
+    for ok in ([True, False, True], [True, True, False]):
+        one = pd.DataFrame({"e0_m": 1.0, "z_ref_m": 50.0, "b_n": 0.035, "a_m": 0.5, "u_switch_v": [1.0, 2.0, 2.0],
+                            "has_alpha": True, "bounded": ok, "admissible_paper": 1.0})
+        assert np.isnan(lowest_bounded(one)["lowest_bounded_u_v"].iloc[0])
+    one["bounded"] = [False, True, True]
+    assert lowest_bounded(one)["lowest_bounded_u_v"].iloc[0] == 2.0

@@ -36,8 +36,8 @@ def evaluate(df: pd.DataFrame, tol: theorem.Tolerances = theorem.Tolerances()) -
 
 
 def lowest_bounded(ev: pd.DataFrame) -> pd.DataFrame:
-    """Per (E0, Z_ref, b, a) with a point alpha: the lowest simulated U_switch from which every
-    higher one stays bounded, against the lowest simulated U_switch the bounds admit (each run at its
+    """Per (E0, Z_ref, b, a) with a point alpha: the lowest simulated U_switch at and above which
+    every run stays bounded (NaN where the highest one does not), against the lowest simulated U_switch the bounds admit (each run at its
     own |E(alpha)| and deepest point; paper variant) and the pressure load (kz/ku) Z_ref."""
     keys = [k for k in ("e0_m", "z_ref_m", "b_n", "a_m") if k in ev]
     g = ev[ev["has_alpha"]]
@@ -50,8 +50,10 @@ def lowest_bounded(ev: pd.DataFrame) -> pd.DataFrame:
     pos = np.arange(len(g))
     start = np.flatnonzero(np.r_[True, gid[1:] != gid[:-1]])
     end = np.r_[start[1:], len(g)]
-    # the all-bounded top of each group begins after its last unbounded run
-    top = np.maximum(np.maximum.reduceat(np.where(g["bounded"].to_numpy(bool), -1, pos), start) + 1, start)
+    # the all-bounded top of each group: the runs above its highest unbounded U_switch (runs that
+    # share a U_switch stand or fall together, whatever their order)
+    worst = np.maximum.reduceat(np.where(g["bounded"].to_numpy(bool), -np.inf, u), start)
+    top = np.minimum.reduceat(np.where(u > worst[np.repeat(np.arange(len(start)), end - start)], pos, len(g)), start)
     adm = np.minimum.reduceat(np.where(g["admissible_paper"].to_numpy() == 1.0, pos, len(g)), start)
     first = g.iloc[start]
     out = {k: first[k].to_numpy() for k in keys}
