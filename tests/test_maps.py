@@ -285,7 +285,7 @@ def test_overview_facets_are_capped_and_chosen_evenly():
     assert all(60 <= m.sum() <= 90 for _, m in groups)
 
 
-def test_report_links_existing_images_and_names_the_sweep(tmp_path, capsys):
+def test_report_links_existing_images_and_names_the_sweep(tmp_path, capsys, monkeypatch):
     exp = parse('name = "rep"\nhorizon_s = 600.0\nts_s = 0.1\n[design.axes]\nu_switch_v = { linspace = [1.0, 14.8, 8] }\n'
                 'e0_m = [-3.0, 3.0]\nz_ref_m = [20.0, 80.0]\n', output=tmp_path / "rep")
     out = run_experiment(exp, progress=False)
@@ -298,5 +298,16 @@ def test_report_links_existing_images_and_names_the_sweep(tmp_path, capsys):
     assert "| u_switch_v | 8 | 1 | 14.8 |" in text and "| z_ref_m | 2 | 20 | 80 |" in text
     for v in ("paper", "consistent"):
         assert f"| {v} |" in text
+    assert "--max-confirm" not in text  # a few counter-examples: confirm them all
+    import shlex
+
+    from vbmsweep import report
+    from vbmsweep.cli import build_parser
+
+    monkeypatch.setattr(report, "CONFIRM_SAMPLE_HINT", 1)  # as if there were tens of thousands
+    assert main(["report", str(out)]) == 0
+    hint = re.search(r"`(vbmsweep compare [^`]*--max-confirm[^`]*)`", (Path(out) / "report.md").read_text())
+    args = build_parser().parse_args(shlex.split(hint.group(1))[1:])
+    assert (args.dataset, args.max_confirm, args.max_confirm_fine) == (str(out), 5000, 1000)
     assert main(["report", str(tmp_path / "nothing")]) == 2
     assert "not a dataset folder" in capsys.readouterr().err

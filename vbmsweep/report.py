@@ -12,6 +12,9 @@ import pandas as pd
 from . import bounds
 
 REPORT_FILE = "report.md"
+CONFIRM_SAMPLE_HINT = 20_000
+"""From this many counter-examples on, the report suggests confirming a sample of them (at ts/100
+each one takes 100 times the control periods it took in the sweep)."""
 AUTO_REPORT_MAX_RUNS = 100_000
 """``vbmsweep run`` writes the report itself up to this many runs (the analysis takes ~35 s per 10^6 on 2 cores)."""
 INPUTS = ("u_switch_v", "e0_m", "z_ref_m", "b_n", "a_m", "f_dist_n", "ts_s", "horizon_s", "controller_id")
@@ -71,7 +74,10 @@ def write_report(dataset: str | Path, confirm: bool = False, max_confirm: int | 
               "point, an admissible η at most the F_net rate it measured). "
               + ("Counter-examples were re-simulated at ts/10 and ts/100." if confirm else
                  "Counter-examples are as seen at the dataset's ts, **not re-simulated**: "
-                 f"`vbmsweep compare {dataset}` confirms them at ts/10 and ts/100."), "",
+                 f"`vbmsweep compare {dataset}` confirms them at ts/10 and ts/100."
+                 + (f" With {len(cex):,} of them, a seeded sample gives the confirmed fraction with its exact "
+                    f"95 % interval at a fraction of the cost: `vbmsweep compare {dataset} --max-confirm 5000 "
+                    "--max-confirm-fine 1000`." if len(cex) >= CONFIRM_SAMPLE_HINT else "")), "",
               "| variant | covered | 3(a) broken | 3(b) broken | unbounded | confirmed |", "|---|---:|---:|---:|---:|---:|"]
     for v in bounds.VARIANTS:
         r = rep[v]
