@@ -225,6 +225,22 @@ def test_rows_do_not_depend_on_lanes_chunks_or_order():
             np.testing.assert_array_equal(np.asarray(out[k])[inv], ref[k], err_msg=f"{kw} {k}")
 
 
+@pytest.mark.parametrize("schedule", [((0, 1),), ((14, 8),), ((3, 2), (1, 1), (0, 3))])
+def test_any_schedule_of_descents_and_periods_reproduces_the_per_period_engine(schedule, monkeypatch):
+    """A lane iteration's schedule (leap.SCHEDULE: descents over levels top..0, ordinary periods)
+    changes how far each leap goes, never what the run computes: one-period leaps, the former
+    single 15-level descent and three short descents each agree with the per-period engine (counts
+    and events exactly, continuous metrics to TOL)."""
+    p, _ = random_runs(200, seed=11, horizon_s=600.0)
+    p = p._replace(ts_s=np.full(200, 0.2), K1=np.full(200, 4.44e-4), K2=np.full(200, 7.9355e3),
+                   T2_s=np.full(200, 36.3), psi=np.full(200, 3.4e-7))
+    steps = 3000
+    ref = integrate.simulate(p, n_periods=steps, leap=False)
+    assert 0.01 < np.mean(ref["diverged"]) < 0.9
+    monkeypatch.setattr(leap, "SCHEDULE", schedule)
+    compare(ref, integrate.simulate(p, n_periods=steps, leap=True, lanes=64))
+
+
 CHUNK_LAYOUTS = [(0, 10, 10, 1), (0, 7, 8, 2), (8, 9, 8, 2), (0, 5, 8, 2), (16, 19, 16, 4), (0, 8191, 8192, 2),
                  (3, 1700, 8192, 2), (0, 5, 8, 4), (0, 6, 12, 3)]
 

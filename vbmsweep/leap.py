@@ -23,10 +23,10 @@ metrics in closed form: sum E^2 through the quadratic form Q_i = sum_{l < 2^i} (
 max |E|, the cycle-window max, the excursion peak and the deepest Z from the end samples (Z is
 monotone); on-time, volt-seconds, energy, hydraulic work, switches, alpha events and band exits
 are unchanged (none happen with the brake on inside the band side).  The start of the cycle window,
-the horizon and a load-step time are barriers a leap does not cross.  Every iteration a lane first
-leaps as far as a greedy descent over i = J..0 allows, then takes ``PERIODS_PER_LEAP`` ordinary periods
-(:func:`vbmsweep.integrate._period`, the same code as the per-period engine), so both engines
-share every metric's definition.
+the horizon and a load-step time are barriers a leap does not cross.  Every iteration a lane
+leaps as far as a greedy descent over i = 10..0 allows, takes 2 ordinary periods, leaps again
+(i = 8..0) and takes 6 more (``SCHEDULE``; the periods are :func:`vbmsweep.integrate._period`, the
+same code as the per-period engine), so both engines share every metric's definition.
 
 Lanes: a chunk of N runs is served by K lanes (:func:`simulate_lanes`).  Every ``refill_every``
 iterations, finished lanes write their run's metrics and take the next pending run, so the cost
@@ -63,11 +63,19 @@ form bounds the excursion by a few V_REST/lambda), so the monotone-Z test is wai
 
 DEFAULT_LANES = 1024
 DEFAULT_REFILL_EVERY = 8
-PERIODS_PER_LEAP = 8
-"""Ordinary periods after each leap attempt (:meth:`_Chunk._iteration`).  The descent over the 15
-levels costs about as much as 7 periods, and a lane whose motor runs cannot leap; measured (2 cores,
-runs/s): paper-fig9 8 192-run sample 4 -> 14 800, 8 -> 19 300, 16 -> 18 500; 1e6-grid 65 536-run
-sample 8 -> 28 600, 12 -> 27 700, 16 -> 24 900."""
+SCHEDULE = ((10, 2), (8, 6))
+"""One lane iteration (:meth:`_Chunk._iteration`): for each ``(top, periods)``, a greedy descent
+over levels i = top..0 (a leap of at most 2^(top+1) - 1 periods), then ``periods`` ordinary
+periods.  A leap stops before a barrier (a switch-on, a crossing of |E| = a, a turn of V), and
+the next can start two periods later (the carry's previous sample and voltages must have crossed
+it too), so a second, shorter descent in the same iteration saves most of an iteration per
+barrier; a lane whose motor runs cannot leap and advances by the periods.  A one-hour grid run
+has about 158 barriers and a median brake stretch of 164 periods, so levels above 10 rarely take
+(a longer stretch takes two iterations).  Measured on a 2-core AMD EPYC, 65 536-run sample of the
+1e6 grid, interleaved, medians of 3-4 runs (s): ((14, 8),) 5.11, 5.53; ((14, 2), (9, 6)) 4.87;
+((10, 6),) 4.70; ((10, 2), (8, 6)) 4.58, 4.67; three descents ((10, 2), (8, 6), (8, 2)) 5.41
+against 5.45.  paper-fig9 (29 520 runs) 2.49 -> 2.17 s, uncertainty (per-run plants, 30 000 runs)
+0.81 -> 0.61 s.  benchmarks/RESULTS.md, "The leap schedule"."""
 
 
 def applies(cfg: ig.SimConfig) -> bool:
@@ -204,9 +212,10 @@ class _Span(NamedTuple):
     sum_e2: Any
 
 
-def leap(c: ig._Carry, k, p: RunParams, tab: LeapTables, cfg: ig.SimConfig):
+def leap(c: ig._Carry, k, p: RunParams, tab: LeapTables, cfg: ig.SimConfig, top: int = J_LEVELS):
     """Advance one run (carry before iteration ``k``) by as many whole brake periods as provably
     keep U = 0 and cross no barrier: ``(carry, k')``; the carry is unchanged where none does.
+    The descent tries levels i = ``top``..0, so a leap is at most 2^(top+1) - 1 periods.
 
     The carry before iteration k holds x_{k-1} (``x_prev``), x_k (``x``), U_{k-1}, U_{k-2}; a leap of
     L replaces iterations k..k+L-1: periods k-1..k+L-2 accounted (E at x_k..x_{k+L-1}), sample
@@ -276,7 +285,7 @@ def leap(c: ig._Carry, k, p: RunParams, tab: LeapTables, cfg: ig.SimConfig):
         return ok, taken, sp
 
     # rolled for shared and per-run tables alike: unrolled per-run levels measured 25 % slower
-    sp = accept(*lax.fori_loop(0, J_LEVELS + 1, level, (jnp.zeros_like(sp.cur_ok), sp, sp)))
+    sp = accept(*lax.fori_loop(J_LEVELS - top, J_LEVELS + 1, level, (jnp.zeros_like(sp.cur_ok), sp, sp)))
 
     moved = sp.k != k
     # Z is monotone from x_{s-1} to the last sample: the skipped samples' extremes are at its ends
@@ -336,9 +345,9 @@ class _Chunk:
     in :func:`vbmsweep.integrate.simulate_local`."""
 
     def __init__(self, cfg: ig.SimConfig, axes: RunParams, n: int, refill_every: int, leap_on: bool,
-                 final_state: bool, periods_per_leap: int):
+                 final_state: bool, schedule: tuple):
         self.cfg, self.axes, self.n, self.refill_every, self.leap_on = cfg, axes, n, refill_every, leap_on
-        self.final_state, self.periods_per_leap = final_state, periods_per_leap
+        self.final_state, self.schedule = final_state, schedule
         self.plant_varies = any(getattr(axes, f) == 0 for f in ig._PLANT_FIELDS)
         self.mats_axes = 0 if self.plant_varies else None
         # per-run leap tables keep the run axis last: the leap runs at batch level, and one table
@@ -386,8 +395,8 @@ class _Chunk:
         return _State(ls, out, jnp.minimum(lanes, n_real), n_real, jnp.zeros((1,), jnp.int32))
 
     def _iteration(self, _, ls: _Lanes) -> _Lanes:
-        """One leap attempt, then ``periods_per_leap`` ordinary periods: a lane whose motor runs
-        (no leap possible) advances that many periods for one descent over the levels."""
+        """The leap attempts and ordinary periods of ``schedule`` (:data:`SCHEDULE`): a lane whose
+        motor runs (no leap possible) advances by the periods alone."""
         cfg = self.cfg
 
         def plain_lane(c, k, lp, setup):
@@ -402,9 +411,10 @@ class _Chunk:
             return c._replace(m=mx.record_batch_events(c.m, cev)), k
 
         c, k = ls.c, ls.k
-        if self.leap_on:  # batch level: every operation of the leap is elementwise over lanes
-            c, k = leap(c, k, ls.p, ls.tab, cfg)
-        c, k = lax.fori_loop(0, self.periods_per_leap, period, (c, k))
+        for top, periods in self.schedule:
+            if self.leap_on:  # batch level: every operation of the leap is elementwise over lanes
+                c, k = leap(c, k, ls.p, ls.tab, cfg, top=top)
+            c, k = lax.fori_loop(0, periods, period, (c, k))
         return ls._replace(c=c, k=k)
 
     def _refill(self, st: _State, p, setup_all, tab_all, c0_all) -> _State:
@@ -491,14 +501,14 @@ def _state_specs(st: _State, chunk: _Chunk):
 
 @functools.lru_cache(maxsize=8)  # compiled programs: bounded, a long-lived worker sees many layouts
 def _programs(in_axes: RunParams, axis_size: int, cfg: ig.SimConfig, mesh, lanes: int, refill_every: int,
-              leap_on: bool, final_state: bool, periods_per_leap: int):
+              leap_on: bool, final_state: bool, schedule: tuple):
     """The compiled pieces of one chunk layout: the per-run tables (computed once, by one program,
     so that a run's matrices do not depend on which program or lane serves it), then per lane
     count ``(start or shrink, advance)``."""
     opts = ig._CPU_COMPILER_OPTIONS if jax.default_backend() == "cpu" else None
     n_dev = 1 if mesh is None else mesh.devices.size
     n_local = axis_size // n_dev
-    chunk = _Chunk(cfg, in_axes, n_local, refill_every, leap_on, final_state, periods_per_leap)
+    chunk = _Chunk(cfg, in_axes, n_local, refill_every, leap_on, final_state, schedule)
     schedule = lane_schedule(n_local, lanes)
     tables = chunk.tables
     if mesh is not None:
@@ -533,7 +543,7 @@ def _programs(in_axes: RunParams, axis_size: int, cfg: ig.SimConfig, mesh, lanes
 
 def simulate_batch(p: RunParams, cfg: ig.SimConfig, n_runs: int, mesh=None, lanes: int = DEFAULT_LANES,
                    refill_every: int = DEFAULT_REFILL_EVERY, leap_on: bool = True, final_state: bool = False,
-                   periods_per_leap: int = PERIODS_PER_LEAP, n_real=None, lowered: bool = False):
+                   schedule: tuple | None = None, n_real=None, lowered: bool = False):
     """The lane engine on a device batch (as :func:`vbmsweep.integrate.simulate_batch`): the
     metrics of every run.  Phases with fewer lanes serve the tail of long runs.  ``final_state``
     adds each run's state at its last sample (``final_z_m``, ``final_v_mps``, ``final_f_vbm_n``;
@@ -541,7 +551,8 @@ def simulate_batch(p: RunParams, cfg: ig.SimConfig, n_runs: int, mesh=None, lane
     (a prefix of its share of the batch) are real; the others pad the chunk to the compiled shape,
     are never simulated and come back as zeros (default: all are real).  ``lowered``: instead of
     simulating, return the layout's programs lowered for their arguments' shapes, in the order
-    they run (see :func:`vbmsweep.integrate.compile_share`)."""
+    they run (see :func:`vbmsweep.integrate.compile_share`).  ``schedule``: one lane iteration's
+    leap attempts and periods (default :data:`SCHEDULE`)."""
     axes = RunParams(*(0 if jnp.ndim(x) > ig._RUN_RANK[i] else None for i, x in enumerate(p)))
     if mesh is not None and not any(a == 0 for a in axes):
         mesh = None  # one device serves the batch: the per-device prefixes no longer apply
@@ -550,7 +561,7 @@ def simulate_batch(p: RunParams, cfg: ig.SimConfig, n_runs: int, mesh=None, lane
     n_real = np.full((n_dev,), int(n_runs) // n_dev, np.int32) if n_real is None else \
         np.asarray(n_real, np.int32).reshape(-1)
     tables, phases = _programs(axes, int(n_runs), cfg, mesh, int(lanes), int(refill_every), bool(leap_on),
-                               bool(final_state), int(periods_per_leap))
+                               bool(final_state), tuple((int(t), int(n)) for t, n in (schedule or SCHEDULE)))
     if lowered:
         return _lowered(tables, phases, ig.abstract(p), ig.abstract(jnp.asarray(n_real)))
     setup_all, tab_all, c0_all = tables(p)
