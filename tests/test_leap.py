@@ -24,7 +24,7 @@ EVENTS = ("diverged_at_s", "alpha_errors_m", "peak_errors_m", "exit_f_net_n", "a
 TOL = 1e-8
 """Continuous metrics agree to TOL x max(1, |value|).  The two engines round differently and the
 sampled closed loop amplifies rounding (the brake mode has an unstable real root for psi > 0).
-Measured on 20 000 of these runs (seed 1, 600 s; benchmarks/leap_600s.py): worst 1.4e-9
+Measured on 20 000 of these runs (seed 1, 600 s; benchmarks/leap_600s.py, 2026-12-22): worst 1.3e-9
 (final_error_m), and 2 runs above 1e-9 in any metric (ONE_E9_RUNS_MAX bounds how many may be).
 Stepping with Phi instead of its displacement Phi - I (model.exact_step_displacement), the worst
 was 2.3e-7 with 1 073 runs above 1e-9.  TOL leaves room for another CPU's rounding; counts and

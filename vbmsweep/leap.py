@@ -70,12 +70,14 @@ periods.  A leap stops before a barrier (a switch-on, a crossing of |E| = a, a t
 the next can start two periods later (the carry's previous sample and voltages must have crossed
 it too), so a second, shorter descent in the same iteration saves most of an iteration per
 barrier; a lane whose motor runs cannot leap and advances by the periods.  A one-hour grid run
-has about 158 barriers and a median brake stretch of 164 periods, so levels above 10 rarely take
-(a longer stretch takes two iterations).  Measured on a 2-core AMD EPYC, 65 536-run sample of the
-1e6 grid, interleaved, medians of 3-4 runs (s): ((14, 8),) 5.11, 5.53; ((14, 2), (9, 6)) 4.87;
-((10, 6),) 4.70; ((10, 2), (8, 6)) 4.58, 4.67; three descents ((10, 2), (8, 6), (8, 2)) 5.41
-against 5.45.  paper-fig9 (29 520 runs) 2.49 -> 2.17 s, uncertainty (per-run plants, 30 000 runs)
-0.81 -> 0.61 s.  benchmarks/RESULTS.md, "The leap schedule"."""
+has about 158 barriers, and from the start samples of 40 traced runs a leap could go a median of
+164 periods (90th percentile 1 038), so levels above 10 rarely take (a longer stretch takes more
+iterations).  Measured on a 2-core AMD EPYC, both devices, compile
+excluded, interleaved, median of 3 (s; ``python benchmarks/leap_schedule.py`` -> LEAP_SCHEDULE.md):
+1e6-grid 65 536-run sample ((14, 8),) 3.25, ((14, 2), (9, 6)) 3.20, ((10, 6),) 2.99, this 2.68;
+uncertainty (per-run plants) 0.39, 0.37, 0.36, 0.33; paper-fig9 3.28, 2.67, 2.52, 3.10 (best of 3:
+2.94, 2.52, 2.38, 2.68).  Three descents per iteration measured no faster (benchmarks/RESULTS.md,
+"The leap schedule")."""
 
 
 def applies(cfg: ig.SimConfig) -> bool:
