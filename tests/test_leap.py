@@ -241,6 +241,14 @@ def test_any_schedule_of_descents_and_periods_reproduces_the_per_period_engine(s
     compare(ref, integrate.simulate(p, n_periods=steps, leap=True, lanes=64))
 
 
+@pytest.mark.parametrize("schedule", [((15, 8),), ((-1, 8),), ((3, 0),), ((3, -1), (2, 4))])
+def test_a_schedule_out_of_range_is_refused_naming_it(schedule):
+    p, _ = make_params(dict(u_switch_v=np.full(4, 5.0)))
+    dev = integrate.as_device_params(p, "float64", RunParams(*(True for _ in p)))
+    with pytest.raises(ValueError, match=r"schedule: .*top in 0\.\.14"):
+        leap.simulate_batch(dev, integrate.SimConfig(n_periods=36_000), 4, schedule=schedule)
+
+
 CHUNK_LAYOUTS = [(0, 10, 10, 1), (0, 7, 8, 2), (8, 9, 8, 2), (0, 5, 8, 2), (16, 19, 16, 4), (0, 8191, 8192, 2),
                  (3, 1700, 8192, 2), (0, 5, 8, 4), (0, 6, 12, 3)]
 

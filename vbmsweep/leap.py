@@ -562,8 +562,12 @@ def simulate_batch(p: RunParams, cfg: ig.SimConfig, n_runs: int, mesh=None, lane
     n_dev = 1 if mesh is None else mesh.devices.size
     n_real = np.full((n_dev,), int(n_runs) // n_dev, np.int32) if n_real is None else \
         np.asarray(n_real, np.int32).reshape(-1)
+    schedule = tuple((int(t), int(n)) for t, n in (schedule or SCHEDULE))
+    if any(not 0 <= t <= J_LEVELS or n < 0 for t, n in schedule) or sum(n for _, n in schedule) < 1:
+        raise ValueError(f"schedule: (top, periods) pairs with top in 0..{J_LEVELS}, periods >= 0 and at least "
+                         f"one period in all (a lane whose motor runs advances only by periods); got {schedule}")
     tables, phases = _programs(axes, int(n_runs), cfg, mesh, int(lanes), int(refill_every), bool(leap_on),
-                               bool(final_state), tuple((int(t), int(n)) for t, n in (schedule or SCHEDULE)))
+                               bool(final_state), schedule)
     if lowered:
         return _lowered(tables, phases, ig.abstract(p), ig.abstract(jnp.asarray(n_real)))
     setup_all, tab_all, c0_all = tables(p)
