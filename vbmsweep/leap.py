@@ -511,7 +511,7 @@ def _programs(in_axes: RunParams, axis_size: int, cfg: ig.SimConfig, mesh, lanes
     n_dev = 1 if mesh is None else mesh.devices.size
     n_local = axis_size // n_dev
     chunk = _Chunk(cfg, in_axes, n_local, refill_every, leap_on, final_state, schedule)
-    schedule = lane_schedule(n_local, lanes)
+    phase_lanes = lane_schedule(n_local, lanes)
     tables = chunk.tables
     if mesh is not None:
         from jax.sharding import PartitionSpec
@@ -528,8 +528,8 @@ def _programs(in_axes: RunParams, axis_size: int, cfg: ig.SimConfig, mesh, lanes
                  jax.tree.map(lambda _: run, tab_shape[2]))
         tables = jax.shard_map(tables, mesh=mesh, in_specs=(pspec,), out_specs=tspec, check_vma=False)
     phases = []
-    for j, k in enumerate(schedule):
-        stop = schedule[j + 1] if j + 1 < len(schedule) else 0
+    for j, k in enumerate(phase_lanes):
+        stop = phase_lanes[j + 1] if j + 1 < len(phase_lanes) else 0
         first = functools.partial(chunk.start, lanes=k) if j == 0 else functools.partial(chunk.shrink, lanes=k)
         adv = functools.partial(chunk.advance, stop_active=stop)
         if mesh is not None:
