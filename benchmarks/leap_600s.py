@@ -64,17 +64,15 @@ def main() -> None:
              "| metric | leap: worst | leap: runs > 1e-9 | Phi one ulp: worst | Phi one ulp: runs > 1e-9 "
              "| E0 one ulp: worst | E0 one ulp: runs > 1e-9 |",
              "|---|---:|---:|---:|---:|---:|---:|"]
+    above = {}  # run -> the metrics in which the leap is off by more than 1e-9
     for k in mx.METRIC_NAMES:
         if k in COUNTS:
             continue
         dl, dd, dc = relative(a[k], b[k]), relative(a[k], d[k])[~phi_counts], relative(a[k], c[k])[~ulp_counts]
         lines.append(f"| {k} | {dl.max():.2g} | {int((dl > 1e-9).sum())} | {dd.max():.2g} | {int((dd > 1e-9).sum())} "
                      f"| {dc.max():.2g} | {int((dc > 1e-9).sum())} |")
-    above = {}
-    for name in mx.METRIC_NAMES:
-        if name not in COUNTS:
-            for r in np.flatnonzero(relative(a[name], b[name]) > 1e-9):
-                above.setdefault(int(r), []).append(name)
+        for r in np.flatnonzero(dl > 1e-9):
+            above.setdefault(int(r), []).append(k)
     if above:
         lines += ["", "Runs where the leap is off by more than 1e-9 (run index in random_runs, seed "
                   f"{args.seed}: metrics): " + "; ".join(f"{r}: {', '.join(v)}" for r, v in sorted(above.items())) + "."]

@@ -29,23 +29,17 @@ DEFAULT_SCHEDULES = ("14:8", "14:2,9:6", "10:6", "10:2,8:6")
 """The single 15-level descent of 2026-12-16..22, the two-descent variant measured on 2026-12-22,
 a shorter single descent, and today's default."""
 
+DEFAULT_EXPERIMENTS = ("grid-1e6", "paper-fig9", "uncertainty")
+
 
 def parse_schedule(text: str) -> tuple[tuple[int, int], ...]:
-    """``"10:2,8:6"`` -> ((10, 2), (8, 6)), with each top level in 0..J_LEVELS and periods >= 0."""
-    from vbmsweep.leap import J_LEVELS
+    """``"10:2,8:6"`` -> ((10, 2), (8, 6)), checked by the engine (``leap.checked_schedule``)."""
+    from vbmsweep.leap import checked_schedule
 
-    pairs = []
-    for part in text.split(","):
-        try:
-            top, periods = (int(x) for x in part.split(":"))
-        except ValueError:
-            raise SystemExit(f"--schedules: {part!r} is not TOP:PERIODS (two integers)") from None
-        if not 0 <= top <= J_LEVELS or periods < 0:
-            raise SystemExit(f"--schedules: {part!r}: TOP must be in 0..{J_LEVELS} and PERIODS >= 0")
-        pairs.append((top, periods))
-    if sum(p for _, p in pairs) < 1:
-        raise SystemExit(f"--schedules: {text!r} takes no period: a lane whose motor runs would never advance")
-    return tuple(pairs)
+    try:
+        return checked_schedule(tuple(int(x) for x in part.split(":")) for part in text.split(","))
+    except ValueError as err:
+        raise SystemExit(f"--schedules {text!r}: {err} (write TOP:PERIODS,...)") from None
 
 
 def main() -> None:
@@ -53,7 +47,7 @@ def main() -> None:
     ap.add_argument("--schedules", nargs="+", default=list(DEFAULT_SCHEDULES))
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--grid-sample", type=int, default=65536, help="runs of the 1e6 grid timed")
-    ap.add_argument("--experiments", nargs="+", default=ap_default_experiments(),
+    ap.add_argument("--experiments", nargs="+", default=list(DEFAULT_EXPERIMENTS),
                     choices=["grid-1e6", "paper-fig9", "uncertainty", "quickstart"])
     ap.add_argument("--out", default=str(HERE / "LEAP_SCHEDULE.md"))
     args = ap.parse_args()
@@ -97,15 +91,11 @@ def main() -> None:
     write(results, machine(), args)
 
 
-def ap_default_experiments() -> list[str]:
-    return ["grid-1e6", "paper-fig9", "uncertainty"]
-
-
 def write(results, mach, args) -> None:
     lines = ["# The lane engine's iteration schedule", "",
              f"Measured {time.strftime('%Y-%m-%d')} with `python benchmarks/leap_schedule.py"
              + (f" --reps {args.reps}" if args.reps != 3 else "")
-             + (f" --experiments {' '.join(args.experiments)}" if args.experiments != ap_default_experiments() else "")
+             + (f" --experiments {' '.join(args.experiments)}" if list(args.experiments) != list(DEFAULT_EXPERIMENTS) else "")
              + (f" --schedules {' '.join(args.schedules)}" if list(args.schedules) != list(DEFAULT_SCHEDULES) else "")
              + "`.", "",
              "Machine: " + ", ".join(f"{k} {v}" for k, v in mach.items()), "",

@@ -1,7 +1,7 @@
 """How many lane iterations a run of the 1e6 grid needs under a leap schedule, counted offline
 from traced runs (no timing): a companion to leap_schedule.py, which times the schedules.
 
-    python benchmarks/leap_schedule_model.py [--runs 40] [--seed 1]
+    python benchmarks/leap_schedule_model.py [--runs 200] [--seed 1]
 
 Each traced run (the per-period engine's trajectory, ``simulate_trajectory``) gives, for every
 sample k, how far a leap from iteration k could go: while the decision keeps U = 0 at every sample
@@ -16,11 +16,13 @@ periods per run, the work in units of one ordinary period for a level cost of ``
 from __future__ import annotations
 
 import argparse
+import sys
+from pathlib import Path
 
 import numpy as np
 
-A_M = 0.5
-"""The grid's band half-width a."""
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
 
 
 def _next_true(mask: np.ndarray) -> np.ndarray:
@@ -33,9 +35,9 @@ def _next_true(mask: np.ndarray) -> np.ndarray:
     return np.where(pos < idx.size, idx[np.minimum(pos, idx.size - 1)], n)
 
 
-def reach(v: np.ndarray, u: np.ndarray, e: np.ndarray, end: int, window_k: int) -> np.ndarray:
+def reach(v: np.ndarray, u: np.ndarray, e: np.ndarray, a_m: float, end: int, window_k: int) -> np.ndarray:
     """reach[k]: how many periods a leap from iteration k could take (0: none)."""
-    side = np.where(np.abs(e) > A_M, np.sign(e), 0.0)
+    side = np.where(np.abs(e) > a_m, np.sign(e), 0.0)
     change = np.zeros(len(side), bool)
     change[1:] = side[1:] != side[:-1]
     turn = np.zeros(len(v), bool)
@@ -67,31 +69,30 @@ def iterations(reaches, ends, schedule) -> float:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--runs", type=int, default=40)
+    ap.add_argument("--runs", type=int, default=200)
     ap.add_argument("--seed", type=int, default=1)
-    ap.add_argument("--level-cost", type=float, default=0.28,
-                    help="one descent level's cost in ordinary periods (fitted from timings, RESULTS.md)")
+    ap.add_argument("--level-cost", type=float, default=0.45,
+                    help="one descent level's cost in ordinary periods (fitted from timings of 14:P for P = 4, "
+                         "8, 16, 32 against this model's iteration counts on 200 runs; RESULTS.md)")
     ap.add_argument("--schedules", nargs="+", default=["14:8", "14:2,9:6", "10:6", "10:2,8:6", "10:2,8:6,8:2"])
     args = ap.parse_args()
 
-    from vbmsweep.integrate import simulate_trajectory
-    from vbmsweep.params import make_params
+    from bench_leap import experiment_params
 
-    rng = np.random.default_rng(args.seed)
-    axes = dict(u_switch_v=np.linspace(1.0, 14.8, 100), e0_m=np.linspace(-10.0, 10.0, 100),
-                z_ref_m=np.linspace(10.0, 95.0, 100))
-    ts, horizon = 0.1, 3600.0
-    n = int(round(horizon / ts))
+    from vbmsweep.integrate import simulate_trajectory
+
+    _, params, _ = experiment_params(HERE.parent / "experiments" / "grid-1e6.toml", args.runs, seed=args.seed)
     reaches, ends = [], []
-    for _ in range(args.runs):
-        vals = {k: float(rng.choice(v)) for k, v in axes.items()}
-        p, _ = make_params(dict(vals, a_m=A_M, b_n=0.035, horizon_s=horizon, ts_s=ts))
+    for i in range(len(params.K2)):
+        p = type(params)(*(np.asarray(x)[i] for x in params))
+        ts, horizon = float(p.ts_s), float(p.horizon_s)
+        n = int(round(horizon / ts))
         m, tr = simulate_trajectory(p, n_periods=n)
         end = int(round(float(m["diverged_at_s"]) / ts)) if bool(m["diverged"]) else n
-        reaches.append(reach(tr.v_mps, tr.u_v, tr.e_m, end, int(round(0.75 * horizon / ts))))
+        reaches.append(reach(tr.v_mps, tr.u_v, tr.e_m, float(p.a_m), end, int(round(0.75 * horizon / ts))))
         ends.append(end)
     positive = np.concatenate([r[r > 0] for r in reaches])
-    print(f"{args.runs} traced grid runs; a leap's reach from the samples where one can start: median "
+    print(f"{len(ends)} traced grid runs (a random sample of experiments/grid-1e6.toml, seed {args.seed}); a leap's reach from the samples where one can start: median "
           f"{np.median(positive):.0f} periods, 90th percentile {np.percentile(positive, 90):.0f}, max {positive.max()}")
     base = None
     for text in args.schedules:

@@ -64,6 +64,14 @@ def random_runs(n: int, seed: int, horizon_s: float = 600.0):
     return p, int(np.max(np.round(horizon_s / ts)))
 
 
+def one_plant(p):
+    """``p`` with the nominal plant and ts = 0.2 s in every run: the lane engine then shares one step
+    matrix and one leap table over the batch, and its layouts compile in seconds."""
+    n = len(np.asarray(p.K2))
+    return p._replace(ts_s=np.full(n, 0.2), K1=np.full(n, 4.44e-4), K2=np.full(n, 7.9355e3),
+                      T2_s=np.full(n, 36.3), psi=np.full(n, 3.4e-7))
+
+
 LEAP_600S = dict(n_periods=60_000, chunk_size=16_384, pad_to=16_384)
 """The lane engine's layout for random_runs over 600 s (60 000 periods at the smallest ts): every
 600 s test runs the programs test_random_runs_agree compiled (the per-run-plant programs take
@@ -211,9 +219,7 @@ def test_rows_do_not_depend_on_lanes_chunks_or_order():
     # one plant and one ts for the batch (shared tables: these four layouts compile in seconds);
     # the per-run-table path of the refill is exercised by test_random_runs_agree (20 000 runs
     # over lanes of 1 024, compared with the per-period engine)
-    p, steps = random_runs(300, seed=3, horizon_s=600.0)
-    p = p._replace(ts_s=np.full(300, 0.2), K1=np.full(300, 4.44e-4), K2=np.full(300, 7.9355e3),
-                   T2_s=np.full(300, 36.3), psi=np.full(300, 3.4e-7))
+    p = one_plant(random_runs(300, seed=3, horizon_s=600.0)[0])
     steps = 3000
     ref = integrate.simulate(p, n_periods=steps, leap=True)
     perm = np.random.default_rng(0).permutation(300)
@@ -231,9 +237,7 @@ def test_any_schedule_of_descents_and_periods_reproduces_the_per_period_engine(s
     changes how far each leap goes, never what the run computes: one-period leaps, the former
     single 15-level descent and three short descents each agree with the per-period engine (counts
     and events exactly, continuous metrics to TOL)."""
-    p, _ = random_runs(200, seed=11, horizon_s=600.0)
-    p = p._replace(ts_s=np.full(200, 0.2), K1=np.full(200, 4.44e-4), K2=np.full(200, 7.9355e3),
-                   T2_s=np.full(200, 36.3), psi=np.full(200, 3.4e-7))
+    p = one_plant(random_runs(200, seed=11, horizon_s=600.0)[0])
     steps = 3000
     ref = integrate.simulate(p, n_periods=steps, leap=False)
     assert 0.01 < np.mean(ref["diverged"]) < 0.9

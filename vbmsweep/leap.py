@@ -70,14 +70,24 @@ periods.  A leap stops before a barrier (a switch-on, a crossing of |E| = a, a t
 the next can start two periods later (the carry's previous sample and voltages must have crossed
 it too), so a second, shorter descent in the same iteration saves most of an iteration per
 barrier; a lane whose motor runs cannot leap and advances by the periods.  A one-hour grid run
-has about 158 barriers, and from the start samples of 40 traced runs a leap could go a median of
-164 periods (90th percentile 1 038), so levels above 10 rarely take (a longer stretch takes more
-iterations).  Measured on a 2-core AMD EPYC, both devices, compile
+has about 158 barriers, and from the start samples of 200 traced runs a leap could go a median of
+156 periods (90th percentile 373; benchmarks/leap_schedule_model.py), so levels above 10 rarely
+take (a longer stretch takes more iterations).  Measured on a 2-core AMD EPYC, both devices, compile
 excluded, interleaved, median of 3 (s; ``python benchmarks/leap_schedule.py`` -> LEAP_SCHEDULE.md):
 1e6-grid 65 536-run sample ((14, 8),) 3.25, ((14, 2), (9, 6)) 3.20, ((10, 6),) 2.99, this 2.68;
 uncertainty (per-run plants) 0.39, 0.37, 0.36, 0.33; paper-fig9 3.28, 2.67, 2.52, 3.10 (best of 3:
 2.94, 2.52, 2.38, 2.68).  Three descents per iteration measured no faster (benchmarks/RESULTS.md,
 "The leap schedule")."""
+
+
+def checked_schedule(schedule) -> tuple[tuple[int, int], ...]:
+    """``schedule`` as a tuple of int ``(top, periods)`` pairs (:data:`SCHEDULE`), or a ValueError
+    naming it and the allowed ranges."""
+    schedule = tuple((int(t), int(n)) for t, n in schedule)
+    if any(not 0 <= t <= J_LEVELS or n < 0 for t, n in schedule) or sum(n for _, n in schedule) < 1:
+        raise ValueError(f"schedule: (top, periods) pairs with top in 0..{J_LEVELS}, periods >= 0 and at least "
+                         f"one period in all (a lane whose motor runs advances only by periods); got {schedule}")
+    return schedule
 
 
 def applies(cfg: ig.SimConfig) -> bool:
@@ -562,10 +572,7 @@ def simulate_batch(p: RunParams, cfg: ig.SimConfig, n_runs: int, mesh=None, lane
     n_dev = 1 if mesh is None else mesh.devices.size
     n_real = np.full((n_dev,), int(n_runs) // n_dev, np.int32) if n_real is None else \
         np.asarray(n_real, np.int32).reshape(-1)
-    schedule = tuple((int(t), int(n)) for t, n in (schedule or SCHEDULE))
-    if any(not 0 <= t <= J_LEVELS or n < 0 for t, n in schedule) or sum(n for _, n in schedule) < 1:
-        raise ValueError(f"schedule: (top, periods) pairs with top in 0..{J_LEVELS}, periods >= 0 and at least "
-                         f"one period in all (a lane whose motor runs advances only by periods); got {schedule}")
+    schedule = checked_schedule(schedule or SCHEDULE)
     tables, phases = _programs(axes, int(n_runs), cfg, mesh, int(lanes), int(refill_every), bool(leap_on),
                                bool(final_state), schedule)
     if lowered:
