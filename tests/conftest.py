@@ -14,6 +14,7 @@ if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
 
+import vbmsweep  # noqa: E402,F401  (first: its import asks XLA for one kernel per loop, read when JAX's backend starts)
 import jax  # noqa: E402
 import pytest  # noqa: E402
 

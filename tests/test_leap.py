@@ -231,6 +231,19 @@ def test_rows_do_not_depend_on_lanes_chunks_or_order():
             np.testing.assert_array_equal(np.asarray(out[k])[inv], ref[k], err_msg=f"{kw} {k}")
 
 
+def test_rows_with_per_run_plants_do_not_depend_on_the_lane_count():
+    """Per-run plants and tables (the Monte Carlo path): 5 or 13 lanes give the rows of 64, bit for
+    bit.  With one kernel per loop the compiled loop rounds lanes outside whole vectors differently,
+    so lane counts are rounded up to leap.LANE_MULTIPLE (without that, 5 lanes changed
+    final_error_m, rms_error_m and energy_j of this batch)."""
+    p, steps = random_runs(64, seed=5, horizon_s=300.0)
+    ref = integrate.simulate(p, n_periods=steps, leap=True, chunk_size=64)
+    for kw in ({"lanes": 5}, {"chunk_size": 13}):
+        out = integrate.simulate(p, n_periods=steps, leap=True, **kw)
+        for k in mx.METRIC_NAMES:
+            np.testing.assert_array_equal(np.asarray(out[k]), ref[k], err_msg=f"{kw} {k}")
+
+
 @pytest.mark.parametrize("schedule", [((0, 1),), ((14, 8),), ((3, 2), (1, 1), (0, 3))])
 def test_any_schedule_of_descents_and_periods_reproduces_the_per_period_engine(schedule, monkeypatch):
     """A lane iteration's schedule (leap.SCHEDULE: descents over levels top..0, ordinary periods)

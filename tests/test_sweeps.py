@@ -166,6 +166,7 @@ def test_dataset_rows_metadata_and_reproducibility(tmp_path):
     assert meta["experiment_sha256"] == exp.sha256
     assert meta["version"] == vbmsweep.__version__
     assert meta["git_revision"] and meta["jax_version"] and meta["jax_device"].startswith("cpu")
+    assert meta["xla_loop_kernels"] == "on"  # the suite imports vbmsweep before JAX starts (conftest)
     man = store.read_manifest(out)
     assert man["complete"] and man["n_runs"] == 32
     # same experiment and seed => identical rows, whatever the chunk size

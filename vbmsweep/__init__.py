@@ -4,6 +4,38 @@ from __future__ import annotations
 
 __version__ = "0.1.0"
 
+LOOP_KERNELS_ENV = "VBMSWEEP_LOOP_KERNELS"
+"""``on`` (default) or ``off``: whether importing vbmsweep asks XLA's CPU backend to compile each
+loop as one kernel (:func:`_request_loop_kernels`)."""
+
+LOOP_KERNEL_FLAG = "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=1000000000000000"
+"""XLA's CPU backend (jaxlib >= 0.7) runs a loop as a sequence of separately dispatched kernels, one
+per fused operation, unless the loop's estimated bytes accessed are under this threshold: then it
+is compiled into one function.  The engines' loops carry tens of (lanes,) arrays and run a few
+microseconds per iteration, so the dispatch is a large share of their time: measured on a 2-core
+AMD EPYC (benchmarks/RESULTS.md, "One kernel per loop"), a 65 536-run sample of the 1e6 grid took
+2.36 s with separate kernels and 1.87 s with one per loop.  The two compile the same arithmetic
+through different code generators, so rows differ in the last bits (and one-hour runs by the
+amplified rounding the leap's rows already show against the per-period engine's); the dataset's
+provenance records which one computed it (``xla_loop_kernels``)."""
+
+
+def _request_loop_kernels() -> None:
+    """Add :data:`LOOP_KERNEL_FLAG` to ``XLA_FLAGS`` unless the user turned it off
+    (``VBMSWEEP_LOOP_KERNELS=off``; the CLI refuses any value but on and off) or already sets
+    XLA's backend options.  XLA reads the variable
+    once, when JAX's backend starts: where that happened before this import the flag does not take
+    effect, and :func:`vbmsweep.integrate.loop_kernels` says so."""
+    import os
+
+    flags = os.environ.get("XLA_FLAGS", "")
+    if os.environ.get(LOOP_KERNELS_ENV, "").strip().lower() == "off" or "xla_backend_extra_options" in flags:
+        return
+    os.environ["XLA_FLAGS"] = f"{flags} {LOOP_KERNEL_FLAG}".strip()
+
+
+_request_loop_kernels()
+
 
 def use_cpu_devices(n: int | None = None) -> int:
     """Expose ``n`` (default: all cores) CPU devices to JAX so batches shard over cores.

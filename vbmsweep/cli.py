@@ -818,6 +818,11 @@ def use_compile_cache() -> str | None:
     and its instruction sets, so a node with another CPU compiles for itself."""
     import os
 
+    from . import LOOP_KERNELS_ENV
+
+    kernels = os.environ.get(LOOP_KERNELS_ENV, "").strip().lower()
+    if kernels not in ("", "on", "off"):
+        raise CliError(f"{LOOP_KERNELS_ENV} = {os.environ[LOOP_KERNELS_ENV]!r} must be on or off")
     switch = os.environ.get(COMPILE_CACHE_ENV, "").strip().lower()
     if switch not in ("", "on", "1", "true", "yes", "off", "0", "false", "no"):
         raise CliError(f"{COMPILE_CACHE_ENV} = {os.environ[COMPILE_CACHE_ENV]!r} must be on or off "

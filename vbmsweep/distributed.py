@@ -133,7 +133,7 @@ def run_chunk_task(text: str, output: str, index: int, meta: dict, devices_per_w
     exp = _experiment(text, output, meta.get("engine", "leap"))
     final = Path(output) / store.chunk_name(index)
     if not final.exists():  # a retried task after its first attempt finished
-        chunk_meta = {**meta, **{k: here[k] for k in ("version", "git_revision", "jax_version", "jax_device")},
+        chunk_meta = {**meta, **{k: here[k] for k in ("version", "git_revision", "jax_version", "jax_device", "xla_loop_kernels")},
                       "worker_host": here["host"], "worker_name": here["worker"]}
         store.write_chunk(output, index, simulate_chunk(exp, index), chunk_meta)
     worker = f"{here['host']}/{here['worker']}: {here['jax_device']} (cores {here['cores']})"

@@ -302,6 +302,18 @@ def simulate_local(p: RunParams, cfg: SimConfig, axes: RunParams, n: int):
     return metrics, traj
 
 
+@functools.lru_cache(maxsize=1)
+def loop_kernels() -> bool:
+    """Whether this process's CPU backend compiles a loop into one kernel
+    (:data:`vbmsweep.LOOP_KERNEL_FLAG`), checked on a small compiled loop: False on other backends,
+    where vbmsweep was imported after JAX's backend started, or with ``VBMSWEEP_LOOP_KERNELS=off``."""
+    if jax.default_backend() != "cpu":
+        return False
+    # a loop over 2^16 lanes: above XLA's default threshold, far below the flag's
+    probe = jax.jit(lambda x: lax.fori_loop(0, 3, lambda i, y: y * 0.5 + 1.0, x))
+    return "xla_cpu_small_call" in probe.lower(jax.ShapeDtypeStruct((1 << 16,), jnp.float32)).compile().as_text()
+
+
 _CPU_COMPILER_OPTIONS = {"xla_cpu_prefer_vector_width": 512}
 """Let XLA use full AVX-512 registers on CPUs that have them (measured +8 % steps/s here)."""
 

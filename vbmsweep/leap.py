@@ -482,13 +482,23 @@ class _Chunk:
         return st._replace(lanes=small)
 
 
+LANE_MULTIPLE = 64
+"""Every phase's lane count is a multiple of this (idle lanes fill it).  With one kernel per loop
+(``vbmsweep.LOOP_KERNEL_FLAG``) the compiled loop processes whole vectors of lanes and the rest
+one by one, and the two paths round the leap's arithmetic differently: 5 lanes gave other rows
+than 8, 16 or 64 (in the last bits, then amplified).  64 covers 8 float64 per AVX-512 register
+interleaved 4 times, so a run's rows do not depend on the lane count."""
+
+
 def lane_schedule(n_local: int, lanes: int) -> list[int]:
     """Lane counts of the successive phases: ``lanes``, then /8 for the tail while that leaves at
-    least 64 (each phase is one more compiled program)."""
-    k = max(1, min(int(lanes), int(n_local)))
-    out = [k]
+    least 64 (each phase is one more compiled program), each rounded up to :data:`LANE_MULTIPLE`."""
+    def whole(k):
+        return -(-max(1, k) // LANE_MULTIPLE) * LANE_MULTIPLE
+
+    out = [whole(min(int(lanes), int(n_local)))]
     while out[-1] >= 512:
-        out.append(out[-1] // 8)
+        out.append(whole(out[-1] // 8))
     return out
 
 

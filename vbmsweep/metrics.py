@@ -225,10 +225,10 @@ def track_cycle(cy: CycleCarry, *, live, e_m, f_net_n, f_net_next_n, u_before_v,
 
 def _scatter(buf, n_written, event, value):
     """Write ``value`` into slot ``n_written`` of each row of ``buf`` (N, S) that has an event (and a
-    free slot); one scattered value per row instead of a select over all slots."""
-    n, slots = buf.shape
-    idx = jnp.where(event & (n_written < slots), jnp.arange(n, dtype=jnp.int32) * slots + n_written, n * slots)
-    return buf.reshape(-1).at[idx].set(value.astype(buf.dtype), mode="drop").reshape(n, slots)
+    free slot).  A select over the slots, not a scatter: XLA's CPU backend compiles a loop into one
+    kernel (``vbmsweep.LOOP_KERNEL_FLAG``) only when the loop holds no scatter."""
+    hit = event[:, None] & (n_written[:, None] == jnp.arange(buf.shape[1], dtype=jnp.int32))
+    return jnp.where(hit, value.astype(buf.dtype)[:, None], buf)
 
 
 def record_cycle(cy: CycleCarry, ev: CycleEvents) -> CycleCarry:

@@ -56,9 +56,12 @@ def provenance() -> dict[str, str]:
 
     from . import __version__
 
+    from .integrate import loop_kernels
+
     dev = jax.devices()[0]
     return {"version": __version__, "git_revision": git_revision(), "jax_version": jax.__version__,
-            "jax_device": f"{dev.platform}:{getattr(dev, 'device_kind', '')} x{len(jax.devices())}"}
+            "jax_device": f"{dev.platform}:{getattr(dev, 'device_kind', '')} x{len(jax.devices())}",
+            "xla_loop_kernels": "on" if loop_kernels() else "off"}
 
 
 def write_atomic(path: Path, write) -> Path:
