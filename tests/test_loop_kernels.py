@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_leap import COUNTS, compare, random_runs
+from test_leap import COUNTS, compare
 
 from vbmsweep import LOOP_KERNELS_ENV, metrics as mx
 from vbmsweep.cli import main
