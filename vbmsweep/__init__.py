@@ -23,9 +23,9 @@ provenance records which one computed it (``xla_loop_kernels``)."""
 def _request_loop_kernels() -> None:
     """Add :data:`LOOP_KERNEL_FLAG` to ``XLA_FLAGS`` unless the user turned it off
     (``VBMSWEEP_LOOP_KERNELS=off``; the CLI refuses any value but on and off) or already sets
-    XLA's backend options.  XLA reads the variable
-    once, when JAX's backend starts: where that happened before this import the flag does not take
-    effect, and :func:`vbmsweep.integrate.loop_kernels` says so."""
+    XLA's backend options.  XLA reads the variable once, when JAX's backend starts: where that
+    happened before this import the flag does not take effect, and
+    :func:`vbmsweep.integrate.loop_kernels` says so."""
     import os
 
     flags = os.environ.get("XLA_FLAGS", "")

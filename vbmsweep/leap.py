@@ -486,8 +486,9 @@ LANE_MULTIPLE = 64
 """Every phase's lane count is a multiple of this (idle lanes fill it).  With one kernel per loop
 (``vbmsweep.LOOP_KERNEL_FLAG``) the compiled loop processes whole vectors of lanes and the rest
 one by one, and the two paths round the leap's arithmetic differently: 5 lanes gave other rows
-than 8, 16 or 64 (in the last bits, then amplified).  64 covers 8 float64 per AVX-512 register
-interleaved 4 times, so a run's rows do not depend on the lane count."""
+than 8, 16 or 64 (in the last bits, then amplified); on this 2-core AMD EPYC (AVX2) 8, 16, 32 and
+64 agree.  64 leaves room for AVX-512's 8 float64 (16 float32) per register interleaved up to 4
+times, so a run's rows do not depend on the lane count."""
 
 
 def lane_schedule(n_local: int, lanes: int) -> list[int]:

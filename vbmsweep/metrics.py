@@ -223,7 +223,7 @@ def track_cycle(cy: CycleCarry, *, live, e_m, f_net_n, f_net_next_n, u_before_v,
     return cy, ev
 
 
-def _scatter(buf, n_written, event, value):
+def _write_slot(buf, n_written, event, value):
     """Write ``value`` into slot ``n_written`` of each row of ``buf`` (N, S) that has an event (and a
     free slot).  A select over the slots, not a scatter: XLA's CPU backend compiles a loop into one
     kernel (``vbmsweep.LOOP_KERNEL_FLAG``) only when the loop holds no scatter."""
@@ -247,10 +247,10 @@ def record_cycle(cy: CycleCarry, ev: CycleEvents) -> CycleCarry:
     return cy._replace(
         alpha_e=jnp.where(first, ev.e, cy.alpha_e), alpha_f=jnp.where(first, ev.f_net, cy.alpha_f),
         ref_3a=ref, growth_3a=growth_3a,
-        peaks=_scatter(cy.peaks, cy.n_peaks, ev.exc_end, ev.exc_end_peak),
+        peaks=_write_slot(cy.peaks, cy.n_peaks, ev.exc_end, ev.exc_end_peak),
         n_peaks=cy.n_peaks + ev.exc_end.astype(jnp.int32),
         last4=jnp.where(ev.exc_end[:, None] & slot4, peak_abs[:, None], cy.last4),
-        exits=_scatter(cy.exits, cy.n_exits, ev.exit, f_abs), n_exits=cy.n_exits + ev.exit.astype(jnp.int32),
+        exits=_write_slot(cy.exits, cy.n_exits, ev.exit, f_abs), n_exits=cy.n_exits + ev.exit.astype(jnp.int32),
         exit_prev_pos=jnp.where(ev.exit & pos, f_abs, cy.exit_prev_pos),
         exit_prev_neg=jnp.where(ev.exit & ~pos, f_abs, cy.exit_prev_neg),
         growth_3b=growth_3b,
@@ -312,7 +312,7 @@ def record_events(m: MetricsCarry, ev: CycleEvents) -> MetricsCarry:
     """Fold one sample's rare events of a batch into ``m``: |E| of a region-2 exit with |E| > a into
     the ``alpha_errors_m`` buffer, and the cycle points.  The integrator calls this only on samples
     where some run of the batch has an event (writing the buffers every step costs ~30 % of the loop)."""
-    return m._replace(alpha=_scatter(m.alpha, m.n_alpha, ev.alpha, jnp.abs(ev.e)),
+    return m._replace(alpha=_write_slot(m.alpha, m.n_alpha, ev.alpha, jnp.abs(ev.e)),
                       n_alpha=m.n_alpha + ev.alpha.astype(jnp.int32),
                       cy=record_cycle(m.cy, ev))
 
