@@ -225,7 +225,7 @@ def test_rows_do_not_depend_on_lanes_chunks_or_order():
     perm = np.random.default_rng(0).permutation(300)
     inv = np.argsort(perm)
     shuffled = type(p)(*(np.asarray(x)[perm] for x in p))
-    for kw in ({"lanes": 4}, {"lanes": 64, "chunk_size": 100}, {"chunk_size": 37}):
+    for kw in ({"lanes": 4}, {"lanes": 64, "chunk_size": 100}, {"chunk_size": 37}, {"chunk_size": 1}):
         out = integrate.simulate(shuffled, n_periods=steps, leap=True, **kw)
         for k in mx.METRIC_NAMES:
             np.testing.assert_array_equal(np.asarray(out[k])[inv], ref[k], err_msg=f"{kw} {k}")

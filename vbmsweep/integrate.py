@@ -481,6 +481,9 @@ def simulate(p: RunParams, *, n_periods: int, substeps: int = 1, method: str = "
     leap = leap and lp.applies(cfg) and int(n_periods) >= periods_needed(p.horizon_s, p.ts_s, dtype)
     if pad_to and leap:
         size = max(size, -(-min(int(pad_to), int(chunk_size)) // n_dev) * n_dev)
+    if leap:  # at least lp.LANE_MULTIPLE slots per device (padding is never simulated): XLA compiles
+        # a one-run chunk's programs differently, and its rows differed in the last bits
+        size = max(size, lp.LANE_MULTIPLE * n_dev)
     if lowered and n_dev > 1:
         raise ValueError("simulate(lowered=True) lowers the programs of one device: run it with one "
                          "JAX device or n_devices=1 (abstract shapes do not carry a sharded "
