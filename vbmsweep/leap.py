@@ -61,7 +61,12 @@ V_REST = 1e-13
 |V| below this at both ends of a leap, Z moves by less than ~1e-9 m between them (the two-exponential
 form bounds the excursion by a few V_REST/lambda), so the monotone-Z test is waived there."""
 
-DEFAULT_LANES = 1024
+DEFAULT_LANES = 512
+"""Lanes per device.  With one kernel per loop (``vbmsweep.LOOP_KERNEL_FLAG``) fewer lanes keep the
+loop's arrays closer to the core: in-process, interleaved, median of 3 (s; 2-core AMD EPYC, rows
+identical for every lane count): quickstart 0.275 (512) against 0.288 (1 024) and 0.356 (2 048),
+uncertainty 0.228 / 0.253 / 0.313, paper-fig9 1.60 / 1.70 / 1.95; a 65 536-run grid sample 1.81
+(256), 1.84 (512), 2.05 (1 024).  Before one kernel per loop, 1 024 was the measured choice."""
 DEFAULT_REFILL_EVERY = 8
 SCHEDULE = ((10, 2), (8, 6))
 """One lane iteration (:meth:`_Chunk._iteration`): for each ``(top, periods)``, a greedy descent
