@@ -218,7 +218,7 @@ def test_over_600_s_both_engines_match_a_long_double_reference():
 def test_rows_do_not_depend_on_lanes_chunks_or_order():
     # one plant and one ts for the batch (shared tables: these four layouts compile in seconds);
     # the per-run-table path of the refill is exercised by test_random_runs_agree (20 000 runs
-    # over lanes of 1 024, compared with the per-period engine)
+    # over the default lanes, compared with the per-period engine)
     p = one_plant(random_runs(300, seed=3, horizon_s=600.0)[0])
     steps = 3000
     ref = integrate.simulate(p, n_periods=steps, leap=True)
