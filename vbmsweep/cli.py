@@ -800,6 +800,17 @@ def default_compile_cache_dir() -> Path:
     return Path(base) / "vbmsweep" / "xla"
 
 
+def check_loop_kernels_switch() -> None:
+    """Refuse a ``VBMSWEEP_LOOP_KERNELS`` other than on or off (vbmsweep's import, which reads it,
+    only tells off from anything else: ``vbmsweep._request_loop_kernels``)."""
+    import os
+
+    from . import LOOP_KERNELS_ENV
+
+    if os.environ.get(LOOP_KERNELS_ENV, "").strip().lower() not in ("", "on", "off"):
+        raise CliError(f"{LOOP_KERNELS_ENV} = {os.environ[LOOP_KERNELS_ENV]!r} must be on or off")
+
+
 def use_compile_cache() -> str | None:
     """Keep the compiled programs between runs of the command in JAX's persistent compilation cache,
     so that a second run of a layout loads its programs instead of compiling them (the quickstart's
@@ -818,11 +829,6 @@ def use_compile_cache() -> str | None:
     and its instruction sets, so a node with another CPU compiles for itself."""
     import os
 
-    from . import LOOP_KERNELS_ENV
-
-    kernels = os.environ.get(LOOP_KERNELS_ENV, "").strip().lower()
-    if kernels not in ("", "on", "off"):
-        raise CliError(f"{LOOP_KERNELS_ENV} = {os.environ[LOOP_KERNELS_ENV]!r} must be on or off")
     switch = os.environ.get(COMPILE_CACHE_ENV, "").strip().lower()
     if switch not in ("", "on", "1", "true", "yes", "off", "0", "false", "no"):
         raise CliError(f"{COMPILE_CACHE_ENV} = {os.environ[COMPILE_CACHE_ENV]!r} must be on or off "
@@ -857,6 +863,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap = build_parser()
     args = ap.parse_args(argv)
     try:
+        check_loop_kernels_switch()
         use_compile_cache()
     except CliError as exc:
         print(f"vbmsweep {args.command}: error: {exc}", file=sys.stderr)

@@ -479,6 +479,7 @@ def simulate(p: RunParams, *, n_periods: int, substeps: int = 1, method: str = "
     # the lane engine runs every run to its own horizon: a batch cut short by n_periods goes to the
     # per-period engine, which stops there
     leap = leap and lp.applies(cfg) and int(n_periods) >= periods_needed(p.horizon_s, p.ts_s, dtype)
+    step = size  # runs per chunk; ``size``, the compiled chunk's slots, may hold padding as well
     if pad_to and leap:
         size = max(size, -(-min(int(pad_to), int(chunk_size)) // n_dev) * n_dev)
     if leap:  # at least lp.LANE_MULTIPLE slots per device (padding is never simulated): XLA compiles
@@ -490,13 +491,13 @@ def simulate(p: RunParams, *, n_periods: int, substeps: int = 1, method: str = "
                          "program's intermediate shardings)")
     parts: list[dict[str, np.ndarray]] = []
     programs: list = []
-    starts = range(0, n, size)
+    starts = range(0, n, step)
     if lowered:  # every chunk but a short last one runs the first one's programs
         starts = sorted({0, starts[-1]})
     for start in starts:
         # the lane engine's cost varies from run to run and a design groups similar runs: dealt
         # round-robin, every device gets a like share of the expensive ones
-        idx, real, n_real = chunk_slots(start, min(n, start + size), size, n_dev, interleave=leap)
+        idx, real, n_real = chunk_slots(start, min(n, start + step), size, n_dev, interleave=leap)
         chunk = RunParams(*(np.asarray(x)[idx] for x in p))
         mesh = None if sharding is None else sharding.mesh
         dev = as_device_params(chunk, dtype, varying, sharding)
