@@ -398,11 +398,6 @@ def _enable_x64() -> None:
         jax.config.update("jax_enable_x64", True)
 
 
-def _put(x, dtype, sharding):
-    arr = jnp.asarray(x, dtype=dtype)
-    return jax.device_put(arr, sharding) if sharding is not None else arr
-
-
 def as_device_params(p: RunParams, dtype: str = "float64", varying: RunParams | None = None,
                      sharding=None) -> RunParams:
     """Cast a (numpy) batch to JAX arrays of ``dtype``; leaves not ``varying`` become 0-d."""
@@ -410,11 +405,14 @@ def as_device_params(p: RunParams, dtype: str = "float64", varying: RunParams | 
         raise ValueError(f"dtype must be one of {DTYPES}, got {dtype!r}")
     _enable_x64()
     varying = varying_leaves(p) if varying is None else varying
-    leaves = []
-    for x, v in zip(p, varying):
-        x = np.asarray(x)
-        leaves.append(_put(x if v else x[0], dtype, sharding if v else None))
-    return RunParams(*leaves)
+    # cast by numpy (IEEE round to nearest, as XLA's convert) and sent in two transfers: one JAX
+    # cast and one device_put per leaf cost ~10 ms per chunk, a few % of a quickstart chunk
+    real = np.dtype(dtype)
+    batch = [np.asarray(x, real) for x, v in zip(p, varying) if v]
+    shared = [np.asarray(x, real)[0] for x, v in zip(p, varying) if not v]
+    batch, shared = jax.device_put(batch, sharding), jax.device_put(shared)
+    out = iter(batch), iter(shared)
+    return RunParams(*(next(out[0]) if v else next(out[1]) for v in varying))
 
 
 def batch_sharding(n_devices: int | None = None):
@@ -498,7 +496,7 @@ def simulate(p: RunParams, *, n_periods: int, substeps: int = 1, method: str = "
         # the lane engine's cost varies from run to run and a design groups similar runs: dealt
         # round-robin, every device gets a like share of the expensive ones
         idx, real, n_real = chunk_slots(start, min(n, start + step), size, n_dev, interleave=leap)
-        chunk = RunParams(*(np.asarray(x)[idx] for x in p))
+        chunk = RunParams(*(np.asarray(x)[idx if v else slice(0, 1)] for x, v in zip(p, varying)))
         mesh = None if sharding is None else sharding.mesh
         dev = as_device_params(chunk, dtype, varying, sharding)
         if leap:
@@ -511,9 +509,12 @@ def simulate(p: RunParams, *, n_periods: int, substeps: int = 1, method: str = "
             programs += out
             continue
         slots = np.flatnonzero(real)[np.argsort(idx[real], kind="stable")]  # in run order
-        parts.append({k: np.asarray(out[k])[slots] for k in mx.METRIC_NAMES})
+        host = jax.device_get([out[k] for k in mx.METRIC_NAMES])  # one transfer, not one per metric
+        parts.append({k: v[slots] for k, v in zip(mx.METRIC_NAMES, host)})
     if lowered:
         return programs
+    if len(parts) == 1:
+        return parts[0]
     return {k: np.concatenate([q[k] for q in parts]) for k in mx.METRIC_NAMES}
 
 

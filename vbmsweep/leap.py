@@ -366,9 +366,9 @@ class _Chunk:
         self.cfg, self.axes, self.n, self.refill_every, self.leap_on = cfg, axes, n, refill_every, leap_on
         self.final_state, self.schedule = final_state, schedule
         self.plant_varies = any(getattr(axes, f) == 0 for f in ig._PLANT_FIELDS)
-        self.mats_axes = 0 if self.plant_varies else None
-        # per-run leap tables keep the run axis last: the leap runs at batch level, and one table
-        # entry of every lane is then a contiguous vector (run axis first: a strided gather)
+        # per-run step matrices and leap tables keep the run axis last: one entry of every lane is
+        # then a contiguous vector (run axis first: a strided gather in every period and level)
+        self.mats_axes = -1 if self.plant_varies else None
         self.tab_axes = -1 if self.plant_varies else None
         self.lane_axes = RunParams(*(0 if a == 0 else None for a in axes))
 
@@ -391,7 +391,7 @@ class _Chunk:
         idx = jnp.clip(run_idx, 0, self.n - 1)
         lp = RunParams(*(x[idx] if a == 0 else x for x, a in zip(p, self.axes)))
         c = jax.tree.map(lambda x: x[idx], c0_all)
-        return lp, c, self._take(setup_all, idx), self._take(tab_all, idx, last=True)
+        return lp, c, self._take(setup_all, idx, last=True), self._take(tab_all, idx, last=True)
 
     def finalize_lanes(self, ls: _Lanes):
         k = ls.run.shape[0]
@@ -449,7 +449,7 @@ class _Chunk:
             k=jnp.where(fresh, 0, ls.k),
             c=_select(fresh, c, ls.c),
             p=RunParams(*(_select(fresh, a, b) if ax == 0 else b for a, b, ax in zip(lp, ls.p, self.lane_axes))),
-            setup=_select(fresh, setup, ls.setup) if self.plant_varies else ls.setup,
+            setup=_select_last(fresh, setup, ls.setup) if self.plant_varies else ls.setup,
             tab=_select_last(fresh, tab, ls.tab) if self.plant_varies else ls.tab,
         )
         return _State(ls, out, st.next_run + jnp.sum(fresh.astype(jnp.int32)).astype(jnp.int32), st.n_real,
@@ -483,7 +483,7 @@ class _Chunk:
 
         small = _Lanes(ls.run[order], ls.k[order], part(ls.c, True),
                        RunParams(*(x[order] if a == 0 else x for x, a in zip(ls.p, self.lane_axes))),
-                       part(ls.setup, self.plant_varies), part_last(ls.tab, self.plant_varies))
+                       part_last(ls.setup, self.plant_varies), part_last(ls.tab, self.plant_varies))
         return st._replace(lanes=small)
 
 
@@ -522,7 +522,7 @@ def _state_specs(st: _State, chunk: _Chunk):
 
     lanes = _Lanes(run, run, like(ls.c, run),
                    RunParams(*(run if a == 0 else shared for a in chunk.lane_axes)),
-                   like(ls.setup, run if chunk.plant_varies else shared),
+                   last(ls.setup) if chunk.plant_varies else like(ls.setup, shared),
                    last(ls.tab) if chunk.plant_varies else like(ls.tab, shared))
     return _State(lanes, like(st.out, run), run, run, run)
 
@@ -548,9 +548,11 @@ def _programs(in_axes: RunParams, axis_size: int, cfg: ig.SimConfig, mesh, lanes
             (N_STEPS_MAX,) if f in ("step_times_s", "step_n") else ()), jnp.float64)
             for f, a in zip(RunParams._fields, in_axes)))
         tab_shape = jax.eval_shape(chunk.tables, template)
-        tspec = (jax.tree.map(lambda _: run if chunk.plant_varies else shared, tab_shape[0]),
-                 jax.tree.map(lambda x: PartitionSpec(*([None] * (len(x.shape) - 1)), "runs")
-                              if chunk.plant_varies else shared, tab_shape[1]),
+        def last_axis(tree):
+            return jax.tree.map(lambda x: PartitionSpec(*([None] * (len(x.shape) - 1)), "runs")
+                                if chunk.plant_varies else shared, tree)
+
+        tspec = (last_axis(tab_shape[0]), last_axis(tab_shape[1]),
                  jax.tree.map(lambda _: run, tab_shape[2]))
         tables = jax.shard_map(tables, mesh=mesh, in_specs=(pspec,), out_specs=tspec, check_vma=False)
     phases = []
