@@ -71,6 +71,18 @@ def mode_matrices(p: RunParams, released: bool):
     return a, b
 
 
+def small_matmul(a, b):
+    """a @ b of small matrices (the last two axes) written as n broadcast multiply-adds, summed
+    over k in order: vmapped over a batch of runs this is elementwise over the batch and
+    vectorises across runs, where a batched dot of 3x3 or 5x5 matrices runs one small product at
+    a time on the CPU (the exact step matrices of 4 352 runs, one core: 40 ms as batched dots,
+    14 ms this way)."""
+    out = a[..., :, 0, None] * b[..., None, 0, :]
+    for k in range(1, a.shape[-1]):
+        out = out + a[..., :, k, None] * b[..., None, k, :]
+    return out
+
+
 EXPM_TAYLOR_DEGREE = 18
 EXPM_MAX_SQUARINGS = 64
 
@@ -88,7 +100,7 @@ def _taylor_tail(x):
     eye = jnp.eye(x.shape[-1], dtype=x.dtype)
     p = eye
     for k in range(EXPM_TAYLOR_DEGREE, 1, -1):
-        p = eye + (x @ p) / k
+        p = eye + small_matmul(x, p) / k
     return p
 
 
@@ -111,7 +123,7 @@ def expm(a):
     expm is not reverse-mode differentiable; nothing in vbmsweep differentiates it."""
     x, s = _scaled(a)
     eye = jnp.eye(a.shape[-1], dtype=a.dtype)
-    return _square_s_times(eye + x @ _taylor_tail(x), s, lambda p: p @ p)
+    return _square_s_times(eye + small_matmul(x, _taylor_tail(x)), s, lambda p: small_matmul(p, p))
 
 
 def expm_minus_identity(a):
@@ -119,7 +131,7 @@ def expm_minus_identity(a):
     ones): the same scaling and Taylor polynomial less its constant term, squared as
     D(2x) = D(x)^2 + 2 D(x)."""
     x, s = _scaled(a)
-    return _square_s_times(x @ _taylor_tail(x), s, lambda d: d @ d + 2.0 * d)
+    return _square_s_times(small_matmul(x, _taylor_tail(x)), s, lambda d: small_matmul(d, d) + 2.0 * d)
 
 
 def _augmented(p: RunParams, released: bool, dt_s):
