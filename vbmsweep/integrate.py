@@ -496,7 +496,8 @@ def simulate(p: RunParams, *, n_periods: int, substeps: int = 1, method: str = "
         # the lane engine's cost varies from run to run and a design groups similar runs: dealt
         # round-robin, every device gets a like share of the expensive ones
         idx, real, n_real = chunk_slots(start, min(n, start + step), size, n_dev, interleave=leap)
-        chunk = RunParams(*(np.asarray(x)[idx if v else slice(0, 1)] for x, v in zip(p, varying)))
+        # a shared leaf keeps only its value at the chunk's first slot (as_device_params reads that)
+        chunk = RunParams(*(np.asarray(x)[idx if v else idx[:1]] for x, v in zip(p, varying)))
         mesh = None if sharding is None else sharding.mesh
         dev = as_device_params(chunk, dtype, varying, sharding)
         if leap:

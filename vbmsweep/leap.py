@@ -152,10 +152,6 @@ def leap_tables(p: RunParams) -> LeapTables:
     return LeapTables(clean(ds[:, :2, :]), clean(qs), ok)
 
 
-def _level_entries(tab: LeapTables, i: int):
-    return tab.d[i], tab.q[i], tab.ok[i]
-
-
 def _sigma(e, a):
     return jnp.where(jnp.abs(e) > a, jnp.sign(e), 0.0)
 
@@ -264,11 +260,13 @@ def leap(c: ig._Carry, k, p: RunParams, tab: LeapTables, cfg: ig.SimConfig, top:
         i = J_LEVELS - j
         length = jnp.left_shift(jnp.int32(1), jnp.asarray(i, jnp.int32))
         if jnp.ndim(tab.ok) > 1:
-            # per-run tables: a switch over static slices copies level i's entries out once; a
-            # dynamic slice is fused into each of the level's consumers, and there it loads slowly
-            # (a micro-benchmark at 1 024 lanes, per level: dynamic slice 5.6 us, switch 4.1 us,
-            # static slice 2.4 us; uncertainty 0.371 -> 0.357 s, rows identical)
-            d, q, ok_i = lax.switch(i, [functools.partial(_level_entries, tab, lev) for lev in range(J_LEVELS + 1)])
+            # per-run tables: level i's entries are sliced out once, behind an optimisation barrier;
+            # a plain dynamic slice is fused into each of the level's consumers, and there it loads
+            # slowly (a micro-benchmark at 1 024 lanes, per level: dynamic slice 5.6 us, a switch
+            # over static slices 4.1 us, static slice 2.4 us).  The barrier against the switch, with
+            # one kernel per loop: uncertainty 1.05x and 1.21x faster in-process, rows identical
+            d, q, ok_i = lax.optimization_barrier(
+                tuple(lax.dynamic_index_in_dim(x, i, 0, keepdims=False) for x in (tab.d, tab.q, tab.ok)))
         else:
             d, q, ok_i = tab.d[i], tab.q[i], tab.ok[i]
         e_np, v_np = advance(d, sp.e_prev, sp.v_prev)  # x_{s+L-1}
