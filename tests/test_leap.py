@@ -403,7 +403,7 @@ def test_brake_tables_are_the_powers_and_sums_they_claim():
             continue
         q = sum(np.linalg.matrix_power(phi, l).T @ np.diag([1.0, 0, 0]) @ np.linalg.matrix_power(phi, l)
                 for l in range(n))
-        np.testing.assert_allclose(np.asarray(tab.q[i]), q, rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(np.asarray(tab.q[i]), [q[r, c] for r, c in leap.Q_ENTRIES], rtol=1e-10, atol=1e-12)
     assert bool(np.all(np.asarray(tab.ok)))
 
 

@@ -101,9 +101,15 @@ def applies(cfg: ig.SimConfig) -> bool:
             and not cfg.observer and not cfg.noise and not cfg.quant and not cfg.record)
 
 
+Q_ENTRIES = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
+"""The entries of the symmetric Q_i that :class:`LeapTables` keeps (a per-run level's entries are
+copied out once per level and lane: 6 of them, not 9)."""
+
+
 class LeapTables(NamedTuple):
     """Brake-mode powers of one plant: rows (e, V) of D_i = Phi^(2^i) - I on (e, V, n0), shape
-    (J+1, 2, 3); the quadratic forms Q_i (J+1, 3, 3); and which levels are usable (J+1,)."""
+    (J+1, 2, 3); the quadratic forms Q_i by their 6 distinct entries (J+1, 6), in the order of
+    :data:`Q_ENTRIES`; and which levels are usable (J+1,)."""
 
     d: Any
     q: Any
@@ -149,7 +155,8 @@ def leap_tables(p: RunParams) -> LeapTables:
         x = jnp.where(ok[:, None, None], x, 0.0)
         return jnp.where(jnp.abs(x) < 1e-200, 0.0, x)
 
-    return LeapTables(clean(ds[:, :2, :]), clean(qs), ok)
+    qs = clean(qs)
+    return LeapTables(clean(ds[:, :2, :]), jnp.stack([qs[:, r, c] for r, c in Q_ENTRIES], axis=1), ok)
 
 
 def _sigma(e, a):
@@ -284,8 +291,8 @@ def leap(c: ig._Carry, k, p: RunParams, tab: LeapTables, cfg: ig.SimConfig, top:
               & (_sigma(p.z_ref_m - z_nc, p.a_m) == cy.exc_sign) & (_sigma(p.z_ref_m - z_np, p.a_m) == cy.exc_sign)
               & jnp.isfinite(v_nc))
         e, v = sp.e, sp.v
-        e2 = q[0, 0] * e * e + q[1, 1] * v * v + q[2, 2] * n0 * n0 + 2.0 * (
-            q[0, 1] * e * v + q[0, 2] * e * n0 + q[1, 2] * v * n0)
+        e2 = q[0] * e * e + q[1] * v * v + q[2] * n0 * n0 + 2.0 * (
+            q[3] * e * v + q[4] * e * n0 + q[5] * v * n0)  # Q_ENTRIES
         return ok, _Span(k_end, e_np, v_np, e_nc, v_nc, sp.cur_ok, sp.sum_e2 + e2)
 
     def accept(ok, taken: _Span, sp: _Span) -> _Span:
