@@ -373,30 +373,30 @@ class _Chunk:
         self.plant_varies = any(getattr(axes, f) == 0 for f in ig._PLANT_FIELDS)
         # per-run step matrices and leap tables keep the run axis last: one entry of every lane is
         # then a contiguous vector (run axis first: a strided gather in every period and level)
-        self.mats_axes = -1 if self.plant_varies else None
-        self.tab_axes = -1 if self.plant_varies else None
+        self.table_axes = -1 if self.plant_varies else None
         self.lane_axes = RunParams(*(0 if a == 0 else None for a in axes))
 
     def tables(self, p):
         """Per-run constants and initial carries, computed once by one program: a value computed
         by two programs can differ in its last bit (the compiler fuses multiply-adds as it sees
         fit), and a run's result must not depend on the lane or phase that serves it."""
-        setup = jax.vmap(ig._step_matrices, in_axes=(self.axes, None), out_axes=self.mats_axes,
+        setup = jax.vmap(ig._step_matrices, in_axes=(self.axes, None), out_axes=self.table_axes,
                          axis_size=self.n)(p, self.cfg)
-        tab = jax.vmap(leap_tables, in_axes=(self.axes,), out_axes=self.tab_axes, axis_size=self.n)(p)
+        tab = jax.vmap(leap_tables, in_axes=(self.axes,), out_axes=self.table_axes, axis_size=self.n)(p)
         c0 = jax.vmap(ig._init, in_axes=(self.axes, None), axis_size=self.n)(p, self.cfg)
         return setup, tab, c0
 
-    def _take(self, tree, idx, last=False):
+    def _take(self, tree, idx):
+        """Lanes ``idx`` of per-run tables (run axis last), or shared tables as they are."""
         if not self.plant_varies:
             return tree
-        return jax.tree.map(lambda x: x[..., idx] if last else x[idx], tree)
+        return jax.tree.map(lambda x: x[..., idx], tree)
 
     def init_lanes(self, p, setup_all, tab_all, c0_all, run_idx):
         idx = jnp.clip(run_idx, 0, self.n - 1)
         lp = RunParams(*(x[idx] if a == 0 else x for x, a in zip(p, self.axes)))
         c = jax.tree.map(lambda x: x[idx], c0_all)
-        return lp, c, self._take(setup_all, idx, last=True), self._take(tab_all, idx, last=True)
+        return lp, c, self._take(setup_all, idx), self._take(tab_all, idx)
 
     def finalize_lanes(self, ls: _Lanes):
         k = ls.run.shape[0]
@@ -425,7 +425,7 @@ class _Chunk:
             c, cev, _ = ig._period(c, k, lp, setup, cfg)
             return c, cev, k + 1
 
-        step = jax.vmap(plain_lane, in_axes=(0, 0, self.lane_axes, self.mats_axes), axis_size=ls.run.shape[0])
+        step = jax.vmap(plain_lane, in_axes=(0, 0, self.lane_axes, self.table_axes), axis_size=ls.run.shape[0])
 
         def period(_, ck):
             c, k = ck
@@ -480,15 +480,9 @@ class _Chunk:
         ls = st.lanes
         order = jnp.argsort(ls.run < 0, stable=True)[:lanes]
 
-        def part(tree, varies):
-            return jax.tree.map(lambda x: x[order], tree) if varies else tree
-
-        def part_last(tree, varies):
-            return jax.tree.map(lambda x: x[..., order], tree) if varies else tree
-
-        small = _Lanes(ls.run[order], ls.k[order], part(ls.c, True),
+        small = _Lanes(ls.run[order], ls.k[order], jax.tree.map(lambda x: x[order], ls.c),
                        RunParams(*(x[order] if a == 0 else x for x, a in zip(ls.p, self.lane_axes))),
-                       part_last(ls.setup, self.plant_varies), part_last(ls.tab, self.plant_varies))
+                       self._take(ls.setup, order), self._take(ls.tab, order))
         return st._replace(lanes=small)
 
 
@@ -513,6 +507,16 @@ def lane_schedule(n_local: int, lanes: int) -> list[int]:
     return out
 
 
+def _table_specs(tree, plant_varies: bool):
+    """Shardings of step matrices or leap tables: per-run ones split over their last axis (the
+    run axis, :attr:`_Chunk.table_axes`), shared ones replicated."""
+    from jax.sharding import PartitionSpec
+
+    if not plant_varies:
+        return jax.tree.map(lambda _: PartitionSpec(), tree)
+    return jax.tree.map(lambda x: PartitionSpec(*([None] * (len(x.shape) - 1)), "runs"), tree)
+
+
 def _state_specs(st: _State, chunk: _Chunk):
     from jax.sharding import PartitionSpec
 
@@ -522,13 +526,9 @@ def _state_specs(st: _State, chunk: _Chunk):
     def like(tree, spec):
         return jax.tree.map(lambda _: spec, tree)
 
-    def last(tree):
-        return jax.tree.map(lambda x: PartitionSpec(*([None] * (len(x.shape) - 1)), "runs"), tree)
-
     lanes = _Lanes(run, run, like(ls.c, run),
                    RunParams(*(run if a == 0 else shared for a in chunk.lane_axes)),
-                   last(ls.setup) if chunk.plant_varies else like(ls.setup, shared),
-                   last(ls.tab) if chunk.plant_varies else like(ls.tab, shared))
+                   _table_specs(ls.setup, chunk.plant_varies), _table_specs(ls.tab, chunk.plant_varies))
     return _State(lanes, like(st.out, run), run, run, run)
 
 
@@ -553,11 +553,7 @@ def _programs(in_axes: RunParams, axis_size: int, cfg: ig.SimConfig, mesh, lanes
             (N_STEPS_MAX,) if f in ("step_times_s", "step_n") else ()), jnp.float64)
             for f, a in zip(RunParams._fields, in_axes)))
         tab_shape = jax.eval_shape(chunk.tables, template)
-        def last_axis(tree):
-            return jax.tree.map(lambda x: PartitionSpec(*([None] * (len(x.shape) - 1)), "runs")
-                                if chunk.plant_varies else shared, tree)
-
-        tspec = (last_axis(tab_shape[0]), last_axis(tab_shape[1]),
+        tspec = (_table_specs(tab_shape[0], chunk.plant_varies), _table_specs(tab_shape[1], chunk.plant_varies),
                  jax.tree.map(lambda _: run, tab_shape[2]))
         tables = jax.shard_map(tables, mesh=mesh, in_specs=(pspec,), out_specs=tspec, check_vma=False)
     phases = []
