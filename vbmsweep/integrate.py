@@ -501,7 +501,7 @@ def simulate(p: RunParams, *, n_periods: int, substeps: int = 1, method: str = "
         mesh = None if sharding is None else sharding.mesh
         dev = as_device_params(chunk, dtype, varying, sharding)
         if leap:
-            out = lp.simulate_batch(dev, cfg, size, mesh, lanes=lanes or lp.DEFAULT_LANES, n_real=n_real,
+            out = lp.simulate_batch(dev, cfg, size, mesh, lanes=lanes or lp.default_lanes(), n_real=n_real,
                                     lowered=lowered)
         else:
             out = simulate_batch(dev, cfg, size, mesh, lowered=lowered)

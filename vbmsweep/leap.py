@@ -61,12 +61,28 @@ V_REST = 1e-13
 |V| below this at both ends of a leap, Z moves by less than ~1e-9 m between them (the two-exponential
 form bounds the excursion by a few V_REST/lambda), so the monotone-Z test is waived there."""
 
-DEFAULT_LANES = 512
-"""Lanes per device.  With one kernel per loop (``vbmsweep.LOOP_KERNEL_FLAG``) fewer lanes keep the
-loop's arrays closer to the core: in-process, interleaved, median of 3 (s; 2-core AMD EPYC, rows
-identical for every lane count): quickstart 0.275 (512) against 0.288 (1 024) and 0.356 (2 048),
-uncertainty 0.228 / 0.253 / 0.313, paper-fig9 1.60 / 1.70 / 1.95; a 65 536-run grid sample 1.81
-(256), 1.84 (512), 2.05 (1 024).  Before one kernel per loop, 1 024 was the measured choice."""
+DEFAULT_LANES = 128
+"""Lanes per CPU device.  With one kernel per loop (``vbmsweep.LOOP_KERNEL_FLAG``) fewer lanes keep
+the loop's arrays closer to the core.  2026-12-23 (2-core AMD EPYC, in-process, interleaved, paired
+median of 5-7, rows identical for every lane count), 128 against 512: uncertainty 1.09x, quickstart
+1.05x, a 65 536-run sample of the 1e6 grid 1.05x, paper-fig9 0.99x (256: uncertainty 1.07x,
+quickstart 1.02x; 64: 1.07x and 1.03x).  512 lanes of uncertainty's per-run plants hold 1.2 MB
+(carry 0.31, leap tables 0.74, step matrices 0.12), of the quickstart's shared plant 0.34 MB;
+keeping only the table levels the schedule reaches (11 of 15, :meth:`_Chunk.tables`) takes 0.2 MB
+off and measured 1.04x more at 128 lanes (1.03x at 512).  2026-12-22, before the per-run tables
+got cheaper: 512 against 1 024 and 2 048, quickstart 0.275 / 0.288 / 0.356 s, uncertainty 0.228 / 0.253 / 0.313,
+paper-fig9 1.60 / 1.70 / 1.95; 256 lanes measured no faster."""
+
+ACCELERATOR_LANES = 512
+"""Lanes per device on another backend (a GPU wants many more threads than a CPU core has lanes
+in cache; never tuned there: the lane engine's CPU choice before 2026-12-23)."""
+
+
+def default_lanes() -> int:
+    """:data:`DEFAULT_LANES` on the CPU, :data:`ACCELERATOR_LANES` elsewhere."""
+    return DEFAULT_LANES if jax.default_backend() == "cpu" else ACCELERATOR_LANES
+
+
 DEFAULT_REFILL_EVERY = 8
 SCHEDULE = ((10, 2), (8, 6))
 """One lane iteration (:meth:`_Chunk._iteration`): for each ``(top, periods)``, a greedy descent
@@ -128,9 +144,9 @@ def brake_matrix(p: RunParams):
     ])
 
 
-def leap_tables(p: RunParams) -> LeapTables:
-    """D_i = Phi^(2^i) - I and Q_i for i = 0..J by repeated squaring: D_{i+1} = D_i^2 + 2 D_i,
-    Q_{i+1} = Q_i + Phi_i' Q_i Phi_i.  A leap adds D x to x (the displacement, not the whole new
+def leap_tables(p: RunParams, levels: int = J_LEVELS) -> LeapTables:
+    """D_i = Phi^(2^i) - I and Q_i for i = 0..``levels`` (default J) by repeated squaring:
+    D_{i+1} = D_i^2 + 2 D_i, Q_{i+1} = Q_i + Phi_i' Q_i Phi_i.  A leap adds D x to x (the displacement, not the whole new
     state), so a run at rest, where the per-period step rounds to no change, stays put to rounding
     of its displacement instead of moving by the rounding of entries near 1 (a start at rest on the
     band edge then leaps as far as any other run)."""
@@ -139,7 +155,7 @@ def leap_tables(p: RunParams) -> LeapTables:
     eye = jnp.eye(3, dtype=d.dtype)
     q = jnp.zeros((3, 3), dtype=d.dtype).at[0, 0].set(1.0)
     ds, qs = [d], [q]
-    for _ in range(J_LEVELS):
+    for _ in range(levels):
         phi = d + eye
         q = q + phi.T @ q @ phi
         d = d @ d + 2.0 * d
@@ -382,7 +398,9 @@ class _Chunk:
         fit), and a run's result must not depend on the lane or phase that serves it."""
         setup = jax.vmap(ig._step_matrices, in_axes=(self.axes, None), out_axes=self.table_axes,
                          axis_size=self.n)(p, self.cfg)
-        tab = jax.vmap(leap_tables, in_axes=(self.axes,), out_axes=self.table_axes, axis_size=self.n)(p)
+        # only the levels the schedule's descents reach: each lane holds a copy of its run's
+        tab = jax.vmap(functools.partial(leap_tables, levels=max(t for t, _ in self.schedule)),
+                       in_axes=(self.axes,), out_axes=self.table_axes, axis_size=self.n)(p)
         c0 = jax.vmap(ig._init, in_axes=(self.axes, None), axis_size=self.n)(p, self.cfg)
         return setup, tab, c0
 
@@ -572,7 +590,7 @@ def _programs(in_axes: RunParams, axis_size: int, cfg: ig.SimConfig, mesh, lanes
     return jax.jit(tables, compiler_options=opts), phases
 
 
-def simulate_batch(p: RunParams, cfg: ig.SimConfig, n_runs: int, mesh=None, lanes: int = DEFAULT_LANES,
+def simulate_batch(p: RunParams, cfg: ig.SimConfig, n_runs: int, mesh=None, lanes: int | None = None,
                    refill_every: int = DEFAULT_REFILL_EVERY, leap_on: bool = True, final_state: bool = False,
                    schedule: tuple | None = None, n_real=None, lowered: bool = False):
     """The lane engine on a device batch (as :func:`vbmsweep.integrate.simulate_batch`): the
@@ -592,8 +610,8 @@ def simulate_batch(p: RunParams, cfg: ig.SimConfig, n_runs: int, mesh=None, lane
     n_real = np.full((n_dev,), int(n_runs) // n_dev, np.int32) if n_real is None else \
         np.asarray(n_real, np.int32).reshape(-1)
     schedule = checked_schedule(schedule or SCHEDULE)
-    tables, phases = _programs(axes, int(n_runs), cfg, mesh, int(lanes), int(refill_every), bool(leap_on),
-                               bool(final_state), schedule)
+    tables, phases = _programs(axes, int(n_runs), cfg, mesh, int(lanes or default_lanes()), int(refill_every),
+                               bool(leap_on), bool(final_state), schedule)
     if lowered:
         return _lowered(tables, phases, ig.abstract(p), ig.abstract(jnp.asarray(n_real)))
     setup_all, tab_all, c0_all = tables(p)
