@@ -407,6 +407,24 @@ def test_brake_tables_are_the_powers_and_sums_they_claim():
     assert bool(np.all(np.asarray(tab.ok)))
 
 
+def test_tables_cut_at_a_level_are_the_full_tables_first_levels_and_a_leap_refuses_a_higher_top():
+    # the lane engine keeps the levels up to the schedule's top (_Chunk.tables); a descent from a
+    # higher level would index past the last one, which a dynamic index clamps without a word
+    from vbmsweep.params import RunParams
+
+    p, _ = make_params({"ts_s": np.array([0.1, 2.0])})
+    p1 = RunParams(*(np.asarray(x, float) for x in p))
+    integrate._enable_x64()
+    full = jax.vmap(leap.leap_tables, out_axes=-1)(p1)
+    cut = jax.vmap(lambda q: leap.leap_tables(q, levels=6), out_axes=-1)(p1)
+    assert not bool(np.all(np.asarray(full.ok)))  # at ts = 2 s the unstable mode costs the top levels
+    for a, b in zip(full, cut):
+        assert b.shape[0] == 7
+        np.testing.assert_array_equal(np.asarray(a)[:7], np.asarray(b))
+    with pytest.raises(ValueError, match="top level 7 needs tables of at least 8 levels, got 7"):
+        leap.leap(None, None, p1, cut, None, top=7)
+
+
 @pytest.mark.parametrize("ts_s", [0.01, 0.1, 2.0])
 def test_the_engines_step_is_phi_less_identity_to_its_smallest_entry(ts_s):
     # [Phi - I | Gamma] of both modes, entry by entry (the smallest ~4e-12 at ts = 0.01 s), against

@@ -123,9 +123,10 @@ copied out once per level and lane: 6 of them, not 9)."""
 
 
 class LeapTables(NamedTuple):
-    """Brake-mode powers of one plant: rows (e, V) of D_i = Phi^(2^i) - I on (e, V, n0), shape
-    (J+1, 2, 3); the quadratic forms Q_i by their 6 distinct entries (J+1, 6), in the order of
-    :data:`Q_ENTRIES`; and which levels are usable (J+1,)."""
+    """Brake-mode powers of one plant for levels i = 0..L (:func:`leap_tables`' ``levels``): rows
+    (e, V) of D_i = Phi^(2^i) - I on (e, V, n0), shape (L+1, 2, 3); the quadratic forms Q_i by their
+    6 distinct entries (L+1, 6), in the order of :data:`Q_ENTRIES`; and which levels are usable
+    (L+1,)."""
 
     d: Any
     q: Any
@@ -256,6 +257,8 @@ def leap(c: ig._Carry, k, p: RunParams, tab: LeapTables, cfg: ig.SimConfig, top:
     The carry before iteration k holds x_{k-1} (``x_prev``), x_k (``x``), U_{k-1}, U_{k-2}; a leap of
     L replaces iterations k..k+L-1: periods k-1..k+L-2 accounted (E at x_k..x_{k+L-1}), sample
     events at x_{k-1}..x_{k+L-2}, decisions at x_k..x_{k+L-1}."""
+    if tab.ok.shape[0] <= top:  # a dynamic index past the last level would clamp to it silently
+        raise ValueError(f"leap: top level {top} needs tables of at least {top + 1} levels, got {tab.ok.shape[0]}")
     dtype = p.K2.dtype
     _, horizon = ig._n_run(p)
     cy = c.m.cy
@@ -594,7 +597,8 @@ def simulate_batch(p: RunParams, cfg: ig.SimConfig, n_runs: int, mesh=None, lane
                    refill_every: int = DEFAULT_REFILL_EVERY, leap_on: bool = True, final_state: bool = False,
                    schedule: tuple | None = None, n_real=None, lowered: bool = False):
     """The lane engine on a device batch (as :func:`vbmsweep.integrate.simulate_batch`): the
-    metrics of every run.  Phases with fewer lanes serve the tail of long runs.  ``final_state``
+    metrics of every run.  From 512 lanes up, phases with 1/8 of the lanes serve the tail of long
+    runs (:func:`lane_schedule`; the CPU default of 128 lanes runs one phase).  ``final_state``
     adds each run's state at its last sample (``final_z_m``, ``final_v_mps``, ``final_f_vbm_n``;
     for analyses such as benchmarks/leap_flips.py).  ``n_real``: per device, how many of its runs
     (a prefix of its share of the batch) are real; the others pad the chunk to the compiled shape,
