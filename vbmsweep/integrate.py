@@ -457,7 +457,7 @@ def simulate(p: RunParams, *, n_periods: int, substeps: int = 1, method: str = "
     others with the per-period engine; ``leap=False`` forces the per-period engine, and so does an
     ``n_periods`` shorter than some run's horizon / ts (the per-period engine stops every run there;
     the lane engine would not).  ``lanes``: lanes
-    per device of the lane engine.  ``pad_to``: on the lane engine, a batch smaller than this is
+    per device of the lane engine (default :func:`vbmsweep.leap.default_lanes`).  ``pad_to``: on the lane engine, a batch smaller than this is
     padded up to it (padding is never simulated there), so a sweep's short last chunk reuses the
     program compiled for the others instead of compiling its own.  ``lowered``: simulate nothing
     and return the programs the batch runs, lowered (those of the first chunk and of a shorter
@@ -501,7 +501,7 @@ def simulate(p: RunParams, *, n_periods: int, substeps: int = 1, method: str = "
         mesh = None if sharding is None else sharding.mesh
         dev = as_device_params(chunk, dtype, varying, sharding)
         if leap:
-            out = lp.simulate_batch(dev, cfg, size, mesh, lanes=lanes or lp.default_lanes(), n_real=n_real,
+            out = lp.simulate_batch(dev, cfg, size, mesh, lanes=lanes, n_real=n_real,
                                     lowered=lowered)
         else:
             out = simulate_batch(dev, cfg, size, mesh, lowered=lowered)

@@ -70,8 +70,8 @@ quickstart 1.02x; 64: 1.07x and 1.03x).  512 lanes of uncertainty's per-run plan
 (carry 0.31, leap tables 0.74, step matrices 0.12), of the quickstart's shared plant 0.34 MB;
 keeping only the table levels the schedule reaches (11 of 15, :meth:`_Chunk.tables`) takes 0.2 MB
 off and measured 1.04x more at 128 lanes (1.03x at 512).  2026-12-22, before the per-run tables
-got cheaper: 512 against 1 024 and 2 048, quickstart 0.275 / 0.288 / 0.356 s, uncertainty 0.228 / 0.253 / 0.313,
-paper-fig9 1.60 / 1.70 / 1.95; 256 lanes measured no faster."""
+got cheaper: 512 against 1 024 and 2 048, quickstart 0.275 / 0.288 / 0.356 s, uncertainty
+0.228 / 0.253 / 0.313, paper-fig9 1.60 / 1.70 / 1.95; 256 lanes measured no faster."""
 
 ACCELERATOR_LANES = 512
 """Lanes per device on another backend (a GPU wants many more threads than a CPU core has lanes
@@ -147,8 +147,8 @@ def brake_matrix(p: RunParams):
 
 def leap_tables(p: RunParams, levels: int = J_LEVELS) -> LeapTables:
     """D_i = Phi^(2^i) - I and Q_i for i = 0..``levels`` (default J) by repeated squaring:
-    D_{i+1} = D_i^2 + 2 D_i, Q_{i+1} = Q_i + Phi_i' Q_i Phi_i.  A leap adds D x to x (the displacement, not the whole new
-    state), so a run at rest, where the per-period step rounds to no change, stays put to rounding
+    D_{i+1} = D_i^2 + 2 D_i, Q_{i+1} = Q_i + Phi_i' Q_i Phi_i.  A leap adds D x to x (the
+    displacement, not the whole new state), so a run at rest, where the per-period step rounds to no change, stays put to rounding
     of its displacement instead of moving by the rounding of entries near 1 (a start at rest on the
     band edge then leaps as far as any other run)."""
     d = expm_minus_identity(brake_matrix(p) * p.ts_s)
@@ -258,7 +258,8 @@ def leap(c: ig._Carry, k, p: RunParams, tab: LeapTables, cfg: ig.SimConfig, top:
     L replaces iterations k..k+L-1: periods k-1..k+L-2 accounted (E at x_k..x_{k+L-1}), sample
     events at x_{k-1}..x_{k+L-2}, decisions at x_k..x_{k+L-1}."""
     if tab.ok.shape[0] <= top:  # a dynamic index past the last level would clamp to it silently
-        raise ValueError(f"leap: top level {top} needs tables of at least {top + 1} levels, got {tab.ok.shape[0]}")
+        raise ValueError(f"leap: top level {top} needs tables of at least {top + 1} levels, "
+                         f"got {tab.ok.shape[0]}")
     dtype = p.K2.dtype
     _, horizon = ig._n_run(p)
     cy = c.m.cy
