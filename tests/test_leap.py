@@ -17,7 +17,7 @@ import pytest
 
 from vbmsweep import integrate, leap
 from vbmsweep import metrics as mx
-from vbmsweep.params import N_STEPS_MAX, RunParams, make_params
+from vbmsweep.params import N_STEPS_MAX, PlantState, RunParams, make_params
 
 COUNTS = ("diverged", "switch_count", "brake_releases", "on_time_s", "volt_seconds")
 EVENTS = ("diverged_at_s", "alpha_errors_m", "peak_errors_m", "exit_f_net_n", "alpha_e_m", "alpha_f_net_n")
@@ -338,15 +338,18 @@ def test_where_the_leap_does_not_apply_the_per_period_engine_runs():
 
 @pytest.mark.parametrize("dtype", ["float64", "float32"])
 def test_a_leaps_last_sample_is_where_a_scan_of_the_engines_own_tests_puts_it(dtype):
-    """leap._last_sample (the cycle window's first sample and the load-step samples, located from an
-    estimate) against a scan over every sample with the tests the per-period engine applies: the
-    last x_{s+L} such that in_cycle_window and the active load steps are those at x_k and t_{k-1}."""
+    """leap._last_sample (the cycle window's first sample and the load-step samples, located once
+    per run by bisection: leap.run_barriers) against a scan over every sample with the tests the
+    per-period engine applies: the last x_{s+L} such that in_cycle_window and the active load
+    steps are those at x_k and t_{k-1}.  Runs up to 40 000 periods, so float32's k * ts rounds."""
     from vbmsweep.disturbances import DisturbanceTerms
 
     rng = np.random.default_rng(4)
     n = 400
     ts = np.exp(rng.uniform(np.log(0.01), np.log(2.0), n))
     horizon = rng.uniform(1.0, 400.0, n)
+    horizon[-60:] = rng.uniform(100.0, 400.0, 60)
+    ts[-60:] = rng.uniform(0.01, 0.011, 60)  # 9 000 to 40 000 periods
     steps_t = rng.uniform(-5.0, 420.0, (n, N_STEPS_MAX))
     steps_t[:40, 0] = np.round(horizon[:40] * 0.3 / ts[:40]) * ts[:40]  # exactly on a sample
     steps_n = np.where(rng.random((n, N_STEPS_MAX)) < 0.7, 0.1, 0.0)
@@ -356,9 +359,12 @@ def test_a_leaps_last_sample_is_where_a_scan_of_the_engines_own_tests_puts_it(dt
     cfg = integrate.SimConfig(n_periods=1, terms=DisturbanceTerms(steps=True))
     n_run = np.asarray(integrate._n_run(dev)[0])
     k = np.array([rng.integers(1, max(2, m + 1)) for m in n_run], np.int32)
-    last, found = jax.jit(lambda k, q: leap._last_sample(k, q, cfg))(jnp.asarray(k), dev)
-    last, found = np.asarray(last), np.asarray(found)
-    assert found.all()
+    bars = jax.jit(jax.vmap(lambda q: leap.run_barriers(q, cfg)))(dev)
+    # leaps that start on a barrier sample, and one before it
+    on = np.concatenate([np.asarray(bars.window)[:100], np.asarray(bars.steps)[100:200, 0]])
+    on = on - (np.arange(200) % 2)
+    k[:200] = np.where((on >= 1) & (on <= n_run[:200]), on, k[:200])
+    last = np.asarray(jax.jit(jax.vmap(leap._last_sample))(jnp.asarray(k), bars, dev))
     m = int(n_run.max()) + 2
 
     @jax.jit
@@ -374,6 +380,36 @@ def test_a_leaps_last_sample_is_where_a_scan_of_the_engines_own_tests_puts_it(dt
         same[n_run[r] + 1:] = False
         expect = k[r] + np.argmin(same[k[r]:]) - 1
         assert last[r] == expect, (r, last[r], expect)
+
+
+@pytest.mark.parametrize("dtype", ["float64", "float32"])
+def test_the_brake_side_test_is_the_controllers_decision_and_band_side(dtype):
+    """leap._brake_on_side (one combined test per leap sample) against Table 1 as the controller
+    computes it and the band side, on depths and forces at and next to E = +-a and F_net = +-b."""
+    rng = np.random.default_rng(11)
+    n = 20_000
+    p, _ = make_params(dict(a_m=rng.uniform(0.1, 1.5, n), b_n=rng.uniform(0.01, 0.2, n),
+                            z_ref_m=rng.uniform(10.0, 95.0, n), u_switch_v=np.full(n, 5.0)))
+    dev = integrate.as_device_params(p, dtype, RunParams(*(True for _ in p)))
+    f = np.asarray
+    a, b, z_ref = f(dev.a_m), f(dev.b_n), f(dev.z_ref_m)
+    e = np.choose(rng.integers(0, 4, n), [a, -a, rng.uniform(-2, 2, n), np.zeros(n)]).astype(dtype)
+    e = np.where(rng.random(n) < 0.3, np.nextafter(e, np.where(rng.random(n) < 0.5, np.inf, -np.inf).astype(dtype)), e)
+    z = (z_ref - e).astype(dtype)
+    fn_target = np.choose(rng.integers(0, 3, n), [b, -b, rng.uniform(-0.5, 0.5, n)]).astype(dtype)
+    rg = f(dev.rho) * f(dev.g)
+    force = (fn_target + f(dev.psi) * rg * z).astype(dtype)  # F_net near +-b at depth z
+    side = rng.integers(-1, 2, n).astype(dtype)
+    state = PlantState(jnp.asarray(z), jnp.zeros(n, dtype), jnp.asarray(force))
+
+    def reference(x, q, s):
+        return leap._holds_brake(x, 0.0, 0.0, q) & (leap._sigma(q.z_ref_m - x.z_m, q.a_m) == s)
+
+    want = np.asarray(jax.vmap(reference)(state, dev, jnp.asarray(side)))
+    got = np.asarray(jax.vmap(lambda x, q, s: leap._brake_on_side(x.z_m, x.f_vbm_n, 0.0, q, s))(
+        state, dev, jnp.asarray(side)))
+    assert want.any() and not want.all()
+    np.testing.assert_array_equal(got, want)
 
 
 def test_brake_tables_are_the_powers_and_sums_they_claim():
@@ -422,7 +458,7 @@ def test_tables_cut_at_a_level_are_the_full_tables_first_levels_and_a_leap_refus
         assert b.shape[0] == 7
         np.testing.assert_array_equal(np.asarray(a)[:7], np.asarray(b))
     with pytest.raises(ValueError, match="top level 7 needs tables of at least 8 levels, got 7"):
-        leap.leap(None, None, p1, cut, None, top=7)
+        leap.leap(None, None, p1, cut, None, None, top=7)
 
 
 @pytest.mark.parametrize("ts_s", [0.01, 0.1, 2.0])
