@@ -202,7 +202,7 @@ class Barriers(NamedTuple):
     """The sample indices of one run that a leap does not cross (:func:`run_barriers`)."""
 
     window: Any  # the cycle window's first sample (int32)
-    steps: Any  # each load step's first active sample, n_run + 1 where none is (N_STEPS_MAX,); None without steps
+    steps: Any  # each load step's first active sample, n_run + 1 if none (N_STEPS_MAX,); None: no steps
 
 
 def _first_sample(pred, last):
@@ -232,8 +232,10 @@ def run_barriers(p: RunParams, cfg: ig.SimConfig) -> Barriers:
     window = _first_sample(lambda j: ig.in_cycle_window(at(j), horizon), n_run)
     if not cfg.terms.steps:
         return Barriers(window, None)
-    steps = jnp.stack([_first_sample(lambda i, j=j: (at(i) >= p.step_times_s[..., j]) & (p.step_n[..., j] != 0), n_run)
-                       for j in range(N_STEPS_MAX)], axis=-1)
+    def active(j):  # load step j is on at sample i
+        return lambda i: (at(i) >= p.step_times_s[..., j]) & (p.step_n[..., j] != 0)
+
+    steps = jnp.stack([_first_sample(active(j), n_run) for j in range(N_STEPS_MAX)], axis=-1)
     return Barriers(window, steps)
 
 
@@ -269,9 +271,9 @@ def leap(c: ig._Carry, k, p: RunParams, tab: LeapTables, bars: Barriers, cfg: ig
     The descent tries levels i = ``top``..0, so a leap is at most 2^(top+1) - 1 periods.
 
     ``bars``: the run's barriers (:func:`run_barriers`).  The carry before iteration k holds
-    x_{k-1} (``x_prev``), x_k (``x``), U_{k-1}, U_{k-2}; a leap of
-    L replaces iterations k..k+L-1: periods k-1..k+L-2 accounted (E at x_k..x_{k+L-1}), sample
-    events at x_{k-1}..x_{k+L-2}, decisions at x_k..x_{k+L-1}."""
+    x_{k-1} (``x_prev``), x_k (``x``), U_{k-1}, U_{k-2}; a leap of L replaces iterations
+    k..k+L-1: periods k-1..k+L-2 accounted (E at x_k..x_{k+L-1}), sample events at
+    x_{k-1}..x_{k+L-2}, decisions at x_k..x_{k+L-1}."""
     if tab.ok.shape[0] <= top:  # a dynamic index past the last level would clamp to it silently
         raise ValueError(f"leap: top level {top} needs tables of at least {top + 1} levels, "
                          f"got {tab.ok.shape[0]}")
