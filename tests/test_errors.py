@@ -37,7 +37,7 @@ CASES = [
     (["run", "ok.toml", "--out", "d", "--devices", "0"], 2, "--devices = 0"),
     (["run", "ok.toml", "--out", "d", "--devices", "-1"], 2, "--devices = -1"),
     (["run", "ok.toml", "--out", "d", "--devices", "4096"], 2, "--devices = 4096"),
-    (["simulate", "--set", "ts_s=1e-9"], 2, "at most 2147483646 control periods"),
+    (["simulate", "--set", "ts_s=1e-9"], 2, "at most 2147418112 control periods"),
     (["simulate", "--plot", "nowhere/x.png"], 2, "does not exist"),
     (["simulate", "--csv", "nowhere/x.csv"], 2, "does not exist"),
     (["report", "data", "--confirm", "--max-confirm", "-1"], 2, "--max-confirm = -1 must be >= 0"),

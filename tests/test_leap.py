@@ -338,10 +338,10 @@ def test_where_the_leap_does_not_apply_the_per_period_engine_runs():
 
 @pytest.mark.parametrize("dtype", ["float64", "float32"])
 def test_a_leaps_last_sample_is_where_a_scan_of_the_engines_own_tests_puts_it(dtype):
-    """leap._last_sample (the cycle window's first sample and the load-step samples, located once
-    per run by bisection: leap.run_barriers) against a scan over every sample with the tests the
-    per-period engine applies: the last x_{s+L} such that in_cycle_window and the active load
-    steps are those at x_k and t_{k-1}.  Runs up to 40 000 periods, so float32's k * ts rounds."""
+    """leap._last_sample (the cycle window's first sample and the load-step samples, located from an
+    estimate) against a scan over every sample with the tests the per-period engine applies: the
+    last x_{s+L} such that in_cycle_window and the active load steps are those at x_k and t_{k-1}.
+    Runs up to 40 000 periods (float32's k * ts rounds), leaps that start on a barrier or one before."""
     from vbmsweep.disturbances import DisturbanceTerms
 
     rng = np.random.default_rng(4)
@@ -359,12 +359,6 @@ def test_a_leaps_last_sample_is_where_a_scan_of_the_engines_own_tests_puts_it(dt
     cfg = integrate.SimConfig(n_periods=1, terms=DisturbanceTerms(steps=True))
     n_run = np.asarray(integrate._n_run(dev)[0])
     k = np.array([rng.integers(1, max(2, m + 1)) for m in n_run], np.int32)
-    bars = jax.jit(jax.vmap(lambda q: leap.run_barriers(q, cfg)))(dev)
-    # leaps that start on a barrier sample, and one before it
-    on = np.concatenate([np.asarray(bars.window)[:100], np.asarray(bars.steps)[100:200, 0]])
-    on = on - (np.arange(200) % 2)
-    k[:200] = np.where((on >= 1) & (on <= n_run[:200]), on, k[:200])
-    last = np.asarray(jax.jit(jax.vmap(leap._last_sample))(jnp.asarray(k), bars, dev))
     m = int(n_run.max()) + 2
 
     @jax.jit
@@ -375,6 +369,13 @@ def test_a_leaps_last_sample_is_where_a_scan_of_the_engines_own_tests_puts_it(dt
                 (t[..., None] >= q.step_times_s[:, None, :]) & (q.step_n[:, None, :] != 0))
 
     window, active = (np.asarray(x) for x in scan(dev))
+    # leaps that start on a barrier sample (the window's first, load step 0's first), or one before
+    on = np.concatenate([np.argmax(window[:100], axis=1), np.argmax(active[100:200, :, 0], axis=1)])
+    on = on - (np.arange(200) % 2)
+    k[:200] = np.where((on >= 1) & (on <= n_run[:200]), on, k[:200])
+    last, found = jax.jit(lambda k, q: leap._last_sample(k, q, cfg))(jnp.asarray(k), dev)
+    last, found = np.asarray(last), np.asarray(found)
+    assert found.all()
     for r in range(n):
         same = (window[r] == window[r, k[r]]) & (active[r] == active[r, k[r] - 1]).all(axis=1)
         same[n_run[r] + 1:] = False
@@ -388,8 +389,11 @@ def test_the_brake_side_test_is_the_controllers_decision_and_band_side(dtype):
     computes it and the band side, on depths and forces at and next to E = +-a and F_net = +-b."""
     rng = np.random.default_rng(11)
     n = 20_000
+    # U_switch 5 V, and values that round to 0 in float32 or are denormal in float64 (the controller
+    # then commands U = 0 in region 2 too; make_params accepts any U_switch > 0)
+    u = np.choose(rng.integers(0, 4, n), [np.full(n, 5.0), np.full(n, 1e-46), np.full(n, 1e-310), np.full(n, 1e-3)])
     p, _ = make_params(dict(a_m=rng.uniform(0.1, 1.5, n), b_n=rng.uniform(0.01, 0.2, n),
-                            z_ref_m=rng.uniform(10.0, 95.0, n), u_switch_v=np.full(n, 5.0)))
+                            z_ref_m=rng.uniform(10.0, 95.0, n), u_switch_v=u))
     dev = integrate.as_device_params(p, dtype, RunParams(*(True for _ in p)))
     f = np.asarray
     a, b, z_ref = f(dev.a_m), f(dev.b_n), f(dev.z_ref_m)
@@ -458,7 +462,7 @@ def test_tables_cut_at_a_level_are_the_full_tables_first_levels_and_a_leap_refus
         assert b.shape[0] == 7
         np.testing.assert_array_equal(np.asarray(a)[:7], np.asarray(b))
     with pytest.raises(ValueError, match="top level 7 needs tables of at least 8 levels, got 7"):
-        leap.leap(None, None, p1, cut, None, None, top=7)
+        leap.leap(None, None, p1, cut, None, top=7)
 
 
 @pytest.mark.parametrize("ts_s", [0.01, 0.1, 2.0])

@@ -191,65 +191,66 @@ def _brake_on_side(z_m, f_vbm_n, fd, p: RunParams, side):
     (side -1, 0 or 1: the excursion's band side), in fewer operations.  Side 1 is E > a, where
     Table 1 keeps U = 0 unless F_net >= -b (region 2a); side -1 is E < -a, where it keeps U = 0
     unless F_net <= b (2b); side 0 is |E| <= a, where U = 0 always.  These are the controller's
-    comparisons of the same E and F_net (with U_switch > 0 and a > 0, as make_params requires)."""
+    comparisons of the same E and F_net (:func:`vsc_voltage`), its commanded voltage included: a
+    U_switch that rounds to 0 in the run's dtype (or is flushed as a denormal) commands U = 0 in
+    region 2 too."""
     e = p.z_ref_m - z_m
     fn = net_force_n(PlantState(z_m, z_m, f_vbm_n), fd, p)
-    return jnp.where(side > 0, (e > p.a_m) & ~(fn >= -p.b_n),
-                     jnp.where(side < 0, (e < -p.a_m) & ~(fn <= p.b_n), ~(jnp.abs(e) > p.a_m)))
+    zero = jnp.zeros_like(e)
+    sink_off = (-p.u_switch_v + zero) == 0  # vsc_voltage's U in region 2a is 0
+    rise_off = (p.u_switch_v + zero) == 0
+    return jnp.where(side > 0, (e > p.a_m) & (~(fn >= -p.b_n) | sink_off),
+                     jnp.where(side < 0, (e < -p.a_m) & (~(fn <= p.b_n) | rise_off), ~(jnp.abs(e) > p.a_m)))
 
 
-class Barriers(NamedTuple):
-    """The sample indices of one run that a leap does not cross (:func:`run_barriers`)."""
-
-    window: Any  # the cycle window's first sample (int32)
-    steps: Any  # each load step's first active sample, n_run + 1 if none (N_STEPS_MAX,); None: no steps
-
-
-def _first_sample(pred, last):
-    """The first j in 0..``last`` with ``pred(j)``, or ``last + 1``, for a ``pred`` that is False,
-    then True, as j grows: a bisection of 32 halvings (any int32 range)."""
-    def halve(_, bounds):
-        lo, hi = bounds  # pred(lo) is False (or lo = -1), pred(hi) is True (or hi = last + 1)
-        mid = lo + (hi - lo) // 2
-        true = pred(mid)
-        inside = hi - lo > 1
-        return jnp.where(inside & ~true, mid, lo), jnp.where(inside & true, mid, hi)
-
-    last = jnp.asarray(last, jnp.int32)
-    return lax.fori_loop(0, 32, halve, (jnp.full_like(last, -1), last + 1))[1]
+def _first_true(pred, k_hat):
+    """The first sample index k with ``pred(k)``, for a ``pred`` that is False, then True, as k
+    grows, searched within one of the estimate ``k_hat``: ``(k, found)``."""
+    p_m2, p_m1, p_0, p_1 = (pred(k_hat + d) for d in (-2, -1, 0, 1))
+    k = jnp.where(p_m1, k_hat - 1, jnp.where(p_0, k_hat, k_hat + 1))
+    found = jnp.where(p_m1, ~p_m2, p_0 | p_1)
+    return k, found
 
 
-def run_barriers(p: RunParams, cfg: ig.SimConfig) -> Barriers:
-    """One run's barriers, located once per run with the engine's own tests on ``k * ts``
-    (``in_cycle_window``; ``f_dist_n``'s ``t >= step_time``), which are monotone in k also in
-    floating point, so that a leap's check is one integer comparison per barrier."""
+def _estimate(threshold_s, p: RunParams, lo, hi):
+    """ceil(threshold / ts) as a sample index, clipped to [lo, hi]."""
+    x = jnp.ceil(threshold_s / p.ts_s)
+    x = jnp.where(jnp.isfinite(x), x, hi)
+    return jnp.clip(x, lo.astype(x.dtype), hi.astype(x.dtype)).astype(jnp.int32)
+
+
+def _last_sample(k, p: RunParams, cfg: ig.SimConfig):
+    """The last sample index a leap from iteration ``k`` may end on (x_{s+L} of the descent), and
+    whether it was found exactly: the horizon; before the cycle window's first sample where x_k is
+    outside it; before the first sample at which a load step not yet active at t_{k-1} is.  Each
+    first sample is located with the engine's own test on ``k * ts`` (``in_cycle_window``,
+    ``f_dist_n``'s ``t >= step_time``), so the per-level check is one integer comparison.  Where the
+    estimate misses by more than one sample (float32 beyond a few million periods) nothing is found
+    and the lane steps period by period: exact, only slower."""
     dtype = p.K2.dtype
     n_run, horizon = ig._n_run(p)
 
     def at(j):
         return j.astype(dtype) * p.ts_s
 
-    window = _first_sample(lambda j: ig.in_cycle_window(at(j), horizon), n_run)
-    if not cfg.terms.steps:
-        return Barriers(window, None)
-    def active(j):  # load step j is on at sample i
-        return lambda i: (at(i) >= p.step_times_s[..., j]) & (p.step_n[..., j] != 0)
-
-    steps = jnp.stack([_first_sample(active(j), n_run) for j in range(N_STEPS_MAX)], axis=-1)
-    return Barriers(window, steps)
-
-
-def _last_sample(k, bars: Barriers, p: RunParams):
-    """The last sample index a leap from iteration ``k`` may end on (x_{s+L} of the descent): the
-    horizon; before the cycle window's first sample where x_k is outside it; before the first
-    sample at which a load step not yet active at t_{k-1} is (``bars``, :func:`run_barriers`)."""
-    n_run, _ = ig._n_run(p)
-    last = jnp.where(k < bars.window, jnp.minimum(n_run, bars.window - 1), n_run)
-    if bars.steps is not None:
+    last = n_run
+    in_window = ig.in_cycle_window(at(k), horizon)
+    k_w, found_w = _first_true(lambda j: ig.in_cycle_window(at(j), horizon),
+                               _estimate(0.75 * horizon - 1e-9 * horizon, p, k, n_run + 1))
+    last = jnp.where(in_window, last, jnp.minimum(last, k_w - 1))
+    found = in_window | found_w
+    if cfg.terms.steps:
         for j in range(N_STEPS_MAX):
-            first = bars.steps[..., j]  # n_run + 1 for a step not active by the horizon: no barrier
-            last = jnp.where(k <= first, jnp.minimum(last, first - 1), last)
-    return last
+            t_j, n_j = p.step_times_s[..., j], p.step_n[..., j]
+
+            def active(i, t_j=t_j, n_j=n_j):
+                return (at(i) >= t_j) & (n_j != 0)
+
+            ahead = ~active(k - 1) & active(n_run)  # switches on inside the leap's reach
+            k_j, found_j = _first_true(active, _estimate(t_j, p, k, n_run + 1))
+            last = jnp.where(ahead, jnp.minimum(last, k_j - 1), last)
+            found = found & (~ahead | found_j)
+    return last, found
 
 
 class _Span(NamedTuple):
@@ -265,15 +266,14 @@ class _Span(NamedTuple):
     sum_e2: Any
 
 
-def leap(c: ig._Carry, k, p: RunParams, tab: LeapTables, bars: Barriers, cfg: ig.SimConfig, top: int = J_LEVELS):
+def leap(c: ig._Carry, k, p: RunParams, tab: LeapTables, cfg: ig.SimConfig, top: int = J_LEVELS):
     """Advance one run (carry before iteration ``k``) by as many whole brake periods as provably
     keep U = 0 and cross no barrier: ``(carry, k')``; the carry is unchanged where none does.
     The descent tries levels i = ``top``..0, so a leap is at most 2^(top+1) - 1 periods.
 
-    ``bars``: the run's barriers (:func:`run_barriers`).  The carry before iteration k holds
-    x_{k-1} (``x_prev``), x_k (``x``), U_{k-1}, U_{k-2}; a leap of L replaces iterations
-    k..k+L-1: periods k-1..k+L-2 accounted (E at x_k..x_{k+L-1}), sample events at
-    x_{k-1}..x_{k+L-2}, decisions at x_k..x_{k+L-1}."""
+    The carry before iteration k holds x_{k-1} (``x_prev``), x_k (``x``), U_{k-1}, U_{k-2}; a leap of
+    L replaces iterations k..k+L-1: periods k-1..k+L-2 accounted (E at x_k..x_{k+L-1}), sample
+    events at x_{k-1}..x_{k+L-2}, decisions at x_k..x_{k+L-1}."""
     if tab.ok.shape[0] <= top:  # a dynamic index past the last level would clamp to it silently
         raise ValueError(f"leap: top level {top} needs tables of at least {top + 1} levels, "
                          f"got {tab.ok.shape[0]}")
@@ -284,13 +284,13 @@ def leap(c: ig._Carry, k, p: RunParams, tab: LeapTables, bars: Barriers, cfg: ig
     t_cur = k.astype(dtype) * p.ts_s
     fd = f_dist_n(t_prev, p, cfg.terms)
     n0 = c.x.f_vbm_n + fd - p.psi * rho_g(p) * p.z_ref_m
-    k_last = _last_sample(k, bars, p)
+    k_last, barriers_found = _last_sample(k, p, cfg)
     start_ok = ((c.u_prev == 0) & (c.u_prev2 == 0) & c.live_prev & (k >= 1) & ~mx.diverged(c.m)
                 & (_sigma(p.z_ref_m - c.x_prev.z_m, p.a_m) == cy.exc_sign)
                 & (f_dist_n(t_cur, p, cfg.terms) == fd))
     cur_ok = _holds_brake(c.x, t_cur, fd, p) & ~ig.diverged_at(c.x.z_m, p)
     sp = _Span(k, p.z_ref_m - c.x_prev.z_m, c.x_prev.v_mps, p.z_ref_m - c.x.z_m, c.x.v_mps,
-               start_ok & cur_ok,
+               start_ok & cur_ok & barriers_found,
                c.m.sum_e2)
 
     def advance(d, e, v):  # x + (Phi^L - I) x
@@ -373,7 +373,6 @@ class _Lanes(NamedTuple):
     run: Any  # (K,) index of the lane's run in the chunk, -1: idle
     k: Any  # (K,) the lane's next iteration
     c: Any  # _Carry of K runs
-    bars: Any  # Barriers of K runs
     p: Any  # RunParams of the lanes (per-run leaves (K,), shared leaves as they are)
     setup: Any  # per-lane exact step matrices (or shared)
     tab: Any  # per-lane leap tables (or shared)
@@ -413,8 +412,7 @@ class _Chunk:
         self.lane_axes = RunParams(*(0 if a == 0 else None for a in axes))
 
     def tables(self, p):
-        """Per-run constants (step matrices, leap tables) and ``(initial carries, barriers)``,
-        computed once by one program: a value computed
+        """Per-run constants and initial carries, computed once by one program: a value computed
         by two programs can differ in its last bit (the compiler fuses multiply-adds as it sees
         fit), and a run's result must not depend on the lane or phase that serves it."""
         setup = jax.vmap(ig._step_matrices, in_axes=(self.axes, None), out_axes=self.table_axes,
@@ -423,8 +421,7 @@ class _Chunk:
         tab = jax.vmap(functools.partial(leap_tables, levels=max(t for t, _ in self.schedule)),
                        in_axes=(self.axes,), out_axes=self.table_axes, axis_size=self.n)(p)
         c0 = jax.vmap(ig._init, in_axes=(self.axes, None), axis_size=self.n)(p, self.cfg)
-        bars = jax.vmap(run_barriers, in_axes=(self.axes, None), axis_size=self.n)(p, self.cfg)
-        return setup, tab, (c0, bars)
+        return setup, tab, c0
 
     def _take(self, tree, idx):
         """Lanes ``idx`` of per-run tables (run axis last), or shared tables as they are."""
@@ -435,8 +432,8 @@ class _Chunk:
     def init_lanes(self, p, setup_all, tab_all, c0_all, run_idx):
         idx = jnp.clip(run_idx, 0, self.n - 1)
         lp = RunParams(*(x[idx] if a == 0 else x for x, a in zip(p, self.axes)))
-        c, bars = jax.tree.map(lambda x: x[idx], c0_all)
-        return lp, c, bars, self._take(setup_all, idx), self._take(tab_all, idx)
+        c = jax.tree.map(lambda x: x[idx], c0_all)
+        return lp, c, self._take(setup_all, idx), self._take(tab_all, idx)
 
     def finalize_lanes(self, ls: _Lanes):
         k = ls.run.shape[0]
@@ -450,8 +447,8 @@ class _Chunk:
     def start(self, p, setup_all, tab_all, c0_all, n_real, lanes: int) -> _State:
         run0 = jnp.arange(lanes, dtype=jnp.int32)
         n_real = jnp.clip(n_real.astype(jnp.int32), 0, self.n)
-        lp, c, bars, setup, tab = self.init_lanes(p, setup_all, tab_all, c0_all, run0)
-        ls = _Lanes(jnp.where(run0 < n_real[0], run0, -1), jnp.zeros(lanes, jnp.int32), c, bars, lp, setup, tab)
+        lp, c, setup, tab = self.init_lanes(p, setup_all, tab_all, c0_all, run0)
+        ls = _Lanes(jnp.where(run0 < n_real[0], run0, -1), jnp.zeros(lanes, jnp.int32), c, lp, setup, tab)
         out = jax.tree.map(lambda x: jnp.zeros((self.n,) + x.shape[1:], x.dtype),
                            jax.eval_shape(self.finalize_lanes, ls))
         return _State(ls, out, jnp.minimum(lanes, n_real), n_real, jnp.zeros((1,), jnp.int32))
@@ -475,7 +472,7 @@ class _Chunk:
         c, k = ls.c, ls.k
         for top, periods in self.schedule:
             if self.leap_on:  # batch level: every operation of the leap is elementwise over lanes
-                c, k = leap(c, k, ls.p, ls.tab, ls.bars, cfg, top=top)
+                c, k = leap(c, k, ls.p, ls.tab, cfg, top=top)
             c, k = lax.fori_loop(0, periods, period, (c, k))
         return ls._replace(c=c, k=k)
 
@@ -488,12 +485,11 @@ class _Chunk:
         free = done | (ls.run < 0)
         new_run = st.next_run[0] + jnp.cumsum(free.astype(jnp.int32)) - 1
         fresh = free & (new_run < st.n_real[0])
-        lp, c, bars, setup, tab = self.init_lanes(p, setup_all, tab_all, c0_all, new_run)
+        lp, c, setup, tab = self.init_lanes(p, setup_all, tab_all, c0_all, new_run)
         ls = _Lanes(
             run=jnp.where(fresh, new_run, jnp.where(free, -1, ls.run)),
             k=jnp.where(fresh, 0, ls.k),
             c=_select(fresh, c, ls.c),
-            bars=_select(fresh, bars, ls.bars),
             p=RunParams(*(_select(fresh, a, b) if ax == 0 else b for a, b, ax in zip(lp, ls.p, self.lane_axes))),
             setup=_select_last(fresh, setup, ls.setup) if self.plant_varies else ls.setup,
             tab=_select_last(fresh, tab, ls.tab) if self.plant_varies else ls.tab,
@@ -521,7 +517,7 @@ class _Chunk:
         ls = st.lanes
         order = jnp.argsort(ls.run < 0, stable=True)[:lanes]
 
-        small = _Lanes(ls.run[order], ls.k[order], *(jax.tree.map(lambda x: x[order], t) for t in (ls.c, ls.bars)),
+        small = _Lanes(ls.run[order], ls.k[order], jax.tree.map(lambda x: x[order], ls.c),
                        RunParams(*(x[order] if a == 0 else x for x, a in zip(ls.p, self.lane_axes))),
                        self._take(ls.setup, order), self._take(ls.tab, order))
         return st._replace(lanes=small)
@@ -567,7 +563,7 @@ def _state_specs(st: _State, chunk: _Chunk):
     def like(tree, spec):
         return jax.tree.map(lambda _: spec, tree)
 
-    lanes = _Lanes(run, run, like(ls.c, run), like(ls.bars, run),
+    lanes = _Lanes(run, run, like(ls.c, run),
                    RunParams(*(run if a == 0 else shared for a in chunk.lane_axes)),
                    _table_specs(ls.setup, chunk.plant_varies), _table_specs(ls.tab, chunk.plant_varies))
     return _State(lanes, like(st.out, run), run, run, run)

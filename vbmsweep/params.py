@@ -243,8 +243,10 @@ def _validate_array(name: str, arr: np.ndarray) -> None:
         validate_value(name, float(a[~ok][0]))  # raises with the offending value
 
 
-MAX_PERIODS = 2**31 - 2
-"""Most control periods in one run: the loop's step counter is an int32."""
+MAX_PERIODS = 2**31 - 2**16
+"""Most control periods in one run: the loop's step counter is an int32, and the leap engine's
+sample indices run up to 2^15 past a run's last sample (a descent's far end before it is refused;
+the barrier search's neighbours), so they must fit too."""
 
 
 def check_consistency(values: dict[str, Any]) -> None:
