@@ -644,7 +644,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--devices", type=int, default=None, help="CPU devices to shard over (default: all cores)")
     b.add_argument("--seed", type=int, default=0, help="seed of the random parameter sets (0)")
     b.add_argument("--repeat", type=int, default=3, help="timed repeats; seconds is their median")
-    b.add_argument("--no-leap", dest="no_leap", action="store_true", help="force the per-period engine (the same verdicts; for checks and comparisons)")
+    b.add_argument("--no-leap", dest="no_leap", action="store_true", help="force the per-period engine (the same verdicts up to rounding: benchmarks/GRID_VERDICTS.md; for checks and comparisons)")
     b.add_argument("--json", action="store_true", help="print the figures as one JSON object")
     b.set_defaults(func=cmd_bench)
 
@@ -676,7 +676,7 @@ def build_parser() -> argparse.ArgumentParser:
     rn.add_argument("--devices", type=int, default=None, help="CPU devices to shard over (default: all cores)")
     rn.add_argument("--scheduler", help="Dask scheduler address tcp://HOST:PORT: chunks become tasks")
     rn.add_argument("--workers", type=int, help="run chunks on a local Dask cluster of N worker processes")
-    rn.add_argument("--no-leap", dest="no_leap", action="store_true", help="force the per-period engine (the same verdicts; for checks and comparisons)")
+    rn.add_argument("--no-leap", dest="no_leap", action="store_true", help="force the per-period engine (the same verdicts up to rounding: benchmarks/GRID_VERDICTS.md; for checks and comparisons)")
     rn.set_defaults(func=cmd_run)
 
     q = sub.add_parser("query", help="SQL over a dataset (DuckDB; the table is named runs)")
