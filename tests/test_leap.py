@@ -410,8 +410,7 @@ def test_the_brake_side_test_is_the_controllers_decision_and_band_side(dtype):
         return leap._holds_brake(x, 0.0, 0.0, q) & (leap._sigma(q.z_ref_m - x.z_m, q.a_m) == s)
 
     want = np.asarray(jax.vmap(reference)(state, dev, jnp.asarray(side)))
-    got = np.asarray(jax.vmap(lambda x, q, s: leap._brake_on_side(x.z_m, x.f_vbm_n, 0.0, q, s))(
-        state, dev, jnp.asarray(side)))
+    got = np.asarray(jax.vmap(lambda x, q, s: leap._brake_on_side(x, 0.0, q, s))(state, dev, jnp.asarray(side)))
     assert want.any() and not want.all()
     np.testing.assert_array_equal(got, want)
 

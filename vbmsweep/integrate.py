@@ -456,9 +456,9 @@ def simulate(p: RunParams, *, n_periods: int, substeps: int = 1, method: str = "
     VSC, exact stepping, exact state, constant or step disturbances) with the lane engine, the
     others with the per-period engine; ``leap=False`` forces the per-period engine, and so does an
     ``n_periods`` shorter than some run's horizon / ts (the per-period engine stops every run there;
-    the lane engine would not).  ``lanes``: lanes
-    per device of the lane engine (default :func:`vbmsweep.leap.default_lanes`).  ``pad_to``: on the lane engine, a batch smaller than this is
-    padded up to it (padding is never simulated there), so a sweep's short last chunk reuses the
+    the lane engine would not).  ``lanes``: lanes per device of the lane engine (default
+    :func:`vbmsweep.leap.default_lanes`).  ``pad_to``: on the lane engine, a batch smaller than
+    this is padded up to it (padding is never simulated there), so a sweep's short last chunk reuses the
     program compiled for the others instead of compiling its own.  ``lowered``: simulate nothing
     and return the programs the batch runs, lowered (those of the first chunk and of a shorter
     last one: every other chunk runs the first one's), for :func:`compile_share`; one device only."""

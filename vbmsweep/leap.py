@@ -148,9 +148,9 @@ def brake_matrix(p: RunParams):
 def leap_tables(p: RunParams, levels: int = J_LEVELS) -> LeapTables:
     """D_i = Phi^(2^i) - I and Q_i for i = 0..``levels`` (default J) by repeated squaring:
     D_{i+1} = D_i^2 + 2 D_i, Q_{i+1} = Q_i + Phi_i' Q_i Phi_i.  A leap adds D x to x (the
-    displacement, not the whole new state), so a run at rest, where the per-period step rounds to no change, stays put to rounding
-    of its displacement instead of moving by the rounding of entries near 1 (a start at rest on the
-    band edge then leaps as far as any other run)."""
+    displacement, not the whole new state), so a run at rest, where the per-period step rounds to
+    no change, stays put to rounding of its displacement instead of moving by the rounding of
+    entries near 1 (a start at rest on the band edge then leaps as far as any other run)."""
     d = expm_minus_identity(brake_matrix(p) * p.ts_s)
     d = d.at[2].set(jnp.zeros(3, dtype=d.dtype))  # n0 frozen exactly
     eye = jnp.eye(3, dtype=d.dtype)
@@ -186,16 +186,16 @@ def _holds_brake(x: PlantState, t, fd, p: RunParams):
     return vsc_voltage(obs, p) == 0
 
 
-def _brake_on_side(z_m, f_vbm_n, fd, p: RunParams, side):
-    """``_holds_brake`` and ``_sigma(E) == side`` at a sample of depth ``z_m`` with the brake on
+def _brake_on_side(x: PlantState, fd, p: RunParams, side):
+    """``_holds_brake`` and ``_sigma(E) == side`` at the sample ``x`` with the brake on
     (side -1, 0 or 1: the excursion's band side), in fewer operations.  Side 1 is E > a, where
     Table 1 keeps U = 0 unless F_net >= -b (region 2a); side -1 is E < -a, where it keeps U = 0
     unless F_net <= b (2b); side 0 is |E| <= a, where U = 0 always.  These are the controller's
     comparisons of the same E and F_net (:func:`vsc_voltage`), its commanded voltage included: a
     U_switch that rounds to 0 in the run's dtype (or is flushed as a denormal) commands U = 0 in
     region 2 too."""
-    e = p.z_ref_m - z_m
-    fn = net_force_n(PlantState(z_m, z_m, f_vbm_n), fd, p)
+    e = p.z_ref_m - x.z_m
+    fn = net_force_n(x, fd, p)
     zero = jnp.zeros_like(e)
     sink_off = (-p.u_switch_v + zero) == 0  # vsc_voltage's U in region 2a is 0
     rise_off = (p.u_switch_v + zero) == 0
@@ -322,8 +322,8 @@ def leap(c: ig._Carry, k, p: RunParams, tab: LeapTables, cfg: ig.SimConfig, top:
         # or within rounding of a boundary, the monotone-Z argument alone does not settle them
         ok = (sp.cur_ok & ok_i & (k_end <= k_last)
               & ((sp.v_prev * v_nc >= 0) | ((jnp.abs(sp.v_prev) < V_REST) & (jnp.abs(v_nc) < V_REST)))
-              & _brake_on_side(z_nc, c.x.f_vbm_n, fd, p, cy.exc_sign) & ~ig.diverged_at(z_nc, p)
-              & _brake_on_side(z_np, c.x.f_vbm_n, fd, p, cy.exc_sign) & ~ig.diverged_at(z_np, p)
+              & _brake_on_side(PlantState(z_nc, v_nc, c.x.f_vbm_n), fd, p, cy.exc_sign) & ~ig.diverged_at(z_nc, p)
+              & _brake_on_side(PlantState(z_np, v_np, c.x.f_vbm_n), fd, p, cy.exc_sign) & ~ig.diverged_at(z_np, p)
               & jnp.isfinite(v_nc))
         e, v = sp.e, sp.v
         e2 = q[0] * e * e + q[1] * v * v + q[2] * n0 * n0 + 2.0 * (
@@ -417,7 +417,7 @@ class _Chunk:
         fit), and a run's result must not depend on the lane or phase that serves it."""
         setup = jax.vmap(ig._step_matrices, in_axes=(self.axes, None), out_axes=self.table_axes,
                          axis_size=self.n)(p, self.cfg)
-        # only the levels the schedule's descents reach: each lane holds a copy of its run's
+        # only the levels the schedule's descents reach: each lane holds a copy of its run's tables
         tab = jax.vmap(functools.partial(leap_tables, levels=max(t for t, _ in self.schedule)),
                        in_axes=(self.axes,), out_axes=self.table_axes, axis_size=self.n)(p)
         c0 = jax.vmap(ig._init, in_axes=(self.axes, None), axis_size=self.n)(p, self.cfg)
