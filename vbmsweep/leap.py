@@ -47,7 +47,7 @@ from . import integrate as ig
 from . import metrics as mx
 from .controllers import VSC, Observation, vsc_voltage
 from .disturbances import f_dist_n
-from .model import expm_minus_identity, net_force_n
+from .model import _eye_like, expm_minus_identity, net_force_n, small_matmul
 from .params import N_STEPS_MAX, PlantState, RunParams, rho_g
 
 J_LEVELS = 14
@@ -84,6 +84,8 @@ def default_lanes() -> int:
 
 
 DEFAULT_REFILL_EVERY = 8
+REFILL_SLOTS = 32
+"""Lanes a refill serves at most (:meth:`_Chunk._refill`)."""
 SCHEDULE = ((10, 2), (8, 6))
 """One lane iteration (:meth:`_Chunk._iteration`): for each ``(top, periods)``, a greedy descent
 over levels i = top..0 (a leap of at most 2^(top+1) - 1 periods), then ``periods`` ordinary
@@ -150,22 +152,28 @@ def leap_tables(p: RunParams, levels: int = J_LEVELS) -> LeapTables:
     D_{i+1} = D_i^2 + 2 D_i, Q_{i+1} = Q_i + Phi_i' Q_i Phi_i.  A leap adds D x to x (the
     displacement, not the whole new state), so a run at rest, where the per-period step rounds to
     no change, stays put to rounding of its displacement instead of moving by the rounding of
-    entries near 1 (a start at rest on the band edge then leaps as far as any other run)."""
+    entries near 1 (a start at rest on the band edge then leaps as far as any other run).
+
+    One plant (0-d leaves), or a batch of plants with the run axis last on every table (leaves of
+    shape (n,); :meth:`_Chunk.tables`)."""
     d = expm_minus_identity(brake_matrix(p) * p.ts_s)
-    d = d.at[2].set(jnp.zeros(3, dtype=d.dtype))  # n0 frozen exactly
-    eye = jnp.eye(3, dtype=d.dtype)
-    q = jnp.zeros((3, 3), dtype=d.dtype).at[0, 0].set(1.0)
-    ds, qs = [d], [q]
-    for _ in range(levels):
+    d = d.at[2].set(0.0)  # n0 frozen exactly
+    eye = _eye_like(d)
+    q = jnp.zeros_like(d).at[0, 0].set(1.0)
+
+    def square(dq, _):
+        d, q = dq
         phi = d + eye
-        q = q + phi.T @ q @ phi
-        d = d @ d + 2.0 * d
-        ds.append(d)
-        qs.append(q)
-    ds, qs = jnp.stack(ds), jnp.stack(qs)
+        dq = small_matmul(d, d) + 2.0 * d, q + small_matmul(small_matmul(jnp.swapaxes(phi, 0, 1), q), phi)
+        return dq, dq
+
+    # a loop, not unrolled: unrolled, the compiler fused the levels' chain into the stacked outputs
+    # and took 31.8 ms for 2 176 runs where this takes 1.3 ms
+    _, (ds, qs) = lax.scan(square, (d, q), None, length=levels)
+    ds, qs = jnp.concatenate([d[None], ds]), jnp.concatenate([q[None], qs])
     ok = jnp.all(jnp.isfinite(ds) & (jnp.abs(ds) < TABLE_LIMIT), axis=(1, 2)) & jnp.all(
         jnp.isfinite(qs) & (jnp.abs(qs) < TABLE_LIMIT), axis=(1, 2))
-    ok = jnp.cumprod(ok.astype(jnp.int32)).astype(bool)  # a level is usable only if all below are
+    ok = jnp.cumprod(ok.astype(jnp.int32), axis=0).astype(bool)  # a level is usable only if all below are
     # unusable levels are zeroed, and so are entries below 1e-200 (a decayed mode): denormal and
     # non-finite operands would slow every lane that shares their vector registers tenfold
     def clean(x):
@@ -415,11 +423,19 @@ class _Chunk:
         """Per-run constants and initial carries, computed once by one program: a value computed
         by two programs can differ in its last bit (the compiler fuses multiply-adds as it sees
         fit), and a run's result must not depend on the lane or phase that serves it."""
-        setup = jax.vmap(ig._step_matrices, in_axes=(self.axes, None), out_axes=self.table_axes,
-                         axis_size=self.n)(p, self.cfg)
+        # written with the run axis last (leaves of shape (n,)), not vmapped: every multiply-add of
+        # the matrix exponentials and squarings is then elementwise over contiguous runs
+        # (2026-12-24, uncertainty's 4 352 runs on 2 devices: 13 ms vmapped, ms this way)
+        plant = p if not self.plant_varies else p._replace(**{
+            f: jnp.broadcast_to(getattr(p, f), (self.n,)) for f in ig._PLANT_FIELDS})
+        if self.cfg.observer:  # the observer's matrices are written for one plant (the lane engine
+            # never serves observer runs: :func:`applies`)
+            setup = jax.vmap(ig._step_matrices, in_axes=(self.axes, None), out_axes=self.table_axes,
+                             axis_size=self.n)(p, self.cfg)
+        else:
+            setup = ig._step_matrices(plant, self.cfg)
         # only the levels the schedule's descents reach: each lane holds a copy of its run's tables
-        tab = jax.vmap(functools.partial(leap_tables, levels=max(t for t, _ in self.schedule)),
-                       in_axes=(self.axes,), out_axes=self.table_axes, axis_size=self.n)(p)
+        tab = leap_tables(plant, levels=max(t for t, _ in self.schedule))
         c0 = jax.vmap(ig._init, in_axes=(self.axes, None), axis_size=self.n)(p, self.cfg)
         return setup, tab, c0
 
@@ -477,22 +493,42 @@ class _Chunk:
         return ls._replace(c=c, k=k)
 
     def _refill(self, st: _State, p, setup_all, tab_all, c0_all) -> _State:
+        """Finished lanes write their run's metrics and take the next pending runs.  Only the
+        first :data:`REFILL_SLOTS` lanes that need it are served (a compacted list of lane
+        positions: their rows are gathered from the chunk and scattered into the lanes, instead of
+        gathering a run for every lane and selecting); a finished lane beyond them keeps its
+        final state, unchanged by the periods it idles through, and is served at a later refill."""
         ls = st.lanes
+        n_lanes = ls.run.shape[0]
+        slots = min(REFILL_SLOTS, n_lanes)
         done = (ls.run >= 0) & (ls.k >= 1) & ~ls.c.live_prev
-        met = self.finalize_lanes(ls)
-        rows = jnp.where(done, ls.run, self.n)
+        pending = st.next_run[0] < st.n_real[0]
+        need = done | ((ls.run < 0) & pending)
+        pos = jnp.nonzero(need, size=slots, fill_value=n_lanes)[0].astype(jnp.int32)  # lane positions
+        served = pos < n_lanes
+        at = jnp.minimum(pos, n_lanes - 1)
+        sub = jax.tree.map(lambda x: x[at], ls.c)
+        sub_p = RunParams(*(x[at] if a == 0 else x for x, a in zip(ls.p, self.lane_axes)))
+        met = self.finalize_lanes(_Lanes(ls.run[at], ls.k[at], sub, sub_p, None, None))
+        rows = jnp.where(served & done[at], ls.run[at], self.n)
         out = jax.tree.map(lambda o, v: o.at[rows].set(v, mode="drop"), st.out, met)
-        free = done | (ls.run < 0)
-        new_run = st.next_run[0] + jnp.cumsum(free.astype(jnp.int32)) - 1
-        fresh = free & (new_run < st.n_real[0])
+        new_run = st.next_run[0] + jnp.cumsum(served.astype(jnp.int32)) - 1
+        fresh = served & (new_run < st.n_real[0])
         lp, c, setup, tab = self.init_lanes(p, setup_all, tab_all, c0_all, new_run)
+        into = jnp.where(fresh, pos, n_lanes)  # lanes that take a run (the others are dropped)
+
+        def put(x, v, axis0=True):
+            return x.at[into].set(v, mode="drop") if axis0 else x.at[..., into].set(v, mode="drop")
+
+        run = ls.run.at[jnp.where(served, pos, n_lanes)].set(-1, mode="drop")
         ls = _Lanes(
-            run=jnp.where(fresh, new_run, jnp.where(free, -1, ls.run)),
-            k=jnp.where(fresh, 0, ls.k),
-            c=_select(fresh, c, ls.c),
-            p=RunParams(*(_select(fresh, a, b) if ax == 0 else b for a, b, ax in zip(lp, ls.p, self.lane_axes))),
-            setup=_select_last(fresh, setup, ls.setup) if self.plant_varies else ls.setup,
-            tab=_select_last(fresh, tab, ls.tab) if self.plant_varies else ls.tab,
+            run=put(run, new_run),
+            k=put(ls.k, jnp.zeros_like(new_run)),
+            c=jax.tree.map(put, ls.c, c),
+            p=RunParams(*(put(b, a) if ax == 0 else b for a, b, ax in zip(lp, ls.p, self.lane_axes))),
+            setup=jax.tree.map(functools.partial(put, axis0=False), ls.setup, setup) if self.plant_varies
+            else ls.setup,
+            tab=jax.tree.map(functools.partial(put, axis0=False), ls.tab, tab) if self.plant_varies else ls.tab,
         )
         return _State(ls, out, st.next_run + jnp.sum(fresh.astype(jnp.int32)).astype(jnp.int32), st.n_real,
                       st.iterations + self.refill_every)
@@ -572,15 +608,24 @@ def _state_specs(st: _State, chunk: _Chunk):
 @functools.lru_cache(maxsize=8)  # compiled programs: bounded, a long-lived worker sees many layouts
 def _programs(in_axes: RunParams, axis_size: int, cfg: ig.SimConfig, mesh, lanes: int, refill_every: int,
               leap_on: bool, final_state: bool, schedule: tuple):
-    """The compiled pieces of one chunk layout: the per-run tables (computed once, by one program,
-    so that a run's matrices do not depend on which program or lane serves it), then per lane
-    count ``(start or shrink, advance)``."""
+    """The compiled programs of one chunk layout, in the order they run: the first computes the
+    per-run tables (once, so that a run's matrices do not depend on which phase or lane serves
+    it), starts the lanes and advances them: ``(tables, state)``; each later phase is a pair
+    ``(shrink, advance)`` of the state.  One program for the first phase, not three: each
+    program's launch and its state of ~150 buffers cost milliseconds (2026-12-23: tables 13 ms,
+    start 3-5 ms on uncertainty's 4 352 runs)."""
     opts = ig._CPU_COMPILER_OPTIONS if jax.default_backend() == "cpu" else None
     n_dev = 1 if mesh is None else mesh.devices.size
     n_local = axis_size // n_dev
     chunk = _Chunk(cfg, in_axes, n_local, refill_every, leap_on, final_state, schedule)
     phase_lanes = lane_schedule(n_local, lanes)
-    tables = chunk.tables
+    stops = phase_lanes[1:] + [0]
+
+    def advance_start(p, n_real):  # the compile cache names a program after its function
+        tabs = chunk.tables(p)
+        st = chunk.start(p, *tabs, n_real, lanes=phase_lanes[0])
+        return tabs, chunk.advance(st, p, *tabs, stop_active=stops[0])
+
     if mesh is not None:
         from jax.sharding import PartitionSpec
 
@@ -592,21 +637,27 @@ def _programs(in_axes: RunParams, axis_size: int, cfg: ig.SimConfig, mesh, lanes
         tab_shape = jax.eval_shape(chunk.tables, template)
         tspec = (_table_specs(tab_shape[0], chunk.plant_varies), _table_specs(tab_shape[1], chunk.plant_varies),
                  jax.tree.map(lambda _: run, tab_shape[2]))
-        tables = jax.shard_map(tables, mesh=mesh, in_specs=(pspec,), out_specs=tspec, check_vma=False)
-    phases = []
-    for j, k in enumerate(phase_lanes):
-        stop = phase_lanes[j + 1] if j + 1 < len(phase_lanes) else 0
-        first = functools.partial(chunk.start, lanes=k) if j == 0 else functools.partial(chunk.shrink, lanes=k)
+        real_shape = jax.ShapeDtypeStruct((1,), jnp.int32)
+
+        def state_spec(k):
+            return _state_specs(jax.eval_shape(functools.partial(chunk.start, lanes=k), template, *tab_shape,
+                                               real_shape), chunk)
+
+        first = jax.shard_map(advance_start, mesh=mesh, in_specs=(pspec, run), out_specs=(tspec, state_spec(phase_lanes[0])),
+                              check_vma=False)
+    else:
+        first = advance_start
+    later = []
+    for k, stop in zip(phase_lanes[1:], stops[1:]):
+        shrink = functools.partial(chunk.shrink, lanes=k)
         adv = functools.partial(chunk.advance, stop_active=stop)
         if mesh is not None:
-            real_shape = jax.ShapeDtypeStruct((1,), jnp.int32)
-            sspec = _state_specs(jax.eval_shape(functools.partial(chunk.start, lanes=k), template, *tab_shape,
-                                                real_shape), chunk)
-            first = jax.shard_map(first, mesh=mesh, in_specs=(pspec, *tspec, run) if j == 0 else (sspec,),
-                                  out_specs=sspec, check_vma=False)
+            sspec = state_spec(k)
+            # a state's shardings do not depend on its lane count
+            shrink = jax.shard_map(shrink, mesh=mesh, in_specs=(sspec,), out_specs=sspec, check_vma=False)
             adv = jax.shard_map(adv, mesh=mesh, in_specs=(sspec, pspec, *tspec), out_specs=sspec, check_vma=False)
-        phases.append((jax.jit(first, compiler_options=opts), jax.jit(adv, compiler_options=opts)))
-    return jax.jit(tables, compiler_options=opts), phases
+        later.append((jax.jit(shrink, compiler_options=opts), jax.jit(adv, compiler_options=opts)))
+    return jax.jit(first, compiler_options=opts), later
 
 
 def simulate_batch(p: RunParams, cfg: ig.SimConfig, n_runs: int, mesh=None, lanes: int | None = None,
@@ -630,27 +681,23 @@ def simulate_batch(p: RunParams, cfg: ig.SimConfig, n_runs: int, mesh=None, lane
     n_real = np.full((n_dev,), int(n_runs) // n_dev, np.int32) if n_real is None else \
         np.asarray(n_real, np.int32).reshape(-1)
     schedule = checked_schedule(schedule or SCHEDULE)
-    tables, phases = _programs(axes, int(n_runs), cfg, mesh, int(lanes or default_lanes()), int(refill_every),
-                               bool(leap_on), bool(final_state), schedule)
+    first, later = _programs(axes, int(n_runs), cfg, mesh, int(lanes or default_lanes()), int(refill_every),
+                             bool(leap_on), bool(final_state), schedule)
     if lowered:
-        return _lowered(tables, phases, ig.abstract(p), ig.abstract(jnp.asarray(n_real)))
-    setup_all, tab_all, c0_all = tables(p)
-    st = None
-    for j, (first, adv) in enumerate(phases):
-        st = first(p, setup_all, tab_all, c0_all, n_real) if j == 0 else first(st)
-        st = adv(st, p, setup_all, tab_all, c0_all)
+        return _lowered(first, later, ig.abstract(p), ig.abstract(jnp.asarray(n_real)))
+    tabs, st = first(p, n_real)
+    for shrink, adv in later:
+        st = adv(shrink(st), p, *tabs)
     return st.out
 
 
-def _lowered(tables, phases, p, n_real) -> list:
+def _lowered(first, later, p, n_real) -> list:
     """The programs of :func:`simulate_batch`, lowered for abstract arguments (each one's input
     shapes from the previous one's output: advancing keeps the state's shapes)."""
-    out = [tables.lower(p)]
-    tab = jax.eval_shape(tables, p)
-    st = None
-    for j, (first, adv) in enumerate(phases):
-        args = (p, *tab, n_real) if j == 0 else (st,)
-        out.append(first.lower(*args))
-        st = jax.eval_shape(first, *args)
+    out = [first.lower(p, n_real)]
+    tab, st = jax.eval_shape(first, p, n_real)
+    for shrink, adv in later:
+        out.append(shrink.lower(st))
+        st = jax.eval_shape(shrink, st)
         out.append(adv.lower(st, p, *tab))
     return out

@@ -72,15 +72,22 @@ def mode_matrices(p: RunParams, released: bool):
 
 
 def small_matmul(a, b):
-    """a @ b of small matrices (the last two axes) written as n broadcast multiply-adds, summed
-    over k in order: vmapped over a batch of runs this is elementwise over the batch and
-    vectorises across runs, where a batched dot of 3x3 or 5x5 matrices runs one small product at
-    a time on the CPU (the exact step matrices of 4 352 runs, one core: 40 ms as batched dots,
-    14 ms this way)."""
-    out = a[..., :, 0, None] * b[..., None, 0, :]
-    for k in range(1, a.shape[-1]):
-        out = out + a[..., :, k, None] * b[..., None, k, :]
+    """a @ b of small matrices written as n broadcast multiply-adds, summed over k in order.  The
+    matrix axes come first, any batch axes after them: (r, n, ...) @ (n, c, ...) -> (r, c, ...).
+    On a batch of runs with the run axis last (:func:`vbmsweep.leap.leap_tables`) every
+    multiply-add is elementwise over contiguous runs and vectorises; vmapped over runs it sees one
+    matrix and does the same arithmetic.  A batched dot of 3x3 or 5x5 matrices runs one small
+    product at a time on the CPU (the exact step matrices of 4 352 runs, one core: 40 ms as batched
+    dots, 14 ms vmapped this way, 2026-12-24: ms with the run axis last)."""
+    out = a[:, 0, None] * b[None, 0, :]
+    for k in range(1, a.shape[1]):
+        out = out + a[:, k, None] * b[None, k, :]
     return out
+
+
+def _eye_like(a):
+    """The identity of ``a``'s (leading) matrix axes, broadcastable over its batch axes."""
+    return jnp.eye(a.shape[0], dtype=a.dtype).reshape(a.shape[:2] + (1,) * (a.ndim - 2))
 
 
 EXPM_TAYLOR_DEGREE = 18
@@ -89,7 +96,7 @@ EXPM_MAX_SQUARINGS = 64
 
 def _scaled(a):
     """The scaling of :func:`expm`: ``(a / 2^s, s)`` with ||a / 2^s||_1 <= 1/2 (2^-s is exact)."""
-    norm = jnp.max(jnp.sum(jnp.abs(a), axis=-2), axis=-1)
+    norm = jnp.max(jnp.sum(jnp.abs(a), axis=0), axis=0)
     s = jnp.clip(jnp.ceil(jnp.log2(norm / 0.5)), 0, EXPM_MAX_SQUARINGS)
     s = jnp.where(jnp.isfinite(s), s, EXPM_MAX_SQUARINGS).astype(jnp.int32)
     return a * jnp.exp2(-s.astype(a.dtype)), s
@@ -97,7 +104,7 @@ def _scaled(a):
 
 def _taylor_tail(x):
     """I + x/2! + x^2/3! + ... (degree EXPM_TAYLOR_DEGREE - 1), so exp(x) = I + x @ this."""
-    eye = jnp.eye(x.shape[-1], dtype=x.dtype)
+    eye = _eye_like(x)
     p = eye
     for k in range(EXPM_TAYLOR_DEGREE, 1, -1):
         p = eye + small_matmul(x, p) / k
@@ -105,14 +112,18 @@ def _taylor_tail(x):
 
 
 def _square_s_times(p, s, step):
-    # s squarings (vmapped: up to the batch's largest s, JAX keeping each matrix once its own s is
-    # reached; a fixed count of EXPM_MAX_SQUARINGS under a select did all 64 for every matrix)
-    return lax.while_loop(lambda ip: ip[0] < s, lambda ip: (ip[0] + 1, step(ip[1])),
-                          (jnp.zeros((), jnp.int32), p))[1]
+    # s squarings, each matrix stopping at its own count (as JAX batches a vmapped while loop: up to
+    # the batch's largest s under a select; a fixed count of EXPM_MAX_SQUARINGS did all 64 for
+    # every matrix)
+    def body(ip):
+        return ip[0] + 1, jnp.where(ip[0] < s, step(ip[1]), ip[1])
+
+    return lax.while_loop(lambda ip: ip[0] < jnp.max(s), body, (jnp.zeros((), jnp.int32), p))[1]
 
 
 def expm(a):
-    """exp(a) of one small square matrix: scaling and squaring with a degree-18 Taylor polynomial.
+    """exp(a) of small square matrices (matrix axes first, any batch axes after them): scaling and
+    squaring with a degree-18 Taylor polynomial.
 
     Written in array arithmetic on purpose: ``jax.scipy.linalg.expm`` solves with LAPACK's getrf,
     and a vmapped batch of those (one plant per run, a few thousand runs) splits over XLA's CPU
@@ -122,8 +133,7 @@ def expm(a):
     it against scipy).  The squarings are a while loop (each matrix stops at its own count), so
     expm is not reverse-mode differentiable; nothing in vbmsweep differentiates it."""
     x, s = _scaled(a)
-    eye = jnp.eye(a.shape[-1], dtype=a.dtype)
-    return _square_s_times(eye + small_matmul(x, _taylor_tail(x)), s, lambda p: small_matmul(p, p))
+    return _square_s_times(_eye_like(a) + small_matmul(x, _taylor_tail(x)), s, lambda p: small_matmul(p, p))
 
 
 def expm_minus_identity(a):
@@ -137,7 +147,7 @@ def expm_minus_identity(a):
 def _augmented(p: RunParams, released: bool, dt_s):
     """[[A, B], [0, 0]] * dt of one mode: its exponential is [[Phi, Gamma], [0, I]]."""
     a, b = mode_matrices(p, released)
-    aug = jnp.zeros((5, 5), dtype=a.dtype)
+    aug = jnp.zeros((5, 5) + a.shape[2:], dtype=a.dtype)
     return aug.at[:3, :3].set(a).at[:3, 3:].set(b) * dt_s
 
 
@@ -160,5 +170,28 @@ def exact_step_displacement(p: RunParams, released: bool, dt_s):
     (psi > 0) accumulates over a run.  Phi - I holds every entry to its own rounding.  Measured on
     2 000 random 600 s runs against a long-double reference (benchmarks/leap_xref.py): final_error_m
     median error 3.3e-11 with Phi, 2.8e-13 with the displacement."""
-    d = expm_minus_identity(_augmented(p, released, dt_s))
-    return d[:3, :3], d[:3, 3:]
+    a, b = mode_matrices(p, released)
+    d = expm_minus_identity_top(a * dt_s, b * dt_s)
+    return d[:, :3], d[:, 3:]
+
+
+def expm_minus_identity_top(a, b):
+    """The top rows [exp(M) - I]_(1..n) = [Phi - I, Gamma] of M = [[a, b], [0, 0]] (a: n x n,
+    b: n x m; matrix axes first): :func:`expm_minus_identity` of M, whose zero rows stay zero in
+    every product, so only the top rows are computed (45 multiply-adds a product for the 5 x 5
+    augmented step matrix, not 125).  The terms dropped are products with those zeros, so the
+    sums keep their order and terms."""
+    n = a.shape[0]
+    top = jnp.concatenate([a, b], axis=1)
+    x, s = _scaled(top)  # M's column sums are top's: its other rows are zero
+
+    def times(d, p):  # the top rows of [[d_a, d_b], [0, 0]] @ [[p_a, p_b], [0, I]]
+        return small_matmul(d[:, :n], p).at[:, n:].add(d[:, n:])
+
+    eye = jnp.zeros_like(x).at[:, :n].set(_eye_like(a))
+    p = eye
+    for k in range(EXPM_TAYLOR_DEGREE, 1, -1):  # _taylor_tail's top rows (its other rows: [0, I])
+        p = eye + times(x, p) / k
+    d = times(x, p)
+    # D(2x) = D^2 + 2 D, D's other rows zero
+    return _square_s_times(d, s, lambda d: small_matmul(d[:, :n], d) + 2.0 * d)
