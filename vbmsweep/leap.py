@@ -624,7 +624,9 @@ def _programs(in_axes: RunParams, axis_size: int, cfg: ig.SimConfig, mesh, lanes
     def advance_start(p, n_real):  # the compile cache names a program after its function
         tabs = chunk.tables(p)
         st = chunk.start(p, *tabs, n_real, lanes=phase_lanes[0])
-        return tabs, chunk.advance(st, p, *tabs, stop_active=stops[0])
+        st = chunk.advance(st, p, *tabs, stop_active=stops[0])
+        # with one phase only the metrics leave the program (each output buffer costs its launch)
+        return (tabs, st) if len(phase_lanes) > 1 else st.out
 
     if mesh is not None:
         from jax.sharding import PartitionSpec
@@ -643,7 +645,9 @@ def _programs(in_axes: RunParams, axis_size: int, cfg: ig.SimConfig, mesh, lanes
             return _state_specs(jax.eval_shape(functools.partial(chunk.start, lanes=k), template, *tab_shape,
                                                real_shape), chunk)
 
-        first = jax.shard_map(advance_start, mesh=mesh, in_specs=(pspec, run), out_specs=(tspec, state_spec(phase_lanes[0])),
+        sspec0 = state_spec(phase_lanes[0])
+        first = jax.shard_map(advance_start, mesh=mesh, in_specs=(pspec, run),
+                              out_specs=(tspec, sspec0) if len(phase_lanes) > 1 else sspec0.out,
                               check_vma=False)
     else:
         first = advance_start
@@ -685,6 +689,8 @@ def simulate_batch(p: RunParams, cfg: ig.SimConfig, n_runs: int, mesh=None, lane
                              bool(leap_on), bool(final_state), schedule)
     if lowered:
         return _lowered(first, later, ig.abstract(p), ig.abstract(jnp.asarray(n_real)))
+    if not later:
+        return first(p, n_real)
     tabs, st = first(p, n_real)
     for shrink, adv in later:
         st = adv(shrink(st), p, *tabs)
@@ -695,6 +701,8 @@ def _lowered(first, later, p, n_real) -> list:
     """The programs of :func:`simulate_batch`, lowered for abstract arguments (each one's input
     shapes from the previous one's output: advancing keeps the state's shapes)."""
     out = [first.lower(p, n_real)]
+    if not later:
+        return out
     tab, st = jax.eval_shape(first, p, n_real)
     for shrink, adv in later:
         out.append(shrink.lower(st))
