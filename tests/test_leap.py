@@ -300,14 +300,20 @@ def test_padding_runs_are_not_simulated():
     assert np.all(np.asarray(part["rms_error_m"])[25:] == 0) and np.all(np.asarray(full["rms_error_m"])[25:] > 0)
 
 
-def test_lane_machinery_alone_reproduces_the_per_period_engine_bit_for_bit():
+@pytest.mark.parametrize("lanes, ts_s", [(16, None), (128, 0.1)])
+def test_lane_machinery_alone_reproduces_the_per_period_engine_bit_for_bit(lanes, ts_s):
     # leap_on=False: lanes, refill and phases, one period per iteration: the same floating-point
-    # operations as the per-period engine, so the same bits
+    # operations as the per-period engine, so the same bits.  With one ts and one horizon for all
+    # runs, the 128 lanes' first runs end in the same iteration: a refill serves 32 of them
+    # (leap.REFILL_SLOTS), the others wait, idle, for the next refills
     p, steps = random_runs(200, seed=4, horizon_s=200.0)
+    if ts_s is not None:
+        p = p._replace(ts_s=np.full(200, ts_s))
+        steps = 2000
     cfg = integrate.SimConfig(n_periods=steps, terms=integrate.DisturbanceTerms.of(p))
     dev = integrate.as_device_params(p)
     a, _ = integrate.simulate_batch(dev, cfg, 200)
-    b = leap.simulate_batch(dev, cfg, 200, lanes=16, refill_every=8, leap_on=False)
+    b = leap.simulate_batch(dev, cfg, 200, lanes=lanes, refill_every=8, leap_on=False)
     for k in mx.METRIC_NAMES:
         np.testing.assert_array_equal(np.asarray(b[k]), np.asarray(a[k]), err_msg=k)
 

@@ -85,7 +85,9 @@ def default_lanes() -> int:
 
 DEFAULT_REFILL_EVERY = 8
 REFILL_SLOTS = 32
-"""Lanes a refill serves at most (:meth:`_Chunk._refill`)."""
+"""Lanes a refill serves at most (:meth:`_Chunk._refill`), or a quarter of the lanes where that is
+more: a finished lane then waits at most 4 refills.  2026-12-23 (uncertainty, 128 lanes, in-process
+A/B, rows identical): 16 slots measured the same as 32."""
 SCHEDULE = ((10, 2), (8, 6))
 """One lane iteration (:meth:`_Chunk._iteration`): for each ``(top, periods)``, a greedy descent
 over levels i = top..0 (a leap of at most 2^(top+1) - 1 periods), then ``periods`` ordinary
@@ -394,10 +396,6 @@ class _State(NamedTuple):
     iterations: Any  # (1,) iterations taken (a diagnostic)
 
 
-def _select_last(mask, new, old):
-    return jax.tree.map(lambda a, b: jnp.where(mask, a, b), new, old)
-
-
 def _select(mask, new, old):
     def sel(a, b):
         m = mask.reshape(mask.shape + (1,) * (jnp.ndim(a) - 1))
@@ -425,7 +423,7 @@ class _Chunk:
         fit), and a run's result must not depend on the lane or phase that serves it."""
         # written with the run axis last (leaves of shape (n,)), not vmapped: every multiply-add of
         # the matrix exponentials and squarings is then elementwise over contiguous runs
-        # (2026-12-24, uncertainty's 4 352 runs on 2 devices: 13 ms vmapped, ms this way)
+        # (2026-12-23, uncertainty's first 2 176 runs on one core: 10.7 ms vmapped, 4.5 ms this way)
         plant = p if not self.plant_varies else p._replace(**{
             f: jnp.broadcast_to(getattr(p, f), (self.n,)) for f in ig._PLANT_FIELDS})
         if self.cfg.observer:  # the observer's matrices are written for one plant (the lane engine
@@ -500,7 +498,7 @@ class _Chunk:
         final state, unchanged by the periods it idles through, and is served at a later refill."""
         ls = st.lanes
         n_lanes = ls.run.shape[0]
-        slots = min(REFILL_SLOTS, n_lanes)
+        slots = min(max(REFILL_SLOTS, n_lanes // 4), n_lanes)
         done = (ls.run >= 0) & (ls.k >= 1) & ~ls.c.live_prev
         pending = st.next_run[0] < st.n_real[0]
         need = done | ((ls.run < 0) & pending)
@@ -608,12 +606,14 @@ def _state_specs(st: _State, chunk: _Chunk):
 @functools.lru_cache(maxsize=8)  # compiled programs: bounded, a long-lived worker sees many layouts
 def _programs(in_axes: RunParams, axis_size: int, cfg: ig.SimConfig, mesh, lanes: int, refill_every: int,
               leap_on: bool, final_state: bool, schedule: tuple):
-    """The compiled programs of one chunk layout, in the order they run: the first computes the
-    per-run tables (once, so that a run's matrices do not depend on which phase or lane serves
-    it), starts the lanes and advances them: ``(tables, state)``; each later phase is a pair
-    ``(shrink, advance)`` of the state.  One program for the first phase, not three: each
-    program's launch and its state of ~150 buffers cost milliseconds (2026-12-23: tables 13 ms,
-    start 3-5 ms on uncertainty's 4 352 runs)."""
+    """The compiled programs of one chunk layout, in the order they run: ``(first, later)``.
+    ``first`` computes the per-run tables (once, so that a run's matrices do not depend on which
+    phase or lane serves it), starts the lanes and advances them; it returns the metrics where the
+    layout has one phase (the CPU default), else ``(tables, state)`` for ``later``, a list of
+    ``(shrink, advance)`` pairs, one per further phase.  One program for the first phase, not
+    three: each program's launch and its state of ~150 buffers cost milliseconds (2026-12-23,
+    uncertainty's 4 352 runs on 2 devices, 0bdedd5: tables 13 ms, start 3-5 ms as programs of
+    their own; a layout's fixed cost, no run simulated, 16.5 ms then, 7.7 ms now)."""
     opts = ig._CPU_COMPILER_OPTIONS if jax.default_backend() == "cpu" else None
     n_dev = 1 if mesh is None else mesh.devices.size
     n_local = axis_size // n_dev

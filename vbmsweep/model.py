@@ -78,7 +78,9 @@ def small_matmul(a, b):
     multiply-add is elementwise over contiguous runs and vectorises; vmapped over runs it sees one
     matrix and does the same arithmetic.  A batched dot of 3x3 or 5x5 matrices runs one small
     product at a time on the CPU (the exact step matrices of 4 352 runs, one core: 40 ms as batched
-    dots, 14 ms vmapped this way, 2026-12-24: ms with the run axis last)."""
+    dots, 14 ms vmapped this way; 2026-12-23, one mode's matrices of 2 176 runs on one core: 3.5 ms
+    vmapped, 2.2 ms with the run axis last, 1.3 ms from the top rows only,
+    :func:`expm_minus_identity_top`)."""
     out = a[:, 0, None] * b[None, 0, :]
     for k in range(1, a.shape[1]):
         out = out + a[:, k, None] * b[None, k, :]
