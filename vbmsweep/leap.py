@@ -47,7 +47,7 @@ from . import integrate as ig
 from . import metrics as mx
 from .controllers import VSC, Observation, vsc_voltage
 from .disturbances import f_dist_n
-from .model import _eye_like, expm_minus_identity, net_force_n, small_matmul
+from .model import expm_minus_identity, eye_like, net_force_n, small_matmul
 from .params import N_STEPS_MAX, PlantState, RunParams, rho_g
 
 J_LEVELS = 14
@@ -160,7 +160,7 @@ def leap_tables(p: RunParams, levels: int = J_LEVELS) -> LeapTables:
     shape (n,); :meth:`_Chunk.tables`)."""
     d = expm_minus_identity(brake_matrix(p) * p.ts_s)
     d = d.at[2].set(0.0)  # n0 frozen exactly
-    eye = _eye_like(d)
+    eye = eye_like(d)
     q = jnp.zeros_like(d).at[0, 0].set(1.0)
 
     def square(dq, _):
@@ -443,6 +443,12 @@ class _Chunk:
             return tree
         return jax.tree.map(lambda x: x[..., idx], tree)
 
+    def _lanes_at(self, ls: _Lanes, idx) -> _Lanes:
+        """The lanes ``idx`` of a lane state."""
+        return _Lanes(ls.run[idx], ls.k[idx], jax.tree.map(lambda x: x[idx], ls.c),
+                      RunParams(*(x[idx] if a == 0 else x for x, a in zip(ls.p, self.lane_axes))),
+                      self._take(ls.setup, idx), self._take(ls.tab, idx))
+
     def init_lanes(self, p, setup_all, tab_all, c0_all, run_idx):
         idx = jnp.clip(run_idx, 0, self.n - 1)
         lp = RunParams(*(x[idx] if a == 0 else x for x, a in zip(p, self.axes)))
@@ -505,9 +511,7 @@ class _Chunk:
         pos = jnp.nonzero(need, size=slots, fill_value=n_lanes)[0].astype(jnp.int32)  # lane positions
         served = pos < n_lanes
         at = jnp.minimum(pos, n_lanes - 1)
-        sub = jax.tree.map(lambda x: x[at], ls.c)
-        sub_p = RunParams(*(x[at] if a == 0 else x for x, a in zip(ls.p, self.lane_axes)))
-        met = self.finalize_lanes(_Lanes(ls.run[at], ls.k[at], sub, sub_p, None, None))
+        met = self.finalize_lanes(self._lanes_at(ls, at))  # (its unused tables: dead code to XLA)
         rows = jnp.where(served & done[at], ls.run[at], self.n)
         out = jax.tree.map(lambda o, v: o.at[rows].set(v, mode="drop"), st.out, met)
         new_run = st.next_run[0] + jnp.cumsum(served.astype(jnp.int32)) - 1
@@ -548,13 +552,8 @@ class _Chunk:
 
     def shrink(self, st: _State, lanes: int) -> _State:
         """Move the busy lanes (at most ``lanes`` of them) to a state of ``lanes`` lanes."""
-        ls = st.lanes
-        order = jnp.argsort(ls.run < 0, stable=True)[:lanes]
-
-        small = _Lanes(ls.run[order], ls.k[order], jax.tree.map(lambda x: x[order], ls.c),
-                       RunParams(*(x[order] if a == 0 else x for x, a in zip(ls.p, self.lane_axes))),
-                       self._take(ls.setup, order), self._take(ls.tab, order))
-        return st._replace(lanes=small)
+        order = jnp.argsort(st.lanes.run < 0, stable=True)[:lanes]
+        return st._replace(lanes=self._lanes_at(st.lanes, order))
 
 
 LANE_MULTIPLE = 64

@@ -87,7 +87,7 @@ def small_matmul(a, b):
     return out
 
 
-def _eye_like(a):
+def eye_like(a):
     """The identity of ``a``'s (leading) matrix axes, broadcastable over its batch axes."""
     return jnp.eye(a.shape[0], dtype=a.dtype).reshape(a.shape[:2] + (1,) * (a.ndim - 2))
 
@@ -104,12 +104,13 @@ def _scaled(a):
     return a * jnp.exp2(-s.astype(a.dtype)), s
 
 
-def _taylor_tail(x):
-    """I + x/2! + x^2/3! + ... (degree EXPM_TAYLOR_DEGREE - 1), so exp(x) = I + x @ this."""
-    eye = _eye_like(x)
+def _taylor_tail(x, eye=None, times=small_matmul):
+    """I + x/2! + x^2/3! + ... (degree EXPM_TAYLOR_DEGREE - 1), so exp(x) = I + x @ this; with
+    ``eye`` and ``times`` (the identity's and the product's top rows), the tail's top rows."""
+    eye = eye_like(x) if eye is None else eye
     p = eye
     for k in range(EXPM_TAYLOR_DEGREE, 1, -1):
-        p = eye + small_matmul(x, p) / k
+        p = eye + times(x, p) / k
     return p
 
 
@@ -135,15 +136,14 @@ def expm(a):
     it against scipy).  The squarings are a while loop (each matrix stops at its own count), so
     expm is not reverse-mode differentiable; nothing in vbmsweep differentiates it."""
     x, s = _scaled(a)
-    return _square_s_times(_eye_like(a) + small_matmul(x, _taylor_tail(x)), s, lambda p: small_matmul(p, p))
+    return _square_s_times(eye_like(a) + small_matmul(x, _taylor_tail(x)), s, lambda p: small_matmul(p, p))
 
 
 def expm_minus_identity(a):
     """exp(a) - I, without forming exp(a) (which would round its entries near 1 and lose the small
     ones): the same scaling and Taylor polynomial less its constant term, squared as
-    D(2x) = D(x)^2 + 2 D(x)."""
-    x, s = _scaled(a)
-    return _square_s_times(small_matmul(x, _taylor_tail(x)), s, lambda d: small_matmul(d, d) + 2.0 * d)
+    D(2x) = D(x)^2 + 2 D(x) (:func:`expm_minus_identity_top` with no b columns)."""
+    return expm_minus_identity_top(a, a[:, :0])
 
 
 def _augmented(p: RunParams, released: bool, dt_s):
@@ -179,10 +179,10 @@ def exact_step_displacement(p: RunParams, released: bool, dt_s):
 
 def expm_minus_identity_top(a, b):
     """The top rows [exp(M) - I]_(1..n) = [Phi - I, Gamma] of M = [[a, b], [0, 0]] (a: n x n,
-    b: n x m; matrix axes first): :func:`expm_minus_identity` of M, whose zero rows stay zero in
-    every product, so only the top rows are computed (45 multiply-adds a product for the 5 x 5
-    augmented step matrix, not 125).  The terms dropped are products with those zeros, so the
-    sums keep their order and terms."""
+    b: n x m; matrix axes first): the scaling, Taylor tail and squarings of :func:`expm_minus_identity`
+    on M, whose zero rows stay zero in every product, so only the top rows are computed (45
+    multiply-adds a product for the 5 x 5 augmented step matrix, not 125).  The terms dropped are
+    products with those zeros, so the sums keep their order and terms."""
     n = a.shape[0]
     top = jnp.concatenate([a, b], axis=1)
     x, s = _scaled(top)  # M's column sums are top's: its other rows are zero
@@ -190,10 +190,7 @@ def expm_minus_identity_top(a, b):
     def times(d, p):  # the top rows of [[d_a, d_b], [0, 0]] @ [[p_a, p_b], [0, I]]
         return small_matmul(d[:, :n], p).at[:, n:].add(d[:, n:])
 
-    eye = jnp.zeros_like(x).at[:, :n].set(_eye_like(a))
-    p = eye
-    for k in range(EXPM_TAYLOR_DEGREE, 1, -1):  # _taylor_tail's top rows (its other rows: [0, I])
-        p = eye + times(x, p) / k
-    d = times(x, p)
+    eye = jnp.zeros_like(x).at[:, :n].set(eye_like(a))
+    d = times(x, _taylor_tail(x, eye, times))  # the tail's other rows: [0, I]
     # D(2x) = D^2 + 2 D, D's other rows zero
     return _square_s_times(d, s, lambda d: small_matmul(d[:, :n], d) + 2.0 * d)
