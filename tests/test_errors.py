@@ -50,6 +50,8 @@ CASES = [
     (["simulate", "--set", "motor_r_ohm=2"], 2, "0.9869] ohm"),
     (["run", "empty_out.toml"], 2, "an empty path"),
     (["run", "shadow.toml"], 2, "also set in [base]"),
+    (["simulate", "--set", "u_switch_v=1e-40", "--dtype", "float32"], 2, "'u_switch_v' = 1e-40 is outside"),
+    (["simulate", "--set", "a_m=1e-320"], 2, "float64 holds it only from 2.22507e-308 m up"),
 ]
 
 

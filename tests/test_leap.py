@@ -396,11 +396,12 @@ def test_the_brake_side_test_is_the_controllers_decision_and_band_side(dtype):
     rng = np.random.default_rng(11)
     n = 20_000
     # U_switch 5 V, and values that round to 0 in float32 or are denormal in float64 (the controller
-    # then commands U = 0 in region 2 too; make_params accepts any U_switch > 0)
+    # then commands U = 0 in region 2 too: the engines refuse such a U_switch
+    # (params.check_representable), and the kernel's test stays exact for it all the same)
     u = np.choose(rng.integers(0, 4, n), [np.full(n, 5.0), np.full(n, 1e-46), np.full(n, 1e-310), np.full(n, 1e-3)])
     p, _ = make_params(dict(a_m=rng.uniform(0.1, 1.5, n), b_n=rng.uniform(0.01, 0.2, n),
                             z_ref_m=rng.uniform(10.0, 95.0, n), u_switch_v=u))
-    dev = integrate.as_device_params(p, dtype, RunParams(*(True for _ in p)))
+    dev = RunParams(*(jnp.asarray(np.asarray(x, dtype)) for x in p))  # cast as as_device_params, unchecked
     f = np.asarray
     a, b, z_ref = f(dev.a_m), f(dev.b_n), f(dev.z_ref_m)
     e = np.choose(rng.integers(0, 4, n), [a, -a, rng.uniform(-2, 2, n), np.zeros(n)]).astype(dtype)
@@ -419,6 +420,23 @@ def test_the_brake_side_test_is_the_controllers_decision_and_band_side(dtype):
     got = np.asarray(jax.vmap(lambda x, q, s: leap._brake_on_side(x, 0.0, q, s))(state, dev, jnp.asarray(side)))
     assert want.any() and not want.all()
     np.testing.assert_array_equal(got, want)
+
+
+@pytest.mark.parametrize("dtype, name, value", [("float32", "u_switch_v", 1e-46), ("float32", "u_switch_v", 1e-40),
+                                                ("float64", "u_switch_v", 1e-310), ("float32", "b_n", 1e-39),
+                                                ("float32", "K1", 1e-40)])
+def test_a_positive_parameter_that_vanishes_in_the_dtype_is_refused_naming_it(dtype, name, value):
+    # make_params accepts any value in (0, hi]; cast to the run's dtype it rounds to 0 or to a
+    # subnormal, which the CPU treats as 0 (a U_switch that commands nothing, a division by 0)
+    from vbmsweep.params import ParameterError
+
+    p, _ = make_params({name: np.array([value, {"u_switch_v": 5.0, "b_n": 0.035, "K1": 4.44e-4}[name]]),
+                        "horizon_s": 1.0})
+    with pytest.raises(ParameterError, match=rf"'{name}' = {value:g} is outside .* in {dtype}: {dtype} holds"):
+        integrate.simulate(p, n_periods=10, dtype=dtype)
+    tiny = float(np.finfo(dtype).tiny)
+    p, _ = make_params({name: np.array([tiny, 2 * tiny]), "horizon_s": 1.0})
+    integrate.as_device_params(p, dtype)  # the smallest normal value passes
 
 
 def test_brake_tables_are_the_powers_and_sums_they_claim():

@@ -29,7 +29,7 @@ from . import observer as obsv
 from .controllers import VSC, Controller, Observation
 from .disturbances import DisturbanceTerms, f_dist_n
 from .model import (actuator_released, clip_to_stops, exact_step_displacement, net_force_n, rhs)
-from .params import PlantState, RunParams, initial_depth_m, rho_g
+from .params import PlantState, RunParams, check_representable, initial_depth_m, rho_g
 
 METHODS = ("rk4", "exact")
 DTYPES = ("float64", "float32")
@@ -407,6 +407,7 @@ def as_device_params(p: RunParams, dtype: str = "float64", varying: RunParams | 
     varying = varying_leaves(p) if varying is None else varying
     # cast by numpy (IEEE round to nearest, as XLA's convert) and sent in two transfers: one JAX
     # cast and one device_put per leaf cost ~10 ms per chunk, a few % of a quickstart chunk
+    check_representable(p, dtype, varying)
     real = np.dtype(dtype)
     batch = [np.asarray(x, real) for x, v in zip(p, varying) if v]
     shared = [np.asarray(x, real)[0] for x, v in zip(p, varying) if not v]

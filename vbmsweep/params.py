@@ -293,6 +293,31 @@ def check_consistency(values: dict[str, Any]) -> None:
             f"got {float(np.max(periods)):.3g}: raise ts_s or shorten horizon_s")
 
 
+def check_representable(p: RunParams, dtype: str, varying: RunParams | None = None) -> None:
+    """Every parameter with an open lower bound of 0 (U_switch, the bands a and b, ts, the horizon,
+    the plant's gains and areas: divisors, or a command that must not vanish) stays above 0 in the
+    run's ``dtype``.  A value below the dtype's smallest normal number (1.2e-38 in float32, 2.2e-308
+    in float64) rounds to 0 or to a subnormal, and XLA's CPU backend treats subnormal operands as
+    0.  Raises ParameterError naming the parameter, its value, its range and the dtype's limit.
+    ``varying``: which leaves vary per run (the others are checked at their first value)."""
+    real = np.dtype(dtype)
+    tiny = float(np.finfo(real).tiny)
+    for i, name in enumerate(RunParams._fields):
+        spec = PARAMETERS.get(name)
+        if spec is None or not spec.lo_open or spec.lo != 0.0:
+            continue
+        x = np.asarray(p[i], dtype=float)
+        if varying is not None and not varying[i]:
+            x = x.reshape(-1)[:1]
+        bad = np.abs(x.astype(real)) < tiny
+        if np.any(bad):
+            value = float(x[bad].flat[0])
+            raise ParameterError(
+                f"parameter '{name}' = {value:g} is outside its allowed range {spec.range_text()} in {dtype}: "
+                f"{dtype} holds it only from {tiny:g} {spec.unit} up (below, it rounds to 0 or to a subnormal "
+                f"number, which the CPU treats as 0)")
+
+
 def defaults() -> dict[str, float]:
     """Default value of every parameter (Table 2 for the plant)."""
     return {s.name: s.default for s in _SPECS}
