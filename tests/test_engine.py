@@ -7,7 +7,7 @@ import scipy.linalg
 from reference import TABLE2, reference_run
 from vbmsweep import integrate
 from vbmsweep.controllers import Controller
-from vbmsweep.params import make_params, n_periods
+from vbmsweep.params import ParameterError, make_params, n_periods
 
 
 def run_traj(method="exact", substeps=1, controller=None, **values):
@@ -330,3 +330,18 @@ def test_no_program_calls_lapack():
         chunk = leap._Chunk(cfg, axes, 8, 4, True, False, leap.SCHEDULE)
         hlo = jax.jit(chunk.tables).lower(p).as_text()
         assert "lapack" not in hlo.lower() and "custom_call" not in hlo, cfg
+
+
+@pytest.mark.parametrize("dtype, name, value", [("float32", "u_switch_v", 1e-46), ("float32", "u_switch_v", 1e-40),
+                                                ("float64", "u_switch_v", 1e-310), ("float32", "b_n", 1e-39),
+                                                ("float32", "K1", 1e-40)])
+def test_a_positive_parameter_that_vanishes_in_the_dtype_is_refused_naming_it(dtype, name, value):
+    # make_params accepts any value in (0, hi]; cast to the run's dtype it rounds to 0 or to a
+    # subnormal, which the CPU treats as 0 (a U_switch that commands nothing, a division by 0)
+    p, _ = make_params({name: np.array([value, {"u_switch_v": 5.0, "b_n": 0.035, "K1": 4.44e-4}[name]]),
+                        "horizon_s": 1.0})
+    with pytest.raises(ParameterError, match=rf"'{name}' = {value:g} is outside .* in {dtype}: {dtype} holds"):
+        integrate.simulate(p, n_periods=10, dtype=dtype)
+    tiny = float(np.finfo(dtype).tiny)
+    p, _ = make_params({name: np.array([tiny, 2 * tiny]), "horizon_s": 1.0})
+    integrate.as_device_params(p, dtype)  # the smallest normal value passes

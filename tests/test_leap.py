@@ -422,23 +422,6 @@ def test_the_brake_side_test_is_the_controllers_decision_and_band_side(dtype):
     np.testing.assert_array_equal(got, want)
 
 
-@pytest.mark.parametrize("dtype, name, value", [("float32", "u_switch_v", 1e-46), ("float32", "u_switch_v", 1e-40),
-                                                ("float64", "u_switch_v", 1e-310), ("float32", "b_n", 1e-39),
-                                                ("float32", "K1", 1e-40)])
-def test_a_positive_parameter_that_vanishes_in_the_dtype_is_refused_naming_it(dtype, name, value):
-    # make_params accepts any value in (0, hi]; cast to the run's dtype it rounds to 0 or to a
-    # subnormal, which the CPU treats as 0 (a U_switch that commands nothing, a division by 0)
-    from vbmsweep.params import ParameterError
-
-    p, _ = make_params({name: np.array([value, {"u_switch_v": 5.0, "b_n": 0.035, "K1": 4.44e-4}[name]]),
-                        "horizon_s": 1.0})
-    with pytest.raises(ParameterError, match=rf"'{name}' = {value:g} is outside .* in {dtype}: {dtype} holds"):
-        integrate.simulate(p, n_periods=10, dtype=dtype)
-    tiny = float(np.finfo(dtype).tiny)
-    p, _ = make_params({name: np.array([tiny, 2 * tiny]), "horizon_s": 1.0})
-    integrate.as_device_params(p, dtype)  # the smallest normal value passes
-
-
 def test_brake_tables_are_the_powers_and_sums_they_claim():
     # against numpy: D_i = Phi^(2^i) - I by repeated multiplication (and, for its small entries,
     # against scipy's expm of the scaled matrix less I), Q_i by the explicit sum

@@ -405,9 +405,9 @@ def as_device_params(p: RunParams, dtype: str = "float64", varying: RunParams | 
         raise ValueError(f"dtype must be one of {DTYPES}, got {dtype!r}")
     _enable_x64()
     varying = varying_leaves(p) if varying is None else varying
+    check_representable(p, dtype, varying)
     # cast by numpy (IEEE round to nearest, as XLA's convert) and sent in two transfers: one JAX
     # cast and one device_put per leaf cost ~10 ms per chunk, a few % of a quickstart chunk
-    check_representable(p, dtype, varying)
     real = np.dtype(dtype)
     batch = [np.asarray(x, real) for x, v in zip(p, varying) if v]
     shared = [np.asarray(x, real)[0] for x, v in zip(p, varying) if not v]
