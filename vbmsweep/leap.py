@@ -24,8 +24,8 @@ max |E|, the cycle-window max, the excursion peak and the deepest Z from the end
 monotone); on-time, volt-seconds, energy, hydraulic work, switches, alpha events and band exits
 are unchanged (none happen with the brake on inside the band side).  The start of the cycle window,
 the horizon and a load-step time are barriers a leap does not cross.  Every iteration a lane
-leaps as far as a greedy descent over i = 10..0 allows, takes 2 ordinary periods, leaps again
-(i = 8..0) and takes 6 more (``SCHEDULE``; the periods are :func:`vbmsweep.integrate._period`, the
+leaps as far as a greedy descent over i = 10..0 allows, takes 4 ordinary periods, leaps again
+(i = 8..0) and takes 4 more (``SCHEDULE``; the periods are :func:`vbmsweep.integrate._period`, the
 same code as the per-period engine), so both engines share every metric's definition.
 
 Lanes: a chunk of N runs is served by K lanes (:func:`simulate_lanes`).  Every ``refill_every``
@@ -88,7 +88,7 @@ REFILL_SLOTS = 32
 """Lanes a refill serves at most (:meth:`_Chunk._refill`), or a quarter of the lanes where that is
 more: a finished lane then waits at most 4 refills.  2026-12-23 (uncertainty, 128 lanes, in-process
 A/B, rows identical): 16 slots measured the same as 32."""
-SCHEDULE = ((10, 2), (8, 6))
+SCHEDULE = ((10, 4), (8, 4))
 """One lane iteration (:meth:`_Chunk._iteration`): for each ``(top, periods)``, a greedy descent
 over levels i = top..0 (a leap of at most 2^(top+1) - 1 periods), then ``periods`` ordinary
 periods.  A leap stops before a barrier (a switch-on, a crossing of |E| = a, a turn of V), and
@@ -97,12 +97,19 @@ it too), so a second, shorter descent in the same iteration saves most of an ite
 barrier; a lane whose motor runs cannot leap and advances by the periods.  A one-hour grid run
 has about 158 barriers, and from the start samples of 200 traced runs a leap could go a median of
 156 periods (90th percentile 373; benchmarks/leap_schedule_model.py), so levels above 10 rarely
-take (a longer stretch takes more iterations).  Measured on a 2-core AMD EPYC, both devices, compile
-excluded, interleaved, median of 3 (s; ``python benchmarks/leap_schedule.py`` -> LEAP_SCHEDULE.md):
-1e6-grid 65 536-run sample ((14, 8),) 3.25, ((14, 2), (9, 6)) 3.20, ((10, 6),) 2.99, this 2.68;
-uncertainty (per-run plants) 0.39, 0.37, 0.36, 0.33; paper-fig9 3.28, 2.67, 2.52, 3.10 (best of 3:
-2.94, 2.52, 2.38, 2.68).  Three descents per iteration measured no faster (benchmarks/RESULTS.md,
-"The leap schedule")."""
+take (a longer stretch takes more iterations).
+
+Four periods before the second descent, not two: most barriers a first descent stops at are
+switch-ons, and the motor's short run plus the two brake periods after it then end before the
+second descent more often (on uncertainty's runs, ((10, 2), (8, 6)) started its second descent
+within two periods of the motor in 57 % of its attempts).  Iterations per run, 256 runs of each
+experiment, one lane each: uncertainty 105.0 -> 99.7, a 1e6-grid sample 97.4 -> 92.7, paper-fig9
+93.4 -> 89.1, quickstart 100.9 -> 96.1, at the same cost per iteration (the same 20 levels and 8
+periods).  In-process, interleaved (2-core AMD EPYC, 2026-12-23): uncertainty 1.049x faster than
+((10, 2), (8, 6)) (41 pairs), a 32 768-run grid sample 1.074x (15 pairs); ((10, 6), (8, 6)), 12
+periods, measured the same as this (1.005x).  ``python benchmarks/leap_schedule.py`` ->
+LEAP_SCHEDULE.md compares schedules with their iterations per run; earlier measurements in
+benchmarks/RESULTS.md, "The leap schedule"."""
 
 
 def checked_schedule(schedule) -> tuple[tuple[int, int], ...]:
