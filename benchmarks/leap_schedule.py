@@ -52,7 +52,6 @@ def parse_schedule(text: str) -> tuple[tuple[int, int], ...]:
 def iterations_per_run(params, steps: int, schedule, n: int = ITERATION_RUNS, seed: int = 0) -> np.ndarray:
     """Lane iterations each of ``n`` runs (a seeded sample of ``params``) takes under ``schedule``,
     every run on a lane of its own (:meth:`vbmsweep.leap._Chunk._iteration`, float64, one device)."""
-    import functools
 
     import jax
     import jax.numpy as jnp
