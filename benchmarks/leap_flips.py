@@ -102,12 +102,6 @@ def first_flip(p, i: int, n_i: int, n_periods: int):
     return hi - 1, (float(st["final_z_m"][0]), float(st["final_v_mps"][0]), float(st["final_f_vbm_n"][0]))
 
 
-def table1_u(e, fn, a, b):
-    """Table 1's voltage sign at a sample (controllers.vsc_voltage's comparisons): -1 sink (2a),
-    +1 rise (2b), 0 brake."""
-    return -1 if (e > a and fn >= -b) else (1 if (e < -a and fn <= b) else 0)
-
-
 def explain(p, i: int, k: int, leap_state, traj):
     """Margins and differences at the flipped decision k (Table 1).
 
@@ -119,17 +113,25 @@ def explain(p, i: int, k: int, leap_state, traj):
     E < -a), its margin |F_net -+ b|.  The margin is at most the difference wherever the two states
     straddle the threshold (the triangle inequality), so the criterion passes every real straddle;
     what it measures is the size of the difference (``difference``: in m for E, in N for F_net)."""
-    a, b, zref, psi, rho, g = (float(np.asarray(x)[i]) for x in (p.a_m, p.b_n, p.z_ref_m, p.psi, p.rho, p.g))
+    from vbmsweep.controllers import Observation, vsc_voltage
+    from vbmsweep.leap import _sigma
+    from vbmsweep.params import RunParams
+
+    one = RunParams(*(np.asarray(x)[i] for x in p))
+    a, b, zref, psi, rho, g = (float(x) for x in (one.a_m, one.b_n, one.z_ref_m, one.psi, one.rho, one.g))
     psi_rg = psi * (rho * g)  # as model.net_force_n groups it
     fd = float(traj.f_dist_n[k])
     e_pp, fn_pp = zref - traj.z_m[k], traj.f_net_n[k]
     z_l, _, f_l = leap_state
     e_l, fn_l = zref - z_l, f_l + fd - psi_rg * z_l
 
-    def side(e):  # Table 1's E test: E > a, |E| <= a, E < -a
-        return np.sign(e) if abs(e) > a else 0.0
+    def side(e):  # Table 1's E test: E > a, |E| <= a, E < -a (the leap's band side)
+        return float(_sigma(e, a))
 
-    same_decision = table1_u(e_pp, fn_pp, a, b) == table1_u(e_l, fn_l, a, b)
+    def decision(e, fn):  # the controller's own Table 1 (the state's other fields do not enter it)
+        return float(vsc_voltage(Observation(0.0, zref - e, 0.0, 0.0, fn, e), one))
+
+    same_decision = decision(e_pp, fn_pp) == decision(e_l, fn_l)
     e_flip = side(e_pp) != side(e_l)
     if e_flip:
         test, margin, diff = "E", min(abs(e_pp - a), abs(e_pp + a)), abs(e_pp - e_l)

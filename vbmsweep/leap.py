@@ -103,9 +103,9 @@ Four periods before the second descent, not two: most barriers a first descent s
 switch-ons, and the motor's short run plus the two brake periods after it then end before the
 second descent more often (on uncertainty's runs, ((10, 2), (8, 6)) started its second descent
 within two periods of the motor in 57 % of its attempts).  Iterations per run, 256 runs of each
-experiment, one lane each: uncertainty 105.0 -> 99.7, a 1e6-grid sample 97.4 -> 92.7, paper-fig9
-93.4 -> 89.1, quickstart 100.9 -> 96.1, at the same cost per iteration (the same 20 levels and 8
-periods).  In-process, interleaved (2-core AMD EPYC, 2026-12-23): uncertainty 1.049x faster than
+experiment, one lane each (``benchmarks/leap_schedule.py``; the quickstart from a trace of another
+sample): uncertainty 105.1 -> 100.2, a 1e6-grid sample 101.8 -> 97.2, paper-fig9 92.5 -> 88.8,
+quickstart 100.9 -> 96.1, at the same cost per iteration (the same 20 levels and 8 periods).  In-process, interleaved (2-core AMD EPYC, 2026-12-23): uncertainty 1.049x faster than
 ((10, 2), (8, 6)) (41 pairs), a 32 768-run grid sample 1.074x (15 pairs); ((10, 6), (8, 6)), 12
 periods, measured the same as this (1.005x).  ``python benchmarks/leap_schedule.py`` ->
 LEAP_SCHEDULE.md compares schedules with their iterations per run; earlier measurements in
