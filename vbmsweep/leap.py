@@ -283,16 +283,20 @@ class _Span(NamedTuple):
     sum_e2: Any
 
 
-def leap(c: ig._Carry, k, p: RunParams, tab: LeapTables, cfg: ig.SimConfig, top: int = J_LEVELS):
+def leap(c: ig._Carry, k, p: RunParams, tab: LeapTables, cfg: ig.SimConfig, top=J_LEVELS,
+         highest: int | None = None):
     """Advance one run (carry before iteration ``k``) by as many whole brake periods as provably
     keep U = 0 and cross no barrier: ``(carry, k')``; the carry is unchanged where none does.
-    The descent tries levels i = ``top``..0, so a leap is at most 2^(top+1) - 1 periods.
+    The descent tries levels i = ``top``..0, so a leap is at most 2^(top+1) - 1 periods.  ``top``
+    may be traced (a loop over the schedule's stages); ``highest`` is then the largest value it
+    takes (default ``top``), which the tables must hold.
 
     The carry before iteration k holds x_{k-1} (``x_prev``), x_k (``x``), U_{k-1}, U_{k-2}; a leap of
     L replaces iterations k..k+L-1: periods k-1..k+L-2 accounted (E at x_k..x_{k+L-1}), sample
     events at x_{k-1}..x_{k+L-2}, decisions at x_k..x_{k+L-1}."""
-    if tab.ok.shape[0] <= top:  # a dynamic index past the last level would clamp to it silently
-        raise ValueError(f"leap: top level {top} needs tables of at least {top + 1} levels, "
+    highest = top if highest is None else highest
+    if tab.ok.shape[0] <= highest:  # a dynamic index past the last level would clamp to it silently
+        raise ValueError(f"leap: top level {highest} needs tables of at least {highest + 1} levels, "
                          f"got {tab.ok.shape[0]}")
     dtype = p.K2.dtype
     _, horizon = ig._n_run(p)
@@ -496,11 +500,20 @@ class _Chunk:
             c, cev, k = step(c, k, ls.p, ls.setup)
             return c._replace(m=mx.record_batch_events(c.m, cev)), k
 
-        c, k = ls.c, ls.k
-        for top, periods in self.schedule:
+        # the stages as a loop, their tops and periods read from arrays: the descent and the period
+        # are compiled once, not once per stage (2026-12-24, a 4 096-run grid layout on one
+        # device: compile 4.85-6.09 -> 3.98-5.35 s; rows bit-identical, the run time unchanged)
+        tops = jnp.asarray([t for t, _ in self.schedule], jnp.int32)
+        periods = jnp.asarray([n for _, n in self.schedule], jnp.int32)
+        highest = max(t for t, _ in self.schedule)
+
+        def stage(s, ck):
+            c, k = ck
             if self.leap_on:  # batch level: every operation of the leap is elementwise over lanes
-                c, k = leap(c, k, ls.p, ls.tab, cfg, top=top)
-            c, k = lax.fori_loop(0, periods, period, (c, k))
+                c, k = leap(c, k, ls.p, ls.tab, cfg, top=tops[s], highest=highest)
+            return lax.fori_loop(0, periods[s], period, (c, k))
+
+        c, k = lax.fori_loop(0, len(self.schedule), stage, (ls.c, ls.k))
         return ls._replace(c=c, k=k)
 
     def _refill(self, st: _State, p, setup_all, tab_all, c0_all) -> _State:
