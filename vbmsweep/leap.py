@@ -109,7 +109,9 @@ quickstart 100.9 -> 96.1, at the same cost per iteration (the same 20 levels and
 ((10, 2), (8, 6)) (41 pairs), a 32 768-run grid sample 1.074x (15 pairs); ((10, 6), (8, 6)), 12
 periods, measured the same as this (1.005x).  ``python benchmarks/leap_schedule.py`` ->
 LEAP_SCHEDULE.md compares schedules with their iterations per run; earlier measurements in
-benchmarks/RESULTS.md, "The leap schedule"."""
+benchmarks/RESULTS.md, "The leap schedule".  Three descents of 3 periods, ((8, 3), (8, 3), (8, 3)),
+take 22-23 % fewer iterations and measured 4-6 % faster on uncertainty, but 8-11 % slower at
+ts = 0.01 s (2026-12-24; RESULTS.md, "The stages as one loop")."""
 
 
 def checked_schedule(schedule) -> tuple[tuple[int, int], ...]:
