@@ -28,10 +28,11 @@ HERE = Path(__file__).resolve().parent
 REPO = HERE.parent
 sys.path.insert(0, str(HERE))
 
-DEFAULT_SCHEDULES = ("10:2,8:6", "10:4,8:4", "10:6,8:6", "10:4,8:4,6:4", "14:8")
+DEFAULT_SCHEDULES = ("10:2,8:6", "10:4,8:4", "10:6,8:6", "10:4,8:4,6:4", "8:3,8:3,8:3", "14:8")
 """The default of 2026-12-22..23, today's default (the same levels and periods, the periods split
-4 + 4), the same with 6 + 6 periods, three descents, and the single 15-level descent of
-2026-12-16..22."""
+4 + 4), the same with 6 + 6 periods, three descents, three descents of 3 periods (measured
+2026-12-24: faster at ts = 0.1 s, slower at ts = 0.01 s; benchmarks/RESULTS.md), and the single
+15-level descent of 2026-12-16..22."""
 
 ITERATION_RUNS = 256
 """Runs per experiment (a seeded sample) whose lane iterations are counted, one lane each."""
