@@ -105,7 +105,8 @@ second descent more often (on uncertainty's runs, ((10, 2), (8, 6)) started its 
 within two periods of the motor in 57 % of its attempts).  Iterations per run, 256 runs of each
 experiment, one lane each (``benchmarks/leap_schedule.py``; the quickstart from a trace of another
 sample): uncertainty 105.1 -> 100.2, a 1e6-grid sample 101.8 -> 97.2, paper-fig9 92.5 -> 88.8,
-quickstart 100.9 -> 96.1, at the same cost per iteration (the same 20 levels and 8 periods).  In-process, interleaved (2-core AMD EPYC, 2026-12-23): uncertainty 1.049x faster than
+quickstart 100.9 -> 96.1, at the same cost per iteration (the same 20 levels and 8 periods).
+In-process, interleaved (2-core AMD EPYC, 2026-12-23): uncertainty 1.049x faster than
 ((10, 2), (8, 6)) (41 pairs), a 32 768-run grid sample 1.074x (15 pairs); ((10, 6), (8, 6)), 12
 periods, measured the same as this (1.005x).  ``python benchmarks/leap_schedule.py`` ->
 LEAP_SCHEDULE.md compares schedules with their iterations per run; earlier measurements in
@@ -424,6 +425,7 @@ class _Chunk:
                  final_state: bool, schedule: tuple):
         self.cfg, self.axes, self.n, self.refill_every, self.leap_on = cfg, axes, n, refill_every, leap_on
         self.final_state, self.schedule = final_state, schedule
+        self.highest = max(t for t, _ in schedule)  # the top level the tables must hold
         self.plant_varies = any(getattr(axes, f) == 0 for f in ig._PLANT_FIELDS)
         # per-run step matrices and leap tables keep the run axis last: one entry of every lane is
         # then a contiguous vector (run axis first: a strided gather in every period and level)
@@ -446,7 +448,7 @@ class _Chunk:
         else:
             setup = ig._step_matrices(plant, self.cfg)
         # only the levels the schedule's descents reach: each lane holds a copy of its run's tables
-        tab = leap_tables(plant, levels=max(t for t, _ in self.schedule))
+        tab = leap_tables(plant, levels=self.highest)
         c0 = jax.vmap(ig._init, in_axes=(self.axes, None), axis_size=self.n)(p, self.cfg)
         return setup, tab, c0
 
@@ -507,12 +509,11 @@ class _Chunk:
         # device: compile 4.85-6.09 -> 3.98-5.35 s; rows bit-identical, the run time unchanged)
         tops = jnp.asarray([t for t, _ in self.schedule], jnp.int32)
         periods = jnp.asarray([n for _, n in self.schedule], jnp.int32)
-        highest = max(t for t, _ in self.schedule)
 
         def stage(s, ck):
             c, k = ck
             if self.leap_on:  # batch level: every operation of the leap is elementwise over lanes
-                c, k = leap(c, k, ls.p, ls.tab, cfg, top=tops[s], highest=highest)
+                c, k = leap(c, k, ls.p, ls.tab, cfg, top=tops[s], highest=self.highest)
             return lax.fori_loop(0, periods[s], period, (c, k))
 
         c, k = lax.fori_loop(0, len(self.schedule), stage, (ls.c, ls.k))
