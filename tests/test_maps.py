@@ -8,7 +8,7 @@ import pandas as pd
 import pytest
 
 import vbmsweep
-from vbmsweep.classify import Thresholds, classify, contracting, contracting_band
+from vbmsweep.classify import Thresholds, classify, contracting, contracting_band, list_matrix
 from vbmsweep.cli import main
 from vbmsweep.compare import confusion, evaluate
 from vbmsweep.config import parse
@@ -54,6 +54,25 @@ def test_contracting_band_is_relative_to_a():
     al = np.array([[1.2, 1.3, NAN]])
     assert not contracting_band(al, np.array([0.5]), band_factor=2.0)[0]   # 1.2 > 1.0: checked
     assert contracting_band(al, np.array([0.7]), band_factor=2.0)[0]       # 1.2 < 1.4: inside the band
+
+
+def test_list_matrix_pads_each_row_with_nan_in_order():
+    nan = np.nan
+    as_loaded = pd.Series([np.array([1.0, 2.0]), np.array([], float), np.array([3.0])])  # pyarrow's to_pandas
+    want = np.array([[1.0, 2.0], [nan, nan], [3.0, nan]])
+    for column in (as_loaded, [[1, 2], [], [3]], [(1.0, 2.0), np.array([]), [3.0]]):
+        np.testing.assert_array_equal(list_matrix(column), want)
+    # rows that are not 1-D sequences are flattened row by row (the slow path), in the same layout
+    np.testing.assert_array_equal(list_matrix([np.array([[1.0, 2.0], [3.0, 4.0]]), 5.0]),
+                                  [[1.0, 2.0, 3.0, 4.0], [5.0, nan, nan, nan]])
+    assert list_matrix([]).shape == (0, 0) and list_matrix([[], []]).shape == (2, 0)
+    # a 10^5-row column of random lengths, against a row-by-row fill
+    rng = np.random.default_rng(3)
+    rows = [rng.normal(size=rng.integers(0, 12)) for _ in range(100_000)]
+    slow = np.full((len(rows), max(map(len, rows))), nan)
+    for i, r in enumerate(rows):
+        slow[i, :len(r)] = r
+    np.testing.assert_array_equal(list_matrix(pd.Series(rows)), slow)
 
 
 def test_confusion_counts_and_rates():

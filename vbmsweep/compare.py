@@ -10,7 +10,7 @@ import numpy as np
 import pandas as pd
 
 from . import bounds, theorem
-from .classify import Thresholds, classify
+from .classify import Thresholds, classify, list_matrix
 
 COUNTEREXAMPLES_FILE = "counterexamples.parquet"
 
@@ -30,8 +30,9 @@ def confusion(analytic: np.ndarray, empirical: np.ndarray) -> dict[str, float]:
 def evaluate(df: pd.DataFrame, tol: theorem.Tolerances = theorem.Tolerances()) -> pd.DataFrame:
     """VSC rows with the empirical classes, the run-level admissibility (at |E(alpha)|, Z_max =
     z_deepest_m) and the theorem's verdicts (coverage, broken conclusions, counter-examples)."""
-    df = df[theorem.vsc_rows(df)]
-    out = classify(df, Thresholds(max_amplitude_m=tol.max_amplitude_m, contract_tol_m=tol.tol_3a_m))
+    vsc = theorem.vsc_rows(df)
+    out = classify(df if vsc.all() else df[vsc],  # a boolean take copies every column, lists too
+                   Thresholds(max_amplitude_m=tol.max_amplitude_m, contract_tol_m=tol.tol_3a_m))
     return out.join(theorem.verdicts(out, tol))
 
 
@@ -40,7 +41,8 @@ def lowest_bounded(ev: pd.DataFrame) -> pd.DataFrame:
     every run stays bounded (NaN where the highest one does not), against the lowest simulated U_switch the bounds admit (each run at its
     own |E(alpha)| and deepest point; paper variant) and the pressure load (kz/ku) Z_ref."""
     keys = [k for k in ("e0_m", "z_ref_m", "b_n", "a_m") if k in ev]
-    g = ev[ev["has_alpha"]]
+    need = [*keys, "u_switch_v", "bounded", "admissible_paper", *(k for k in ("kz_ku", "z_ref_m") if k in ev)]
+    g = ev.loc[ev["has_alpha"].to_numpy(bool), list(dict.fromkeys(need))]  # not the list columns
     g = g.iloc[np.lexsort([g["u_switch_v"].to_numpy(float)] + [g[k].to_numpy() for k in reversed(keys)])]
     gid = g.groupby(keys, sort=True).ngroup().to_numpy() if keys else np.zeros(len(g), int)
     g, gid = g[gid >= 0], gid[gid >= 0]  # a run with a NaN key belongs to no group
@@ -67,13 +69,10 @@ def lowest_bounded(ev: pd.DataFrame) -> pd.DataFrame:
 def same_side_pairs(peaks) -> tuple[np.ndarray, np.ndarray]:
     """(|P_j|, |P_j+1|) for successive turning points on the same side, from ``peak_errors_m``
     (one sequence per run, NaN-padded; the pairs in no particular order)."""
-    rows = [np.asarray(r, float).reshape(-1) for r in peaks]
-    width = max((len(r) for r in rows), default=0)
+    a = list_matrix(peaks)
+    width = a.shape[1]
     if width < 2:
         return np.zeros(0), np.zeros(0)
-    a = np.full((len(rows), width), np.nan)
-    for i, r in enumerate(rows):
-        a[i, :len(r)] = r
     xs, ys = [], []
     for side in (a, -a):
         on = np.isfinite(side) & (side > 0)
@@ -173,11 +172,12 @@ def verdict_map_figure(ev: pd.DataFrame, cex: pd.DataFrame, path: Path, variant:
 
 
 def analyse(dataset: str | Path, tol: theorem.Tolerances = theorem.Tolerances(), confirm: bool = True,
-            max_confirm: int | None = None, max_confirm_fine: int | None = None):
-    """``(ev, report, counterexamples)`` for a dataset (see :func:`vbmsweep.theorem.summary`)."""
+            max_confirm: int | None = None, max_confirm_fine: int | None = None, df: pd.DataFrame | None = None):
+    """``(ev, report, counterexamples)`` for a dataset (see :func:`vbmsweep.theorem.summary`);
+    ``df``: its rows if already loaded (every column)."""
     from .store import load
 
-    df = load(dataset)
+    df = load(dataset) if df is None else df
     ev = evaluate(df, tol)
     rep, cex = theorem.summary(ev, tol, confirm_runs=confirm, max_confirm=max_confirm,
                                max_confirm_fine=max_confirm_fine)
@@ -192,16 +192,18 @@ def _fmt_rate(k: int, n: int, cp_hi: float) -> str:
 
 
 def report(dataset: str | Path, out_dir: str | Path | None = None, tol: theorem.Tolerances = theorem.Tolerances(),
-           confirm: bool = True, max_confirm: int | None = None, max_confirm_fine: int | None = None):
+           confirm: bool = True, max_confirm: int | None = None, max_confirm_fine: int | None = None,
+           df: pd.DataFrame | None = None):
     """Write ``compare.md`` and its figures (default ``DATASET/compare``) and
-    ``DATASET/counterexamples.parquet``; returns ``(path, report, counterexamples)``."""
+    ``DATASET/counterexamples.parquet``; returns ``(path, report, counterexamples)``.  ``df``: the
+    dataset's rows if already loaded (every column)."""
     from . import store
     from .maps import map_figure
 
     dataset = Path(dataset)
     out_dir = Path(out_dir) if out_dir is not None else dataset / "compare"
     out_dir.mkdir(parents=True, exist_ok=True)
-    ev, rep, cex = analyse(dataset, tol, confirm, max_confirm, max_confirm_fine)
+    ev, rep, cex = analyse(dataset, tol, confirm, max_confirm, max_confirm_fine, df=df)
     name = (store.read_manifest(dataset) or {}).get("experiment", dataset.name)
     ts = ", ".join(f"{t:g}" for t in rep["ts_s"])
     lines = [f"# The paper's theorem against simulation: `{name}`", "",
@@ -214,6 +216,8 @@ def report(dataset: str | Path, out_dir: str | Path | None = None, tol: theorem.
              f"grow (tolerance {tol.tol_3b_n:g} N), **bounded** (not diverged, cycle amplitude ≤ "
              f"{tol.max_amplitude_m:g} m). A counter-example is *confirmed* when it is still covered and still broken "
              "when re-simulated with exact stepping at ts/10 and at ts/100; otherwise it is *sampled-only*.", ""]
+    inscope = ev.loc[theorem.in_scope(ev) & ev["has_alpha"].to_numpy(bool),
+                     ["broken_3a", "broken_3b", "broken_bounded"] + [f"covered_{v}" for v in bounds.VARIANTS]]
     for v in bounds.VARIANTS:
         r = rep[v]
         lines += [f"## Variant `{v}`", "", f"Covered runs: **{r['covered']}**.", "",
@@ -234,7 +238,6 @@ def report(dataset: str | Path, out_dir: str | Path | None = None, tol: theorem.
                     lines.append(f"- {c}: a random sample of {r[stage][0]} of the {r[stage][1]} candidates was re-simulated "
                                  f"at {stage.rsplit('_', 1)[1].replace('ts', 'ts/')}; estimated confirmed count "
                                  f"{r[f'confirmed_{c}_estimate']:.0f} (95 % CI {lo:.0f}–{hi:.0f})")
-        inscope = ev[theorem.in_scope(ev) & ev["has_alpha"]]
         lines += ["", "Runs in scope with a point α: covered against conclusion held (at ts):", "",
                   "| | 3(a) holds | 3(a) broken | 3(b) holds | 3(b) broken | bounded | unbounded |",
                   "|---|---:|---:|---:|---:|---:|---:|"]

@@ -130,7 +130,7 @@ def _scope_patch():
                  label="outside the theorem's scope (time-varying disturbance, observer or sensor)")
 
 
-def overview_figure(dataset: str | Path, path: str | Path):
+def overview_figure(dataset: str | Path, path: str | Path, df=None):
     """The automatic figure of ``vbmsweep run``: cycle amplitude over (U_switch, E0) for the VSC
     runs, at most :data:`MAX_FACETS` panels over (b, Z_ref) wrapped in rows of
     :data:`FACET_COLUMNS`, each cell the worst run over the other inputs (largest amplitude;
@@ -139,6 +139,7 @@ def overview_figure(dataset: str | Path, path: str | Path):
     line bounds the cells where the paper's condition admits U_switch, computed per run as
     ``compare`` does (eqs. 95, 107, 113 at E_alpha = |E(alpha)|, Z_max = z_deepest_m; the 0.5
     contour of the admitted fraction).  Works on every design kind: continuous inputs are binned.
+    ``df``: the dataset's rows if already loaded (any superset of the columns it reads).
     Returns the path, or None when the dataset does not vary both u_switch_v and e0_m."""
     from matplotlib.colors import LogNorm, Normalize
     from matplotlib.lines import Line2D
@@ -150,9 +151,13 @@ def overview_figure(dataset: str | Path, path: str | Path):
 
     wanted = ["u_switch_v", "e0_m", "z_ref_m", "b_n", "a_m", "diverged", "cycle_amplitude_m", "alpha_e_m",
               "z_deepest_m", "controller_id", *PLANT_NAMES, *SCOPE_COLUMNS]
-    names = set(column_names(dataset))
-    df = load(dataset, columns=[c for c in wanted if c in names])
-    df = df[theorem.vsc_rows(df)]
+    if df is None:
+        names = set(column_names(dataset))
+        df = load(dataset, columns=[c for c in wanted if c in names])
+    else:
+        df = df[[c for c in wanted if c in df]]
+    vsc = theorem.vsc_rows(df)
+    df = df if vsc.all() else df[vsc]
     if len(df) == 0 or df["u_switch_v"].nunique() < 2 or df["e0_m"].nunique() < 2:
         return None
     df = df.assign(_adm=admitted(df, "paper"), _out=~theorem.in_scope(df),

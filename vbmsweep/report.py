@@ -16,7 +16,8 @@ CONFIRM_SAMPLE_HINT = 20_000
 """From this many counter-examples on, the report suggests confirming a sample of them (at ts/100
 each one takes 100 times the control periods it took in the sweep)."""
 AUTO_REPORT_MAX_RUNS = 100_000
-"""``vbmsweep run`` writes the report itself up to this many runs (the analysis takes ~35 s per 10^6 on 2 cores)."""
+"""``vbmsweep run`` writes the report itself up to this many runs (``vbmsweep report`` takes ~24 s per 10^6 on
+2 cores, 2026-12-24)."""
 INPUTS = ("u_switch_v", "e0_m", "z_ref_m", "b_n", "a_m", "f_dist_n", "ts_s", "horizon_s", "controller_id")
 
 
@@ -50,12 +51,12 @@ def write_report(dataset: str | Path, confirm: bool = False, max_confirm: int | 
     without it every counter-example is reported as seen at the dataset's ts."""
     from . import compare
     from .maps import overview_figure
-    from .store import column_names, load, read_manifest, read_metadata, write_text_atomic
+    from .store import load, read_manifest, read_metadata, write_text_atomic
 
     dataset = Path(dataset)
     scalar = INPUTS + ("diverged", "energy_j", "on_time_s", "rms_error_m", "cycle_amplitude_m")
-    cols = set(column_names(dataset))
-    df = load(dataset, columns=[c for c in scalar if c in cols])
+    rows = load(dataset)  # every column, once: the figures and the comparison read it too
+    df = rows[[c for c in scalar if c in rows]]
     manifest = read_manifest(dataset) or {}
     meta = read_metadata(dataset)
     name = meta.get("experiment_name", dataset.name)
@@ -65,10 +66,11 @@ def write_report(dataset: str | Path, confirm: bool = False, max_confirm: int | 
              "## What was swept", "", "| input | values | from | to |", "|---|---:|---:|---:|"]
     lines += [f"| {n} | {k} | {lo:g} | {hi:g} |" for n, k, lo, hi in swept_inputs(df)]
     lines += ["", f"Diverged: {int(df['diverged'].sum()):,} runs ({df['diverged'].mean():.1%}).", ""]
-    fig = overview_figure(dataset, dataset / "stability.png")
+    fig = overview_figure(dataset, dataset / "stability.png", df=rows)
     if fig is not None:
         lines += ["![stability](stability.png)", ""]
-    path_c, rep, cex = compare.report(dataset, dataset / "compare", confirm=confirm, max_confirm=max_confirm)
+    path_c, rep, cex = compare.report(dataset, dataset / "compare", confirm=confirm, max_confirm=max_confirm,
+                                      df=rows)
     lines += ["## The theorem against the runs", "",
               "A run is covered when the paper's conditions admit it (eqs. 95, 107, 113 at its own |E(α)| and deepest "
               "point, an admissible η at most the F_net rate it measured). "
