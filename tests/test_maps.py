@@ -66,6 +66,13 @@ def test_list_matrix_pads_each_row_with_nan_in_order():
     np.testing.assert_array_equal(list_matrix([np.array([[1.0, 2.0], [3.0, 4.0]]), 5.0]),
                                   [[1.0, 2.0, 3.0, 4.0], [5.0, nan, nan, nan]])
     assert list_matrix([]).shape == (0, 0) and list_matrix([[], []]).shape == (2, 0)
+    # other containers of rows: a generator, a pyarrow array; complex entries are refused, not cut
+    import pyarrow as pa
+
+    np.testing.assert_array_equal(list_matrix(r for r in ([1.0, 2.0], [], [3.0])), want)
+    np.testing.assert_array_equal(list_matrix(pa.array([[1.0, 2.0], [], [3.0]])), want)
+    with pytest.raises(TypeError):
+        list_matrix([[1 + 2j], [3.0]])
     # a 10^5-row column of random lengths, against a row-by-row fill
     rng = np.random.default_rng(3)
     rows = [rng.normal(size=rng.integers(0, 12)) for _ in range(100_000)]
@@ -73,6 +80,18 @@ def test_list_matrix_pads_each_row_with_nan_in_order():
     for i, r in enumerate(rows):
         slow[i, :len(r)] = r
     np.testing.assert_array_equal(list_matrix(pd.Series(rows)), slow)
+
+
+def test_lowest_bounded_reads_only_its_columns_and_takes_na_as_no_alpha():
+    from vbmsweep.compare import lowest_bounded
+
+    ev = pd.DataFrame({"e0_m": [1.0] * 4, "u_switch_v": [2.0, 4.0, 6.0, 8.0],
+                       "has_alpha": pd.array([True, True, pd.NA, True], dtype="boolean"),
+                       "bounded": [False, True, False, True], "admissible_paper": [0.0, 0.0, 1.0, 1.0],
+                       "peak_errors_m": [np.zeros(2)] * 4})
+    low = lowest_bounded(ev)  # the NA row (6 V, unbounded) has no point alpha and does not count
+    assert low["lowest_bounded_u_v"].tolist() == [4.0] and low["lowest_admissible_paper_v"].tolist() == [8.0]
+    assert lowest_bounded(pd.DataFrame({"has_alpha": [False], "u_switch_v": [1.0]})).empty
 
 
 def test_confusion_counts_and_rates():

@@ -41,12 +41,17 @@ def list_matrix(column) -> np.ndarray:
     longest.  Rows of 1-D sequences are packed without a Python loop over rows (2026-12-24, the
     10^6-row grid's alpha_errors_m 0.25 s and peak_errors_m 0.55 s, row by row 1.0 and 1.1 s); any
     other row shape is flattened row by row."""
-    rows = column.to_numpy() if hasattr(column, "to_numpy") else column
+    if hasattr(column, "to_numpy") and not hasattr(column, "to_pylist"):  # pandas, not pyarrow
+        rows = column.to_numpy()
+    else:
+        rows = column if hasattr(column, "__len__") else list(column)  # a generator
     n = len(rows)
     try:
         lengths = np.fromiter(map(len, rows), dtype=np.int64, count=n)
-        flat = np.asarray(np.concatenate(list(rows)) if n else np.zeros(0), dtype=float)
-        fast = flat.ndim == 1 and len(flat) == int(lengths.sum())
+        flat = np.concatenate(list(rows)) if n else np.zeros(0)
+        # complex or non-numeric rows take the row-by-row path, which refuses them as before
+        fast = flat.ndim == 1 and len(flat) == int(lengths.sum()) and flat.dtype.kind in "biuf"
+        flat = flat.astype(float) if fast else flat
     except (TypeError, ValueError):  # a row that is a scalar, or not 1-D
         fast = False
     if not fast:
@@ -61,7 +66,8 @@ def list_matrix(column) -> np.ndarray:
 
 def alpha_matrix(alpha_column) -> np.ndarray:
     """(N, W) array from a list column (NaN-padded; (0, 8) for no rows)."""
-    return list_matrix(alpha_column) if len(alpha_column) else np.zeros((0, 8))
+    out = list_matrix(alpha_column)
+    return out if len(out) else np.zeros((0, 8))
 
 
 def contracting_band(alpha: np.ndarray, a_m, band_factor: float = 2.0, tol_m: float = 0.01) -> np.ndarray:

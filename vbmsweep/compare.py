@@ -41,8 +41,10 @@ def lowest_bounded(ev: pd.DataFrame) -> pd.DataFrame:
     every run stays bounded (NaN where the highest one does not), against the lowest simulated U_switch the bounds admit (each run at its
     own |E(alpha)| and deepest point; paper variant) and the pressure load (kz/ku) Z_ref."""
     keys = [k for k in ("e0_m", "z_ref_m", "b_n", "a_m") if k in ev]
-    need = [*keys, "u_switch_v", "bounded", "admissible_paper", *(k for k in ("kz_ku", "z_ref_m") if k in ev)]
-    g = ev.loc[ev["has_alpha"].to_numpy(bool), list(dict.fromkeys(need))]  # not the list columns
+    need = [*keys, "u_switch_v", "bounded", "admissible_paper", "kz_ku", "z_ref_m"]
+    has_alpha = ev["has_alpha"]
+    has_alpha = has_alpha.fillna(False) if has_alpha.dtype == "boolean" else has_alpha  # NA: no point alpha
+    g = ev.loc[has_alpha.to_numpy(bool), list(dict.fromkeys(c for c in need if c in ev))]  # not the list columns
     g = g.iloc[np.lexsort([g["u_switch_v"].to_numpy(float)] + [g[k].to_numpy() for k in reversed(keys)])]
     gid = g.groupby(keys, sort=True).ngroup().to_numpy() if keys else np.zeros(len(g), int)
     g, gid = g[gid >= 0], gid[gid >= 0]  # a run with a NaN key belongs to no group
