@@ -94,6 +94,28 @@ def test_lowest_bounded_reads_only_its_columns_and_takes_na_as_no_alpha():
     assert lowest_bounded(pd.DataFrame({"has_alpha": [False], "u_switch_v": [1.0]})).empty
 
 
+def test_verdict_classes_say_not_re_simulated_unless_the_confirmation_ran():
+    from vbmsweep import theorem
+    from vbmsweep.compare import VERDICT_CLASSES, verdict_classes
+
+    # runs: no alpha; not covered (bounded, diverged); covered and holding; covered and broken x 3
+    ev = pd.DataFrame({"run_id": np.arange(7), "has_alpha": [False] + [True] * 6,
+                       "broken_bounded": [False, False, True, False, False, False, False],
+                       "covered_paper": [False, False, False, True, True, True, True]})
+    for c in theorem.CONCLUSIONS:
+        ev[f"counterexample_{c}_paper"] = [False, False, False, False, c == "3a", c == "3a", c == "3a"]
+    label = {name: i for i, (name, _) in enumerate(VERDICT_CLASSES)}
+    head = [label["no point α (dead-band start, or region 2 never left)"], label["not covered, bounded"],
+            label["not covered, diverged"], label["covered, conclusions hold"]]
+    cex = pd.DataFrame({"run_id": [4, 5, 6]})  # a report without --confirm: nothing was re-simulated
+    not_resim = label["covered, broken, not re-simulated"]
+    assert verdict_classes(ev, cex).tolist() == head + [not_resim] * 3
+    confirmed = cex.assign(confirmed=[0.0, 1.0, np.nan], **{f"confirmed_{c}_paper": [0.0, 1.0, np.nan]
+                                                              for c in theorem.CONCLUSIONS})
+    assert verdict_classes(ev, confirmed).tolist() == head + [label["covered, broken at ts only (sampled)"],
+                                                              label["covered, confirmed counter-example"], not_resim]
+
+
 def test_confusion_counts_and_rates():
     an = np.array([1, 1, 1, 0, 0, 0, 0], bool)
     em = np.array([1, 1, 0, 1, 1, 1, 0], bool)

@@ -117,14 +117,16 @@ VERDICT_CLASSES = (
 
 
 def verdict_classes(ev: pd.DataFrame, cex: pd.DataFrame, variant: str = "paper") -> np.ndarray:
-    """Index into :data:`VERDICT_CLASSES` per row of ``ev``."""
+    """Index into :data:`VERDICT_CLASSES` per row of ``ev``.  A covered run that breaks a conclusion
+    is "not re-simulated" unless ``cex`` has its confirmation (``confirmed`` 1: confirmed, 0: broken at
+    ts only); without a confirmation run (``vbmsweep report`` without ``--confirm``) every such run is."""
     cls = np.where(~ev["has_alpha"].to_numpy(bool), 0,
                    np.where(ev["broken_bounded"].to_numpy(bool), 2, 1))
     cov = ev[f"covered_{variant}"].to_numpy(bool)
     anyc = np.zeros(len(ev), bool)
     for c in theorem.CONCLUSIONS:
         anyc |= ev[f"counterexample_{c}_{variant}"].to_numpy(bool)
-    cls = np.where(cov, np.where(anyc, 4, 3), cls)
+    cls = np.where(cov, np.where(anyc, 6, 3), cls)
     if len(cex) and "confirmed" in cex:
         conf = pd.Series(np.nan, index=ev["run_id"].to_numpy())
         keys = [f"confirmed_{c}_{variant}" for c in theorem.CONCLUSIONS if f"confirmed_{c}_{variant}" in cex]
@@ -132,7 +134,7 @@ def verdict_classes(ev: pd.DataFrame, cex: pd.DataFrame, variant: str = "paper")
             val = cex[keys].max(axis=1, skipna=True).where(cex[keys].notna().any(axis=1))
             conf.loc[cex["run_id"].to_numpy()] = val.to_numpy()
         conf = conf.to_numpy()
-        cls = np.where(cov & anyc & (conf == 1.0), 5, np.where(cov & anyc & np.isnan(conf), 6, cls))
+        cls = np.where(cov & anyc & (conf == 1.0), 5, np.where(cov & anyc & (conf == 0.0), 4, cls))
     return cls
 
 
