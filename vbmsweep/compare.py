@@ -30,9 +30,7 @@ def confusion(analytic: np.ndarray, empirical: np.ndarray) -> dict[str, float]:
 def evaluate(df: pd.DataFrame, tol: theorem.Tolerances = theorem.Tolerances()) -> pd.DataFrame:
     """VSC rows with the empirical classes, the run-level admissibility (at |E(alpha)|, Z_max =
     z_deepest_m) and the theorem's verdicts (coverage, broken conclusions, counter-examples)."""
-    vsc = theorem.vsc_rows(df)
-    out = classify(df if vsc.all() else df[vsc],  # a boolean take copies every column, lists too
-                   Thresholds(max_amplitude_m=tol.max_amplitude_m, contract_tol_m=tol.tol_3a_m))
+    out = classify(theorem.vsc_only(df), Thresholds(max_amplitude_m=tol.max_amplitude_m, contract_tol_m=tol.tol_3a_m))
     return out.join(theorem.verdicts(out, tol))
 
 

@@ -156,8 +156,7 @@ def overview_figure(dataset: str | Path, path: str | Path, df=None):
         df = load(dataset, columns=[c for c in wanted if c in names])
     else:
         df = df[[c for c in wanted if c in df]]
-    vsc = theorem.vsc_rows(df)
-    df = df if vsc.all() else df[vsc]
+    df = theorem.vsc_only(df)
     if len(df) == 0 or df["u_switch_v"].nunique() < 2 or df["e0_m"].nunique() < 2:
         return None
     df = df.assign(_adm=admitted(df, "paper"), _out=~theorem.in_scope(df),

@@ -70,6 +70,13 @@ def vsc_rows(df: pd.DataFrame) -> np.ndarray:
     return _col(df, "controller_id", 0.0) == 0
 
 
+def vsc_only(df: pd.DataFrame) -> pd.DataFrame:
+    """The VSC rows of ``df``: ``df`` itself where every row is one (a boolean take copies every
+    column, the list columns too: seconds on a 10^6-run dataset)."""
+    vsc = vsc_rows(df)
+    return df if vsc.all() else df[vsc]
+
+
 def in_scope(df: pd.DataFrame) -> np.ndarray:
     """VSC rows under the proof's assumptions: constant F_dist, exact F_net."""
     steps = np.zeros(len(df), bool)
@@ -249,7 +256,7 @@ def summary(df: pd.DataFrame, tol: Tolerances = Tolerances(), confirm_runs: bool
     VSC rows and of rows out of the proof's scope.  ``counterexamples`` is one row per run that is a
     counter-example in some variant, with every input, the verdicts, the confirmation and a
     reproduce line."""
-    df = df[vsc_rows(df)]
+    df = vsc_only(df)
     ver = verdicts(df, tol)
     conf = confirm(df, ver, tol, max_runs=max_confirm, max_final=max_confirm_fine) if confirm_runs else None
     scope = in_scope(df)
