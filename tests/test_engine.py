@@ -186,6 +186,25 @@ def test_batch_equals_single_runs_and_compiles_once():
             assert out[k][i] == pytest.approx(single[k], rel=1e-12, abs=1e-12)
 
 
+def test_compiled_memory_is_the_same_for_a_minute_and_for_a_hundred_hours():
+    # issue 12's "memory independent of the horizon", for both engines: the compiled programs'
+    # argument, output and scratch bytes (XLA's own accounting, the buffers a run allocates) do not
+    # change from 600 to 3.6e6 periods.  The per-period engine once scanned over an index array of
+    # n_periods int32 (14.4 MB more scratch at 100 h); the lane engine holds no time axis at all
+    vals = dict(u_switch_v=np.linspace(4.0, 14.8, 64), e0_m=np.linspace(-2.0, 2.0, 64))
+    for leap in (True, False):
+        sizes = {}
+        for horizon_s in (60.0, 360_000.0):
+            p, _ = make_params({**vals, "horizon_s": horizon_s})
+            programs = integrate.simulate(p, n_periods=n_periods(horizon_s, 0.1), leap=leap, n_devices=1,
+                                          lowered=True)
+            analyses = [prog.compile().memory_analysis() for prog in programs]
+            sizes[horizon_s] = [(a.argument_size_in_bytes, a.output_size_in_bytes, a.temp_size_in_bytes)
+                                for a in analyses]
+        assert sizes[60.0] == sizes[360_000.0], (leap, sizes)
+        assert all(t > 0 for prog in sizes[60.0] for t in prog[1:]), sizes  # the analysis is not empty
+
+
 SWEEPABLE = ["u_switch_v", "a_m", "b_n", "z_ref_m", "e0_m", "f_dist_n", "ts_s", "A_m2", "K1", "K2",
              "kz_ku", "T2_s", "psi", "rho", "g"]
 

@@ -285,14 +285,16 @@ def simulate_local(p: RunParams, cfg: SimConfig, axes: RunParams, n: int):
     carry0 = jax.vmap(_init, in_axes=(axes, None), axis_size=n)(p, cfg)
     period = jax.vmap(_period, in_axes=(0, None, axes, mats_axes, None), axis_size=n)
 
-    def body(carry, k):
+    def body(ck, _):
+        carry, k = ck
         carry, events, out = period(carry, k, p, mats, cfg)
         if cfg.progress_every:
             lax.cond(k % cfg.progress_every == 0, lambda: jax.debug.callback(_progress_tick, k), lambda: None)
-        return carry._replace(m=mx.record_batch_events(carry.m, events)), out
+        return (carry._replace(m=mx.record_batch_events(carry.m, events)), k + 1), out
 
-    ks = jnp.arange(cfg.n_periods, dtype=jnp.int32)
-    carry_f, traj = lax.scan(body, carry0, ks)
+    # the period index is carried, not scanned over: an index array of n_periods would be
+    # materialised, 4 bytes a period (14 MB at 100 h and ts = 0.1 s), so memory grew with the horizon
+    (carry_f, _), traj = lax.scan(body, (carry0, jnp.int32(0)), None, length=cfg.n_periods)
     m, events, final_e, horizon, last = jax.vmap(_finalize, in_axes=(0, axes, None), axis_size=n)(
         carry_f, p, cfg)
     m = mx.record_batch_events(m, events)
