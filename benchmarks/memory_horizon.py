@@ -35,14 +35,14 @@ import vbmsweep
 vbmsweep.use_cpu_devices()
 sys.path.insert(0, {here!r})
 from bench_leap import experiment_params
-from vbmsweep.integrate import simulate
+from vbmsweep.integrate import periods_needed, simulate
 leap, horizon, n_runs = {leap!r}, {horizon!r}, {n_runs!r}
 exp, p, _ = experiment_params({path!r}, None)
 p = type(p)(*(np.asarray(x)[:n_runs] for x in p))
 p = p._replace(horizon_s=np.full_like(np.asarray(p.horizon_s), horizon))
-steps = int(np.max(np.round(np.asarray(p.horizon_s) / np.asarray(p.ts_s))))
+steps = periods_needed(p.horizon_s, p.ts_s)
 t0 = time.perf_counter()
-out = simulate(p, n_periods=steps, leap=leap, chunk_size=exp.chunk_size)
+simulate(p, n_periods=steps, leap=leap, chunk_size=exp.chunk_size)
 wall = time.perf_counter() - t0
 rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # before the one-device compiles below
 programs = simulate(p, n_periods=steps, leap=leap, chunk_size=exp.chunk_size, n_devices=1, lowered=True)
@@ -51,8 +51,7 @@ print(json.dumps({{"runs": int(len(p.K2)), "periods_per_run": steps, "wall_s": w
                   "peak_rss_mb": rss_mb,
                   "argument_b": sum(a.argument_size_in_bytes for a in sizes),
                   "output_b": sum(a.output_size_in_bytes for a in sizes),
-                  "temp_b": sum(a.temp_size_in_bytes for a in sizes),
-                  "switches": int(np.sum(out["switch_count"]))}}))
+                  "temp_b": sum(a.temp_size_in_bytes for a in sizes)}}))
 """
 
 
