@@ -61,6 +61,10 @@ def main() -> None:
     ap.add_argument("--per-period-runs", type=int, default=512)
     ap.add_argument("--out", default=str(HERE / "MEMORY.md"))
     args = ap.parse_args()
+    if not all(0 < h < float("inf") for h in args.horizons):
+        ap.error(f"--horizons: each a finite number of seconds > 0, got {args.horizons}")
+    if args.per_period_runs < 1:
+        ap.error(f"--per-period-runs: an integer >= 1, got {args.per_period_runs}")
     from bench_engine import machine
 
     path = str(REPO / "experiments" / "uncertainty.toml")
