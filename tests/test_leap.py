@@ -448,7 +448,7 @@ def test_brake_tables_are_the_powers_and_sums_they_claim():
         if i > 7:
             continue
         q = sum(np.linalg.matrix_power(phi, l).T @ np.diag([1.0, 0, 0]) @ np.linalg.matrix_power(phi, l)
-                for l in range(n))
+                for l in range(1, n + 1))
         np.testing.assert_allclose(np.asarray(tab.q[i]), [q[r, c] for r, c in leap.Q_ENTRIES], rtol=1e-10, atol=1e-12)
     assert bool(np.all(np.asarray(tab.ok)))
 

@@ -18,8 +18,9 @@ U = 0, lie on the same side of the band and inside the envelope, every sample be
 
 A leap advances such a run by 2^i whole periods at once with the exact brake-mode matrix
 Phi^(2^i), applied as its displacement x + (Phi^(2^i) - I) x (one table per plant,
-:func:`leap_tables`), and folds the skipped samples into the
-metrics in closed form: sum E^2 through the quadratic form Q_i = sum_{l < 2^i} (Phi^l)' e1 e1' Phi^l;
+:func:`leap_tables`) to the leap's last sample only, and folds the skipped samples into the
+metrics in closed form: sum E^2 through the quadratic form Q_i = sum_{1 <= l <= 2^i} (Phi^l)' e1 e1' Phi^l
+(E^2 at the 2^i samples after the one it is applied to);
 max |E|, the cycle-window max, the excursion peak and the deepest Z from the end samples (Z is
 monotone); on-time, volt-seconds, energy, hydraulic work, switches, alpha events and band exits
 are unchanged (none happen with the brake on inside the band side).  The start of the cycle window,
@@ -161,8 +162,8 @@ def brake_matrix(p: RunParams):
 
 def leap_tables(p: RunParams, levels: int = J_LEVELS) -> LeapTables:
     """D_i = Phi^(2^i) - I and Q_i for i = 0..``levels`` (default J) by repeated squaring:
-    D_{i+1} = D_i^2 + 2 D_i, Q_{i+1} = Q_i + Phi_i' Q_i Phi_i.  A leap adds D x to x (the
-    displacement, not the whole new state), so a run at rest, where the per-period step rounds to
+    D_{i+1} = D_i^2 + 2 D_i, Q_{i+1} = Q_i + Phi_i' Q_i Phi_i (Q_0 = r' r, r = e1' Phi).  A leap
+    adds D x to x (the displacement, not the whole new state), so a run at rest, where the per-period step rounds to
     no change, stays put to rounding of its displacement instead of moving by the rounding of
     entries near 1 (a start at rest on the band edge then leaps as far as any other run).
 
@@ -171,7 +172,8 @@ def leap_tables(p: RunParams, levels: int = J_LEVELS) -> LeapTables:
     d = expm_minus_identity(brake_matrix(p) * p.ts_s)
     d = d.at[2].set(0.0)  # n0 frozen exactly
     eye = eye_like(d)
-    q = jnp.zeros_like(d).at[0, 0].set(1.0)
+    row_e = d[0] + eye[0]  # E one period on: Q_0 = r' r, r the first row of Phi
+    q = row_e[:, None] * row_e[None, :]
 
     def square(dq, _):
         d, q = dq
@@ -274,15 +276,13 @@ def _last_sample(k, p: RunParams, cfg: ig.SimConfig):
 
 
 class _Span(NamedTuple):
-    """A leap in progress: the pair (x_{s-1}, x_s) in e-coordinates and the folded sum of E^2 (the
-    extremes are folded once, from the leap's end samples: Z is monotone over the whole leap)."""
+    """A leap in progress: its last sample x_{s-1} in e-coordinates (the samples up to it are
+    skipped, their decisions U = 0) and the folded sum of E^2 over them (the extremes are folded
+    once, from the leap's end samples: Z is monotone over the whole leap)."""
 
-    k: Any
+    k: Any  # x_{s-1} is the sample of iteration k - 1 (the carry's ``x_prev`` once the leap ends)
     e_prev: Any
     v_prev: Any
-    e: Any
-    v: Any
-    cur_ok: Any  # x_s keeps U = 0 and is inside the envelope
     sum_e2: Any
 
 
@@ -296,7 +296,11 @@ def leap(c: ig._Carry, k, p: RunParams, tab: LeapTables, cfg: ig.SimConfig, top=
 
     The carry before iteration k holds x_{k-1} (``x_prev``), x_k (``x``), U_{k-1}, U_{k-2}; a leap of
     L replaces iterations k..k+L-1: periods k-1..k+L-2 accounted (E at x_k..x_{k+L-1}), sample
-    events at x_{k-1}..x_{k+L-2}, decisions at x_k..x_{k+L-1}."""
+    events at x_{k-1}..x_{k+L-2}, decisions at x_k..x_{k+L-1}.  Each level advances the span's last
+    sample only (x_{s-1} -> x_{s+L-1}, one product with D_i) and checks it: with V of one sign at
+    x_{s-1} and x_{s+L-1}, Z is monotone between, so every decision from x_s to x_{s+L-1} lies between
+    two known brake decisions on the band side; x_{k+L}, whose decision is the next period's, is
+    computed once, after the descent."""
     highest = top if highest is None else highest
     if tab.ok.shape[0] <= highest:  # a dynamic index past the last level would clamp to it silently
         raise ValueError(f"leap: top level {highest} needs tables of at least {highest + 1} levels, "
@@ -309,50 +313,48 @@ def leap(c: ig._Carry, k, p: RunParams, tab: LeapTables, cfg: ig.SimConfig, top=
     fd = f_dist_n(t_prev, p, cfg.terms)
     n0 = c.x.f_vbm_n + fd - p.psi * rho_g(p) * p.z_ref_m
     k_last, barriers_found = _last_sample(k, p, cfg)
+    # x_{k-1} was decided U = 0 on the excursion's band side, and x_k (as the engine computed it)
+    # holds the brake: the ends every level's monotone stretch starts from
     start_ok = ((c.u_prev == 0) & (c.u_prev2 == 0) & c.live_prev & (k >= 1) & ~mx.diverged(c.m)
                 & (_sigma(p.z_ref_m - c.x_prev.z_m, p.a_m) == cy.exc_sign)
-                & (f_dist_n(t_cur, p, cfg.terms) == fd))
-    cur_ok = _holds_brake(c.x, t_cur, fd, p) & ~ig.diverged_at(c.x.z_m, p)
-    sp = _Span(k, p.z_ref_m - c.x_prev.z_m, c.x_prev.v_mps, p.z_ref_m - c.x.z_m, c.x.v_mps,
-               start_ok & cur_ok & barriers_found,
-               c.m.sum_e2)
+                & (f_dist_n(t_cur, p, cfg.terms) == fd)
+                & _holds_brake(c.x, t_cur, fd, p) & ~ig.diverged_at(c.x.z_m, p) & barriers_found)
+    sp = _Span(k, p.z_ref_m - c.x_prev.z_m, c.x_prev.v_mps, c.m.sum_e2)
 
     def advance(d, e, v):  # x + (Phi^L - I) x
         return (e + (d[0, 0] * e + d[0, 1] * v + d[0, 2] * n0),
                 v + (d[1, 0] * e + d[1, 1] * v + d[1, 2] * n0))
 
-    def propose(j, sp: _Span):
-        # Checked at the far end x_{s+L} only: with Z monotone over x_{s-1}..x_{s+L} every sample
-        # between lies in the same intervals (brake decision, band side, envelope) as the two ends,
-        # and x_{s-1}, x_s are known to (start_ok, cur_ok).
-        i = J_LEVELS - j
-        length = jnp.left_shift(jnp.int32(1), jnp.asarray(i, jnp.int32))
+    def table(i):
         if jnp.ndim(tab.ok) > 1:
             # per-run tables: level i's entries are sliced out once, behind an optimisation barrier;
             # a plain dynamic slice is fused into each of the level's consumers, and there it loads
             # slowly (a micro-benchmark at 1 024 lanes, per level: dynamic slice 5.6 us, a switch
             # over static slices 4.1 us, static slice 2.4 us).  The barrier against the switch, with
             # one kernel per loop: uncertainty 1.05x and 1.21x faster in-process, rows identical
-            d, q, ok_i = lax.optimization_barrier(
+            return lax.optimization_barrier(
                 tuple(lax.dynamic_index_in_dim(x, i, 0, keepdims=False) for x in (tab.d, tab.q, tab.ok)))
-        else:
-            d, q, ok_i = tab.d[i], tab.q[i], tab.ok[i]
+        return tab.d[i], tab.q[i], tab.ok[i]
+
+    def propose(j, sp: _Span):
+        # Checked at the far end x_{s+L-1} only: with Z monotone over x_{s-1}..x_{s+L-1} every sample
+        # between lies in the same intervals (brake decision, band side, envelope) as the two ends.
+        # The new end is checked as the engine will see it (E from the rounded Z): at rest, or within
+        # rounding of a boundary, the monotone-Z argument alone does not settle it
+        i = J_LEVELS - j
+        length = jnp.left_shift(jnp.int32(1), jnp.asarray(i, jnp.int32))
+        d, q, ok_i = table(i)
         e_np, v_np = advance(d, sp.e_prev, sp.v_prev)  # x_{s+L-1}
-        e_nc, v_nc = advance(d, sp.e, sp.v)  # x_{s+L}
-        z_nc = p.z_ref_m - e_nc
-        k_end = sp.k + length  # x_{s+L} is the sample of iteration k_end
         z_np = p.z_ref_m - e_np
-        # both new samples are checked as the engine will see them (E from the rounded Z): at rest,
-        # or within rounding of a boundary, the monotone-Z argument alone does not settle them
-        ok = (sp.cur_ok & ok_i & (k_end <= k_last)
-              & ((sp.v_prev * v_nc >= 0) | ((jnp.abs(sp.v_prev) < V_REST) & (jnp.abs(v_nc) < V_REST)))
-              & _brake_on_side(PlantState(z_nc, v_nc, c.x.f_vbm_n), fd, p, cy.exc_sign) & ~ig.diverged_at(z_nc, p)
+        k_end = sp.k + length  # the leap would end before iteration k_end
+        ok = (start_ok & ok_i & (k_end <= k_last)
+              & ((sp.v_prev * v_np >= 0) | ((jnp.abs(sp.v_prev) < V_REST) & (jnp.abs(v_np) < V_REST)))
               & _brake_on_side(PlantState(z_np, v_np, c.x.f_vbm_n), fd, p, cy.exc_sign) & ~ig.diverged_at(z_np, p)
-              & jnp.isfinite(v_nc))
-        e, v = sp.e, sp.v
+              & jnp.isfinite(v_np))
+        e, v = sp.e_prev, sp.v_prev  # Q_i at x_{s-1}: E^2 at x_s..x_{s+L-1}
         e2 = q[0] * e * e + q[1] * v * v + q[2] * n0 * n0 + 2.0 * (
             q[3] * e * v + q[4] * e * n0 + q[5] * v * n0)  # Q_ENTRIES
-        return ok, _Span(k_end, e_np, v_np, e_nc, v_nc, sp.cur_ok, sp.sum_e2 + e2)
+        return ok, _Span(k_end, e_np, v_np, sp.sum_e2 + e2)
 
     def accept(ok, taken: _Span, sp: _Span) -> _Span:
         return jax.tree.map(lambda a, b: jnp.where(ok, a, b), taken, sp)
@@ -366,7 +368,7 @@ def leap(c: ig._Carry, k, p: RunParams, tab: LeapTables, cfg: ig.SimConfig, top=
         return ok, taken, sp
 
     # rolled for shared and per-run tables alike: unrolled per-run levels measured 25 % slower
-    sp = accept(*lax.fori_loop(J_LEVELS - top, J_LEVELS + 1, level, (jnp.zeros_like(sp.cur_ok), sp, sp)))
+    sp = accept(*lax.fori_loop(J_LEVELS - top, J_LEVELS + 1, level, (jnp.zeros_like(start_ok), sp, sp)))
 
     moved = sp.k != k
     # Z is monotone from x_{s-1} to the last sample: the skipped samples' extremes are at its ends
@@ -381,7 +383,12 @@ def leap(c: ig._Carry, k, p: RunParams, tab: LeapTables, cfg: ig.SimConfig, top=
     peak = jnp.where(outside & (jnp.abs(e_before) > jnp.abs(cy.exc_peak)), e_before, cy.exc_peak)
     peak = jnp.where(outside & (jnp.abs(e_last) > jnp.abs(peak)), e_last, peak)
     x_prev = PlantState(p.z_ref_m - sp.e_prev, sp.v_prev, c.x_prev.f_vbm_n)
-    x = PlantState(p.z_ref_m - sp.e, sp.v, c.x.f_vbm_n)
+    # x_{k+L}, one brake period on from x_{k+L-1} as the carry holds it (E from the rounded Z): a
+    # run at rest then keeps its Z, and with it the decision checked at x_{k+L-1}, where the
+    # unrounded e of the span could drift across a band edge that Z lies within rounding of
+    d0, _, _ = table(0)
+    e_cur, v_cur = advance(d0, p.z_ref_m - x_prev.z_m, sp.v_prev)
+    x = PlantState(p.z_ref_m - e_cur, v_cur, c.x.f_vbm_n)
     t_new_prev = (sp.k - 1).astype(dtype) * p.ts_s
     m = c.m._replace(sum_e2=sp.sum_e2, max_abs_e=jnp.maximum(c.m.max_abs_e, ends),
                      cycle_max_abs_e=jnp.where(ig.in_cycle_window(t_cur, horizon),
