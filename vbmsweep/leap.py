@@ -14,7 +14,10 @@ is U = 0 exactly on an interval of Z (sink: E > a and F_net >= -b, both true bel
 E < -a and F_net <= b, both true beyond one; F_net is affine and non-increasing in Z, also in
 floating point), and the band of the cycle points (|E| > a, sign E) and the envelope of the
 divergence test are intervals of Z too.  So over a monotone stretch whose two end samples keep
-U = 0, lie on the same side of the band and inside the envelope, every sample between does.
+U = 0, lie on the same side of the band and inside the envelope, every sample between does.  The
+brake's interval on a side and the band meet at |E| = a, so a stretch may also start outside the
+band and end inside it (the excursion's end, a crossing of |E| = a inwards): every sample between
+keeps U = 0 on that side or in the band.
 
 A leap advances such a run by 2^i whole periods at once with the exact brake-mode matrix
 Phi^(2^i), applied as its displacement x + (Phi^(2^i) - I) x (one table per plant,
@@ -23,8 +26,11 @@ metrics in closed form: sum E^2 through the quadratic form Q_i = sum_{1 <= l <= 
 (E^2 at the 2^i samples after the one it is applied to);
 max |E|, the cycle-window max, the excursion peak and the deepest Z from the end samples (Z is
 monotone); on-time, volt-seconds, energy, hydraulic work, switches, alpha events and band exits
-are unchanged (none happen with the brake on inside the band side).  The start of the cycle window,
-the horizon and a load-step time are barriers a leap does not cross.  Every iteration a lane
+are unchanged (none happen inside a leap).  An excursion's end inside a leap is recorded by the
+next period, at the leap's last sample (the carry keeps the excursion's side): no other event lies
+between and |E| falls towards the band, so it is the same event with the same peak.  The start of
+the cycle window, the horizon and a load-step time are barriers a leap does not cross, and so are
+a band exit (its event records F_net at its own sample), a switch-on and a turn of V.  Every iteration a lane
 leaps as far as a greedy descent over i = 10..0 allows, takes 4 ordinary periods, leaps again
 (i = 8..0) and takes 4 more (``SCHEDULE``; the periods are :func:`vbmsweep.integrate._period`, the
 same code as the per-period engine), so both engines share every metric's definition.
@@ -92,7 +98,8 @@ A/B, rows identical): 16 slots measured the same as 32."""
 SCHEDULE = ((10, 4), (8, 4))
 """One lane iteration (:meth:`_Chunk._iteration`): for each ``(top, periods)``, a greedy descent
 over levels i = top..0 (a leap of at most 2^(top+1) - 1 periods), then ``periods`` ordinary
-periods.  A leap stops before a barrier (a switch-on, a crossing of |E| = a, a turn of V), and
+periods.  A leap stops before a barrier (a switch-on, a band exit, a turn of V; since 2026-12-24
+it crosses into the band, and before, a crossing of |E| = a either way stopped it), and
 the next can start two periods later (the carry's previous sample and voltages must have crossed
 it too), so a second, shorter descent in the same iteration saves most of an iteration per
 barrier; a lane whose motor runs cannot leap and advances by the periods.  A one-hour grid run
@@ -296,11 +303,12 @@ def leap(c: ig._Carry, k, p: RunParams, tab: LeapTables, cfg: ig.SimConfig, top=
 
     The carry before iteration k holds x_{k-1} (``x_prev``), x_k (``x``), U_{k-1}, U_{k-2}; a leap of
     L replaces iterations k..k+L-1: periods k-1..k+L-2 accounted (E at x_k..x_{k+L-1}), sample
-    events at x_{k-1}..x_{k+L-2}, decisions at x_k..x_{k+L-1}.  Each level advances the span's last
+    events at x_{k-1}..x_{k+L-2} (an excursion's end among them is left to the next period, which
+    sees the side change at x_{k+L-1}), decisions at x_k..x_{k+L-1}.  Each level advances the span's last
     sample only (x_{s-1} -> x_{s+L-1}, one product with D_i) and checks it: with V of one sign at
     x_{s-1} and x_{s+L-1}, Z is monotone between, so every decision from x_s to x_{s+L-1} lies between
-    two known brake decisions on the band side; x_{k+L}, whose decision is the next period's, is
-    computed once, after the descent."""
+    two known brake decisions (on the band side, or from it into the band); x_{k+L}, whose decision
+    is the next period's, is computed once, after the descent."""
     highest = top if highest is None else highest
     if tab.ok.shape[0] <= highest:  # a dynamic index past the last level would clamp to it silently
         raise ValueError(f"leap: top level {highest} needs tables of at least {highest + 1} levels, "
@@ -320,6 +328,12 @@ def leap(c: ig._Carry, k, p: RunParams, tab: LeapTables, cfg: ig.SimConfig, top=
                 & (f_dist_n(t_cur, p, cfg.terms) == fd)
                 & _holds_brake(c.x, t_cur, fd, p) & ~ig.diverged_at(c.x.z_m, p) & barriers_found)
     sp = _Span(k, p.z_ref_m - c.x_prev.z_m, c.x_prev.v_mps, c.m.sum_e2)
+    # A leap from outside the band may end inside it: the samples on the excursion's side keep the
+    # brake there, those in the band keep it always, and the two intervals of Z meet at the band's
+    # edge, so with Z monotone every sample between lies in one or the other (the excursion's end,
+    # E crossing +-a inwards, is recorded by the next period).  A band exit stays a barrier: its
+    # event records F_net at its own sample
+    may_enter = cy.exc_sign != 0
 
     def advance(d, e, v):  # x + (Phi^L - I) x
         return (e + (d[0, 0] * e + d[0, 1] * v + d[0, 2] * n0),
@@ -349,8 +363,9 @@ def leap(c: ig._Carry, k, p: RunParams, tab: LeapTables, cfg: ig.SimConfig, top=
         k_end = sp.k + length  # the leap would end before iteration k_end
         ok = (start_ok & ok_i & (k_end <= k_last)
               & ((sp.v_prev * v_np >= 0) | ((jnp.abs(sp.v_prev) < V_REST) & (jnp.abs(v_np) < V_REST)))
-              & _brake_on_side(PlantState(z_np, v_np, c.x.f_vbm_n), fd, p, cy.exc_sign) & ~ig.diverged_at(z_np, p)
-              & jnp.isfinite(v_np))
+              & (_brake_on_side(PlantState(z_np, v_np, c.x.f_vbm_n), fd, p, cy.exc_sign)
+                 | (may_enter & ~(jnp.abs(p.z_ref_m - z_np) > p.a_m)))
+              & ~ig.diverged_at(z_np, p) & jnp.isfinite(v_np))
         e, v = sp.e_prev, sp.v_prev  # Q_i at x_{s-1}: E^2 at x_s..x_{s+L-1}
         e2 = q[0] * e * e + q[1] * v * v + q[2] * n0 * n0 + 2.0 * (
             q[3] * e * v + q[4] * e * n0 + q[5] * v * n0)  # Q_ENTRIES
@@ -395,6 +410,11 @@ def leap(c: ig._Carry, k, p: RunParams, tab: LeapTables, cfg: ig.SimConfig, top=
                                                jnp.maximum(c.m.cycle_max_abs_e, ends), c.m.cycle_max_abs_e),
                      cy=cy._replace(exc_peak=peak, z_deepest=jnp.maximum(cy.z_deepest,
                                                                          p.z_ref_m - jnp.minimum(e_first, e_last))))
+    # Where the excursion ended inside the leap (x_{k+L-1} in the band), its event is left to the
+    # next period: the carry keeps the excursion's side, so metrics.track_cycle sees the side change
+    # at x_{k+L-1} and records the end with the folded peak, as the per-period engine does at the
+    # first sample inside (at most L - 1 samples earlier: no other event lies between, and |E| only
+    # falls towards the band, so the peak is the same)
     leaped = c._replace(x=x, x_prev=x_prev, f_net_prev=net_force_n(x_prev, f_dist_n(t_new_prev, p, cfg.terms), p),
                         m=m)
     return _select(moved, leaped, c), sp.k
