@@ -209,6 +209,11 @@ def _sigma(e, a):
     return jnp.where(jnp.abs(e) > a, jnp.sign(e), 0.0)
 
 
+def _in_band(e, a):
+    """|E| <= a, written as Table 1's test is (region 1c: not |E| > a)."""
+    return ~(jnp.abs(e) > a)
+
+
 def _holds_brake(x: PlantState, t, fd, p: RunParams):
     """Table 1 decides U = 0 at this sample (computed exactly as the controller does)."""
     obs = Observation(t, x.z_m, x.v_mps, x.f_vbm_n, net_force_n(x, fd, p), p.z_ref_m - x.z_m)
@@ -229,7 +234,7 @@ def _brake_on_side(x: PlantState, fd, p: RunParams, side):
     sink_off = (-p.u_switch_v + zero) == 0  # vsc_voltage's U in region 2a is 0
     rise_off = (p.u_switch_v + zero) == 0
     return jnp.where(side > 0, (e > p.a_m) & (~(fn >= -p.b_n) | sink_off),
-                     jnp.where(side < 0, (e < -p.a_m) & (~(fn <= p.b_n) | rise_off), ~(jnp.abs(e) > p.a_m)))
+                     jnp.where(side < 0, (e < -p.a_m) & (~(fn <= p.b_n) | rise_off), _in_band(e, p.a_m)))
 
 
 def _first_true(pred, k_hat):
@@ -328,11 +333,8 @@ def leap(c: ig._Carry, k, p: RunParams, tab: LeapTables, cfg: ig.SimConfig, top=
                 & (f_dist_n(t_cur, p, cfg.terms) == fd)
                 & _holds_brake(c.x, t_cur, fd, p) & ~ig.diverged_at(c.x.z_m, p) & barriers_found)
     sp = _Span(k, p.z_ref_m - c.x_prev.z_m, c.x_prev.v_mps, c.m.sum_e2)
-    # A leap from outside the band may end inside it: the samples on the excursion's side keep the
-    # brake there, those in the band keep it always, and the two intervals of Z meet at the band's
-    # edge, so with Z monotone every sample between lies in one or the other (the excursion's end,
-    # E crossing +-a inwards, is recorded by the next period).  A band exit stays a barrier: its
-    # event records F_net at its own sample
+    # a leap from outside the band may end inside it (module docstring); a band exit stays a
+    # barrier, its event recording F_net at its own sample
     may_enter = cy.exc_sign != 0
 
     def advance(d, e, v):  # x + (Phi^L - I) x
@@ -364,7 +366,7 @@ def leap(c: ig._Carry, k, p: RunParams, tab: LeapTables, cfg: ig.SimConfig, top=
         ok = (start_ok & ok_i & (k_end <= k_last)
               & ((sp.v_prev * v_np >= 0) | ((jnp.abs(sp.v_prev) < V_REST) & (jnp.abs(v_np) < V_REST)))
               & (_brake_on_side(PlantState(z_np, v_np, c.x.f_vbm_n), fd, p, cy.exc_sign)
-                 | (may_enter & ~(jnp.abs(p.z_ref_m - z_np) > p.a_m)))
+                 | (may_enter & _in_band(p.z_ref_m - z_np, p.a_m)))
               & ~ig.diverged_at(z_np, p) & jnp.isfinite(v_np))
         e, v = sp.e_prev, sp.v_prev  # Q_i at x_{s-1}: E^2 at x_s..x_{s+L-1}
         e2 = q[0] * e * e + q[1] * v * v + q[2] * n0 * n0 + 2.0 * (
@@ -401,8 +403,7 @@ def leap(c: ig._Carry, k, p: RunParams, tab: LeapTables, cfg: ig.SimConfig, top=
     # x_{k+L}, one brake period on from x_{k+L-1} as the carry holds it (E from the rounded Z): a
     # run at rest then keeps its Z, and with it the decision checked at x_{k+L-1}, where the
     # unrounded e of the span could drift across a band edge that Z lies within rounding of
-    d0, _, _ = table(0)
-    e_cur, v_cur = advance(d0, p.z_ref_m - x_prev.z_m, sp.v_prev)
+    e_cur, v_cur = advance(tab.d[0], p.z_ref_m - x_prev.z_m, sp.v_prev)  # level 0: a static slice
     x = PlantState(p.z_ref_m - e_cur, v_cur, c.x.f_vbm_n)
     t_new_prev = (sp.k - 1).astype(dtype) * p.ts_s
     m = c.m._replace(sum_e2=sp.sum_e2, max_abs_e=jnp.maximum(c.m.max_abs_e, ends),
