@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 import scipy.integrate
 import scipy.linalg
-
 from reference import TABLE2, reference_run
 from test_engine import CONST_U, _released_closed_form, run_traj
+
 from vbmsweep import integrate
 from vbmsweep.controllers import PID, SWITCH
 from vbmsweep.params import make_params
@@ -243,7 +243,7 @@ def test_energy_report_tunes_the_pid_per_condition(tmp_path):
     assert t.loc["B", "ratio_vsc_over_pid"] == pytest.approx(0.25)
     cols = {k: np.array([r[k] for r in rows]) for k in rows[0]}
     cols["run_id"] = np.arange(len(rows))
-    store.write_chunk(tmp_path, 0, cols, {})
+    store.write_dataset(tmp_path, cols, {}, "by-hand")
     md = report(tmp_path, tune="grid").read_text()
     # per drive assumption: geometric mean of 1.25 and 0.25 = 0.559, a 44 % saving: exceeded
     assert "| 0.6 | 0 | 0.56 | exceeded |" in md
@@ -282,9 +282,10 @@ def test_energy_vs_pid_experiment_end_to_end_reduced(tmp_path):
 def test_de_tuner_improves_on_the_grid_optimum():
     # started from the grid's best, the bounded optimiser over a box that contains the grid ends at
     # least as low, and it does search: it evaluates points off the grid
+    import pandas as pd
+
     from vbmsweep.runner import simulate_table
     from vbmsweep.tune import tune_pid
-    import pandas as pd
 
     cond = dict(z_ref_m=50.0, e0_m=5.0, a_m=0.5, horizon_s=600.0, drive_efficiency=0.6)
     ref = simulate_table(pd.DataFrame([{**cond, "u_switch_v": 14.0, "b_n": 0.035}])).iloc[0]

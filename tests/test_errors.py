@@ -81,17 +81,32 @@ def test_unreachable_scheduler_is_refused_before_anything_is_written(workdir):
     assert not (workdir / "sched" / "manifest.json").exists()
 
 
-@pytest.mark.parametrize("damage", [b"{\"experiment\": ", b"[1, 2, 3]", b""])
-def test_a_damaged_or_lost_manifest_is_rebuilt_from_the_chunks(workdir, damage):
+@pytest.mark.parametrize("damage", [b"{\"experiment\": ", b"[1, 2, 3]", b"", b'{"name": "not ours"}'])
+def test_a_manifest_that_is_not_vbmsweeps_is_never_replaced(workdir, damage):
+    out = workdir / "data"
+    before = (out / "manifest.json").read_bytes()
+    try:
+        (out / "manifest.json").write_bytes(damage)
+        tree = _tree(workdir)
+        for extra in ([], ["--force"]):
+            r = _cli(["run", "ok.toml", "--out", "data", "--no-progress", "--no-figure", *extra], workdir)
+            assert "not a vbmsweep manifest" in _one_line(r, 2)
+            assert _tree(workdir) == tree and (out / "manifest.json").read_bytes() == damage
+    finally:
+        (out / "manifest.json").write_bytes(before)
+
+
+def test_a_lost_manifest_means_the_chunks_are_recomputed(tmp_path):
     import vbmsweep
 
-    out = workdir / "data"
-    rows = vbmsweep.load(out)
-    (out / "manifest.json").write_bytes(damage)
-    r = _cli(["run", "ok.toml", "--out", "data", "--no-progress", "--no-figure"], workdir)
-    assert r.returncode == 0 and "rebuilt from the chunks" in r.stderr and "Traceback" not in r.stderr
-    assert "(3 runs: 0 computed" in r.stdout and "3 already on disk" in r.stdout  # a resume says what it did
-    assert vbmsweep.load(out).equals(rows)
+    (tmp_path / "ok.toml").write_text(OK)
+    assert _cli(["run", "ok.toml", "--out", "data", "--no-progress", "--no-figure"], tmp_path).returncode == 0
+    rows = vbmsweep.load(tmp_path / "data")
+    (tmp_path / "data" / "manifest.json").unlink()
+    r = _cli(["run", "ok.toml", "--out", "data", "--no-progress", "--no-figure"], tmp_path)
+    assert r.returncode == 0 and "no manifest vouches for the chunk files" in r.stderr and "Traceback" not in r.stderr
+    assert "(3 runs: 3 computed" in r.stdout
+    assert vbmsweep.load(tmp_path / "data").equals(rows)
 
 
 def test_ctrl_c_exits_130_with_one_line(tmp_path):
@@ -102,7 +117,7 @@ def test_ctrl_c_exits_130_with_one_line(tmp_path):
     # the installed command's entry point, with the default SIGINT handler first: a suite started in the
     # background (`cmd &` without job control) ignores SIGINT, and its children would inherit that
     entry = ("import signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
-             "from vbmsweep.cli import console; sys.argv[0] = 'vbmsweep'; console()")
+             "from vbmsweep.console import console; sys.argv[0] = 'vbmsweep'; console()")
     p = subprocess.Popen([sys.executable, "-c", entry, "run", "slow.toml", "--out", "d", "--no-progress", "--no-figure",
                           "--no-leap"], cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
                          env={**os.environ, "JAX_PLATFORMS": "cpu"})

@@ -8,7 +8,13 @@ import pandas as pd
 import pytest
 
 import vbmsweep
-from vbmsweep.classify import Thresholds, classify, contracting, contracting_band, list_matrix
+from vbmsweep.classify import (
+    Thresholds,
+    classify,
+    contracting,
+    contracting_band,
+    list_matrix,
+)
 from vbmsweep.cli import main
 from vbmsweep.compare import confusion, evaluate
 from vbmsweep.config import parse
@@ -232,10 +238,13 @@ def test_refine_runs_the_experiments_own_observer_and_sensor(monkeypatch):
 def test_map_refuses_a_list_metric_and_names_scalar_ones(metric, tmp_path, capsys):
     from vbmsweep.cli import main
     from vbmsweep.maps import SCALAR_ALTERNATIVES
-
     from vbmsweep.metrics import LIST_METRICS
 
     assert set(SCALAR_ALTERNATIVES) == set(LIST_METRICS)
+    from vbmsweep import store
+
+    store.write_dataset(tmp_path, {"run_id": np.arange(2), "u_switch_v": np.array([6.0, 8.0]),
+                                   "e0_m": np.array([1.0, 2.0])}, {}, "by-hand")
     assert main(["map", str(tmp_path), "--x", "u_switch_v", "--y", "e0_m", "--metric", metric,
                  "--out", str(tmp_path / "m.png")]) != 0
     err = capsys.readouterr().err.strip().splitlines()

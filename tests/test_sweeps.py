@@ -162,7 +162,8 @@ def test_dataset_rows_metadata_and_reproducibility(tmp_path):
     assert m["final_error_m"] == pytest.approx(r.final_error_m, rel=1e-12, abs=1e-12)
     assert m["switch_count"] == r.switch_count
     meta = store.read_metadata(out)
-    assert meta["experiment"] == SMALL
+    assert "experiment" not in meta  # the text once, in experiment.toml; each chunk carries its hash
+    assert (out / "experiment.toml").read_text() == SMALL
     assert meta["experiment_sha256"] == exp.sha256
     assert meta["version"] == vbmsweep.__version__
     assert meta["git_revision"] and meta["jax_version"] and meta["jax_device"].startswith("cpu")
@@ -181,7 +182,8 @@ def test_changed_experiment_is_refused_unless_forced(tmp_path):
     with pytest.raises(RunError, match="--force"):
         _run(changed, out)
     _run(changed, out, force=True)
-    assert store.read_metadata(out)["experiment"] == changed
+    assert (out / "experiment.toml").read_text() == changed
+    assert store.read_metadata(out)["experiment_sha256"] == parse(changed).sha256
 
 
 def test_rerun_skips_finished_chunks(tmp_path):
@@ -251,8 +253,9 @@ def test_an_interrupt_lands_the_chunk_being_written_and_resume_completes(tmp_pat
     exp = load(exp_file, output=tmp_path / "cut")
     with pytest.raises(KeyboardInterrupt):
         runner.run_experiment(exp, progress=False)
-    assert sorted(store.done_chunks(exp.output)) == [0, 1]
-    assert not store.read_manifest(exp.output)["complete"]
+    man = store.read_manifest(exp.output)
+    assert sorted(store.recorded_chunks(man)) == [0, 1]
+    assert not man["complete"]
     monkeypatch.setattr(runner, "simulate_chunk", real)
     runner.run_experiment(exp, progress=False)
     ref_out, _ = _run(KILL, tmp_path / "clean")
@@ -336,9 +339,13 @@ def test_a_worker_parses_the_experiment_once_and_writes_what_a_local_run_writes(
     for i in range(runner.n_chunks(exp)):  # as a worker runs its tasks, one after the other
         done = distributed.run_chunk_task(exp.text, str(out), i, {"engine": "leap", "experiment_sha256": exp.sha256})
         assert done["index"] == i and done["seconds"] > 0
+        rec = done["record"]
+        assert rec == store.chunk_record(out / store.chunk_name(i), i, rec["first_run"], rec["n_rows"])
     assert runner.n_chunks(exp) > 1
     assert distributed._experiment.cache_info().misses == 1  # validated once, not once per task
-    assert_same_rows(vbmsweep.load(clean), vbmsweep.load(out))
+    # the driver, not the worker, writes the manifest: read the worker's chunk files as they are
+    tasks = store.parquet_dataset(store.chunk_files(out)).to_table().to_pandas()
+    assert_same_rows(vbmsweep.load(clean), tasks)
 
 
 def test_compile_share_compiles_every_distinct_program_once_across_the_shares():
@@ -442,7 +449,7 @@ def test_truncated_chunk_is_verified_and_recomputed_on_resume(tmp_path, capsys):
     capsys.readouterr()
     run_experiment(exp, progress=False)
     err = capsys.readouterr().err
-    assert "recomputing chunk-000002.parquet: unreadable" in err
+    assert "recomputing chunk-000002.parquet: 2000 bytes where the manifest records" in err
     after = {p.name: p.stat().st_mtime_ns for p in store.chunk_files(out)}
     assert all(after[k] == stamps[k] for k in stamps if k != victim.name)  # the sound chunks were kept
     assert_same_rows(vbmsweep.load(out), clean)
@@ -454,7 +461,7 @@ def test_a_chunk_of_another_experiment_or_size_is_recomputed(tmp_path, capsys):
     (out / store.chunk_name(1)).write_bytes((other / store.chunk_name(1)).read_bytes())
     capsys.readouterr()
     run_experiment(exp, progress=False)
-    assert "recomputing chunk-000001.parquet: written by another experiment" in capsys.readouterr().err
+    assert "recomputing chunk-000001.parquet:" in capsys.readouterr().err
     assert list(vbmsweep.load(out)["run_id"]) == list(range(len(exp)))
 
 

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 
 LOOP_KERNELS_ENV = "VBMSWEEP_LOOP_KERNELS"
 """``on`` (default) or ``off``: whether importing vbmsweep asks XLA's CPU backend to compile each

@@ -11,14 +11,14 @@ import time
 from pathlib import Path
 from typing import Sequence
 
-from .params import PARAMETERS, ParameterError, make_params, n_periods, validate_value
-
 
 class CliError(Exception):
     """A user error: printed as one line, exit code 2."""
 
 
 def _parse_sets(items: Sequence[str]) -> dict[str, float]:
+    from .params import validate_value
+
     values: dict[str, float] = {}
     for item in items:
         if "=" not in item:
@@ -51,28 +51,43 @@ def _emit(out: dict, as_json: bool) -> None:
         print(f"{k:{width}s}{v}")
 
 
+def _can_create_in(folder: Path) -> str | None:
+    """Why no file can be created in ``folder`` (tried with a probe file, removed at once), or None.
+    A permission check alone passes for root, and on a kernel filesystem such as /proc."""
+    import os
+    import tempfile
+
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".vbmsweep-probe-", dir=folder)
+    except OSError as exc:
+        return exc.strerror or str(exc)
+    os.close(fd)
+    os.unlink(probe)
+    return None
+
+
 def _writable_file(path: str | None, option: str) -> None:
     """Refuse before any work an output file whose folder does not exist or cannot be written."""
-    if not path:
+    if path is None:
         return
-    import os
-
+    if not str(path).strip():
+        raise CliError(f"{option}: an empty path; give a file name")
     folder = Path(path).resolve().parent
     if not folder.is_dir():
         raise CliError(f"{option} {path}: the folder {folder} does not exist; create it first")
-    if not os.access(folder, os.W_OK):
-        raise CliError(f"{option} {path}: the folder {folder} is not writable")
     if Path(path).is_dir():
         raise CliError(f"{option} {path}: is a folder; give a file name")
+    why = _can_create_in(folder)
+    if why:
+        raise CliError(f"{option} {path}: cannot write in {folder} ({why})")
 
 
 def _writable_dir(path: str | Path, option: str) -> None:
-    """Refuse before any work an output folder that is a file, sits under a file, or is not writable."""
-    import os
-
+    """Refuse before any work an output folder that is a file, sits under a file, or cannot be written."""
     p = Path(path)
-    if str(path).strip() == "":
-        raise CliError(f"{option}: an empty path; give a folder (for example results/NAME)")
+    if str(path).strip() in ("", "."):
+        raise CliError(f"{option}: an empty path would write into the current folder; give a folder "
+                       "(for example results/NAME)")
     if p.exists() and not p.is_dir():
         raise CliError(f"{option} {path}: is a file, not a folder; choose another path")
     parent = p
@@ -80,8 +95,17 @@ def _writable_dir(path: str | Path, option: str) -> None:
         parent = parent.parent
     if not parent.is_dir():
         raise CliError(f"{option} {path}: {parent} is a file, so the folder cannot be created; choose another path")
-    if not os.access(parent, os.W_OK):
-        raise CliError(f"{option} {path}: {parent} is not writable")
+    why = _can_create_in(parent)
+    if why:
+        raise CliError(f"{option} {path}: cannot write in {parent} ({why})")
+
+
+def _dataset_folder(path: str, command: str) -> None:
+    """Refuse, before anything is created, a path that is not a vbmsweep dataset folder."""
+    from .store import MANIFEST
+
+    if not Path(path).is_dir() or not (Path(path) / MANIFEST).is_file():
+        raise CliError(f"{command}: {path!r} is not a dataset folder (no manifest.json); make one with 'vbmsweep run'")
 
 
 def _devices(n: int | None, option: str = "--devices") -> int | None:
@@ -105,6 +129,7 @@ def cmd_simulate(args) -> int:
     import numpy as np
 
     from . import use_cpu_devices
+    from .params import PARAMETERS, make_params, n_periods
 
     _writable_file(args.plot, "--plot")
     _writable_file(args.csv, "--csv")
@@ -167,6 +192,7 @@ def cmd_bench(args) -> int:
     import numpy as np
 
     from .integrate import simulate
+    from .params import make_params, n_periods, validate_value
 
     if args.runs < 1:
         raise CliError(f"--runs must be an integer >= 1, got {args.runs}")
@@ -290,6 +316,8 @@ def cmd_run(args) -> int:
     from .runner import RunError, run_experiment
 
     path = args.experiment or _default_experiment_path()
+    if args.out is not None and not args.out.strip():
+        raise CliError("--out: an empty path would write into the current folder; give a folder such as results/NAME")
     try:
         exp = load(path, output=args.out)
     except ConfigError as exc:
@@ -315,6 +343,9 @@ def cmd_run(args) -> int:
         use_cpu_devices(args.devices)
     t0 = time.perf_counter()
     wall0 = time.time()
+    from . import interrupts
+
+    interrupts.arm()  # the chunk being written still lands (runner.run_local)
     try:
         if args.no_leap:
             import dataclasses
@@ -323,6 +354,8 @@ def cmd_run(args) -> int:
         out = run_experiment(exp, force=args.force, progress=not args.no_progress, executor=executor)
     except RunError as exc:
         raise CliError(str(exc)) from None
+    finally:
+        interrupts.disarm()
     dt = time.perf_counter() - t0
     from . import store
 
@@ -357,14 +390,15 @@ def _confirm_limits(args, *names: str) -> None:
 
 def cmd_report(args) -> int:
     from .report import write_report
-    from .store import chunk_files
+    from .store import dataset_chunks
 
     _confirm_limits(args, "max_confirm")
-
-    if not Path(args.dataset).is_dir() or not chunk_files(args.dataset):
-        raise CliError(f"report: {args.dataset!r} is not a dataset folder (no chunk files); "
-                       "make one with 'vbmsweep run'")
-    print(f"report: {write_report(args.dataset, confirm=args.confirm, max_confirm=args.max_confirm)}")
+    _dataset_folder(args.dataset, "report")
+    try:
+        dataset_chunks(args.dataset, warn=False)
+        print(f"report: {write_report(args.dataset, confirm=args.confirm, max_confirm=args.max_confirm)}")
+    except (FileNotFoundError, ValueError) as exc:
+        raise CliError(str(exc)) from None
     return 0
 
 
@@ -387,14 +421,32 @@ def _csv_text(df) -> str:
 
 
 def cmd_query(args) -> int:
-    from .query import query
+    from . import interrupts
+    from .query import QueryFailed, parse_memory_limit, start
 
     if args.max_rows < 1:
         raise CliError(f"--max-rows = {args.max_rows} must be an integer >= 1")
+    if not (math.isfinite(args.timeout_s) and 0 < args.timeout_s <= 86400):
+        raise CliError(f"--timeout-s = {args.timeout_s:g} is outside its allowed range (0, 86400] s")
     try:
-        df = query(args.dataset, args.sql)
+        memory = parse_memory_limit(args.memory_limit) if args.memory_limit is not None else None
+        q = start(args.dataset, args.sql, memory)
     except (FileNotFoundError, ValueError) as exc:
         raise CliError(str(exc)) from None
+    interrupts.arm("vbmsweep query: interrupted")
+    try:
+        df = q.wait(args.timeout_s)
+    except ValueError as exc:  # a chunk that fails its page checksums while it is read
+        raise CliError(str(exc)) from None
+    except QueryFailed as exc:
+        if exc.limit == "interrupt":
+            raise KeyboardInterrupt from None
+        if exc.limit is None:
+            raise CliError(str(exc)) from None
+        print(f"vbmsweep query: error: {exc}", file=sys.stderr)
+        return 1
+    finally:
+        interrupts.disarm()
     if len(df) > args.max_rows and not (args.json or args.csv):
         print(f"vbmsweep query: showing {args.max_rows} of {len(df)} rows (--max-rows)", file=sys.stderr)
         df = df.head(args.max_rows)
@@ -435,6 +487,8 @@ def _where(items) -> dict[str, float]:
 def cmd_map(args) -> int:
     from .maps import map_figure
 
+    _dataset_folder(args.dataset, "map")
+    _writable_file(args.out, "--out")
     try:
         out = map_figure(args.dataset, x=args.x, y=args.y, out=args.out, facet=args.facet, metric=args.metric,
                          agg=args.agg, where=_where(args.where), th=_thresholds(args), z_max_m=args.z_max_m)
@@ -457,8 +511,11 @@ def cmd_compare(args) -> int:
     from . import use_cpu_devices
     from .compare import report
 
-    use_cpu_devices(args.devices)
     _confirm_limits(args, "max_confirm", "max_confirm_fine")
+    _dataset_folder(args.dataset, "compare")
+    if args.out_dir is not None:
+        _writable_dir(args.out_dir, "--out-dir")
+    use_cpu_devices(args.devices)
     try:
         path, rep, cex = report(args.dataset, args.out_dir, _tolerances(args), confirm=not args.no_confirm,
                                 max_confirm=args.max_confirm, max_confirm_fine=args.max_confirm_fine)
@@ -491,6 +548,7 @@ def cmd_falsify(args) -> int:
     use_cpu_devices(args.devices)
     if args.budget < 48:
         raise CliError(f"--budget = {args.budget} must be at least 48 simulations (16 per conclusion)")
+    _writable_dir(args.out or f"results/falsify-{args.variant}", "--out")
     try:
         exp = load(args.experiment) if args.experiment else None
         search = search_from_experiment(exp) if exp else Search()
@@ -535,6 +593,9 @@ def _floats(text: str, name: str) -> list[float]:
 
 
 def cmd_audit(args) -> int:
+    from .params import validate_value
+
+    _writable_file(args.md, "--md")
     from .audit import MARGIN_COLUMNS, SUMMARY_COLUMNS, audit_table, markdown_table
 
     base = {"b_n": 0.035, "a_m": 0.5, "z_ref_m": 50.0, "ts_s": args.ts_s, "horizon_s": args.horizon_s,
@@ -589,9 +650,12 @@ def cmd_energy_report(args) -> int:
     from . import use_cpu_devices
     from .energy import REFERENCE, report
 
-    use_cpu_devices(args.devices)
     if args.budget < 16:
         raise CliError(f"--budget = {args.budget} must be at least 16 runs per tuning")
+    _dataset_folder(args.dataset, "energy-report")
+    if args.out_dir is not None:
+        _writable_dir(args.out_dir, "--out-dir")
+    use_cpu_devices(args.devices)
     ref = dict(REFERENCE)
     for k, v in _where(args.reference).items():
         if k not in ref:
@@ -610,9 +674,18 @@ def _add_thresholds(p) -> None:
     p.add_argument("--contract-tol-m", type=float, default=0.01, help="allowed growth between alpha points [m]")
 
 
+class OneLineParser(argparse.ArgumentParser):
+    """argparse, with a usage error as one line (what was wrong, and where the help is)."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {' '.join(message.split())} (see '{self.prog} --help')\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="vbmsweep", description=__doc__)
+    ap = OneLineParser(prog="vbmsweep", description=__doc__)
     sub = ap.add_subparsers(dest="command", required=True, title="commands", metavar="COMMAND")
+
+    from .params import PARAMETERS
 
     sim = sub.add_parser("simulate", help="simulate one run of the plant + VSC",
                          description="Simulate one run. Parameters: " + ", ".join(
@@ -679,7 +752,10 @@ def build_parser() -> argparse.ArgumentParser:
     rn.add_argument("--no-leap", dest="no_leap", action="store_true", help="force the per-period engine (the same verdicts up to rounding: benchmarks/GRID_VERDICTS.md; for checks and comparisons)")
     rn.set_defaults(func=cmd_run)
 
-    q = sub.add_parser("query", help="SQL over a dataset (DuckDB; the table is named runs)")
+    q = sub.add_parser("query", help="one read-only SELECT over a dataset (DuckDB; the table is named runs)",
+                       description="One SELECT (or WITH ... SELECT) over the table 'runs': the chunks the dataset's "
+                                   "manifest lists, verified by their sha256. DuckDB sees no file system: nothing is "
+                                   "read but the dataset and nothing is written anywhere. Ctrl-C stops the query (exit 130).")
     q.add_argument("dataset", help="dataset folder (a vbmsweep run's output)")
     q.add_argument("sql", help="the query; the table is named runs, e.g. 'SELECT count(*) FROM runs'")
     fmt = q.add_mutually_exclusive_group()
@@ -687,6 +763,11 @@ def build_parser() -> argparse.ArgumentParser:
     fmt.add_argument("--json", action="store_true", help="print JSON records (typed)")
     q.add_argument("--max-rows", type=int, default=200,
                    help="print at most this many rows in the table view (200; --csv and --json print all)")
+    q.add_argument("--timeout-s", type=float, default=60.0,
+                   help="stop the query after this many seconds, exit 1 (default 60; at most 86400)")
+    q.add_argument("--memory-limit", default=None,
+                   help="DuckDB's memory limit, e.g. 2GB, 512MiB or 10%% (default 25%% of this machine's memory); "
+                        "past it the query stops, exit 1. Nothing spills to disk")
     q.set_defaults(func=cmd_query)
 
     mp = sub.add_parser("map", help="heatmap of a metric over two inputs, with the analytic bounds")
@@ -860,8 +941,15 @@ def use_compile_cache() -> str | None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    from . import interrupts
+    from .params import ParameterError
+
     ap = build_parser()
     args = ap.parse_args(argv)
+    interrupted = f"vbmsweep {args.command}: interrupted"
+    if args.command == "run":
+        interrupted += "; re-run to resume (finished chunks are kept)"
+    interrupts.set_message(interrupted)
     try:
         check_loop_kernels_switch()
         use_compile_cache()
@@ -875,17 +963,24 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"vbmsweep {args.command}: error: {exc}", file=sys.stderr)
             return 2
     try:
-        return args.func(args)
+        import numpy as np
+
+        with np.errstate(all="ignore"):  # an overflow in a user's input is reported as its own error
+            rc = args.func(args)
+        interrupts.check()  # an interrupt recorded after the command's last safe point
+        return rc
     except (CliError, ParameterError) as exc:
         print(f"vbmsweep {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print(f"vbmsweep {args.command}: interrupted; re-run to resume (finished chunks are kept)", file=sys.stderr)
+        interrupts.acknowledge()
+        print(interrupted, file=sys.stderr)
         return 130
     except OSError as exc:  # the environment: a full disk, a read-only filesystem, a vanished folder
         where = f"{exc.filename}: " if getattr(exc, "filename", None) else ""
         what = exc.strerror or str(exc).splitlines()[0]
-        print(f"vbmsweep {args.command}: error: {where}{what}{_os_hint(exc.errno)}", file=sys.stderr)
+        hint = _os_hint(exc.errno) if args.command == "run" else ""
+        print(f"vbmsweep {args.command}: error: {where}{what}{hint}", file=sys.stderr)
         return 1
 
 
@@ -900,18 +995,5 @@ def _os_hint(code: int | None) -> str:
     return ""
 
 
-def console() -> None:
-    """The ``vbmsweep`` command: :func:`main`, and after Ctrl-C an immediate exit (130) once the
-    message is out, since tearing down the interpreter under a running XLA computation can crash."""
-    import os
-
-    rc = main()
-    if rc == 130:
-        sys.stdout.flush()
-        sys.stderr.flush()
-        os._exit(130)
-    sys.exit(rc)
-
-
 if __name__ == "__main__":
-    console()
+    sys.exit(main())

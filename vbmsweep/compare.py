@@ -204,8 +204,8 @@ def report(dataset: str | Path, out_dir: str | Path | None = None, tol: theorem.
 
     dataset = Path(dataset)
     out_dir = Path(out_dir) if out_dir is not None else dataset / "compare"
-    out_dir.mkdir(parents=True, exist_ok=True)
     ev, rep, cex = analyse(dataset, tol, confirm, max_confirm, max_confirm_fine, df=df)
+    out_dir.mkdir(parents=True, exist_ok=True)  # after the dataset is read: nothing made beside a non-dataset
     name = (store.read_manifest(dataset) or {}).get("experiment", dataset.name)
     ts = ", ".join(f"{t:g}" for t in rep["ts_s"])
     lines = [f"# The paper's theorem against simulation: `{name}`", "",

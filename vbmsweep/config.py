@@ -7,6 +7,7 @@ validation runs over the whole design before any simulation starts.
 from __future__ import annotations
 
 import hashlib
+import math
 import re
 import tomllib
 from dataclasses import dataclass
@@ -17,7 +18,13 @@ import numpy as np
 
 from .controllers import CONTROLLER_IDS
 from .design import DESIGN_KINDS, Axis, Design, Scenario
-from .params import PARAMETERS, STATIC_NAMES, ParameterError, check_consistency, defaults
+from .params import (
+    PARAMETERS,
+    STATIC_NAMES,
+    ParameterError,
+    check_consistency,
+    defaults,
+)
 
 TOP_KEYS = {"name", "description", "seed", "horizon_s", "ts_s", "method", "dtype", "substeps", "use_observer", "leap",
             "chunk_size", "output", "controller", "base", "design", "monte_carlo", "scenarios"}
@@ -26,6 +33,8 @@ DTYPES = ("float64", "float32")
 MAX_RUNS = 100_000_000
 BYTES_PER_RUN_IN_FLIGHT = 4096  # parameters, carry and outputs of one run, measured with margin
 MAX_MAX_PERIODS = 1 << 31
+MAX_EXPERIMENT_BYTES = 1 << 20
+"""An experiment file is at most 1 MiB (the shipped ones are under 4 kB)."""
 
 
 class ConfigError(ValueError):
@@ -156,20 +165,47 @@ def _axis(name: str, spec: Any, kind: str) -> Axis:
     return Axis(name, dist=dist, low=lo, high=hi)
 
 
+def canonical(x: Any) -> Any:
+    """The parsed experiment with every number by value: a float that is a whole number becomes
+    that integer (``600.0`` and ``600`` are one experiment), booleans and other values as they are."""
+    if isinstance(x, dict):
+        return {k: canonical(v) for k, v in x.items()}
+    if isinstance(x, list):
+        return [canonical(v) for v in x]
+    if isinstance(x, float) and math.isfinite(x) and x.is_integer():
+        return int(x)
+    return x
+
+
 def canonical_sha256(doc: dict) -> str:
-    """An experiment's identity: the sha256 of its parsed content in canonical JSON (sorted keys),
-    so comments, key order and formatting do not change it, while any value does."""
+    """An experiment's identity: the sha256 of its parsed content in canonical JSON (sorted keys,
+    numbers by value: :func:`canonical`), so comments, key order, formatting and ``600`` against
+    ``600.0`` do not change it, while any value does."""
     import json
 
-    return hashlib.sha256(json.dumps(doc, sort_keys=True, separators=(",", ":"), default=str).encode()).hexdigest()
+    text = json.dumps(canonical(doc), sort_keys=True, separators=(",", ":"), default=str)
+    return hashlib.sha256(text.encode()).hexdigest()
 
 
 def parse(text: str, source: str = "<string>", output: str | Path | None = None) -> Experiment:
     """Validate an experiment's TOML text; raises :class:`ConfigError`."""
+    if len(text.encode("utf-8", errors="replace")) > MAX_EXPERIMENT_BYTES:
+        raise ConfigError(f"{source}: larger than {MAX_EXPERIMENT_BYTES:,} bytes, the limit of an experiment")
     try:
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{source}: not valid TOML: {exc}") from None
+        raise ConfigError(f"{source}: not valid TOML: {' '.join(str(exc).split())}") from None
+    except RecursionError:
+        raise ConfigError(f"{source}: not valid TOML here: arrays or tables nested too deep") from None
+    except (ValueError, OverflowError) as exc:  # e.g. an integer of thousands of digits
+        raise ConfigError(f"{source}: not valid TOML here: {' '.join(str(exc).split())[:200]}") from None
+    try:
+        return _parse_doc(doc, text, source, output)
+    except RecursionError:
+        raise ConfigError(f"{source}: arrays or tables nested too deep") from None
+
+
+def _parse_doc(doc: dict, text: str, source: str, output: str | Path | None) -> Experiment:
     _unknown("", doc, TOP_KEYS)
     name = doc.get("name")
     if not isinstance(name, str) or not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,99}", name):
@@ -368,14 +404,36 @@ def _check_rows(design: Design, chunk_size: int) -> None:
             raise ConfigError("horizon_s / ts_s: at most 2^31 control periods per run")
 
 
-def load(path: str | Path, output: str | Path | None = None) -> Experiment:
-    """Read and validate an experiment file."""
+def read_experiment_file(path: str | Path) -> str:
+    """The text of an experiment file: a regular file (not a FIFO or a device, which could hang or
+    never end) of at most :data:`MAX_EXPERIMENT_BYTES` bytes of UTF-8."""
+    import os
+    import stat
+
     p = Path(path)
     try:
-        text = p.read_bytes().decode("utf-8")
+        fd = os.open(p, os.O_RDONLY | os.O_NONBLOCK)  # a FIFO opens without waiting for a writer
     except OSError as exc:
         raise ConfigError(f"cannot read experiment file {str(p)!r}: {exc.strerror}") from None
+    try:
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            raise ConfigError(f"{str(p)!r} is not a regular file: an experiment is a TOML file")
+        data = b""
+        while len(data) <= MAX_EXPERIMENT_BYTES and (block := os.read(fd, 1 << 16)):
+            data += block
+    except OSError as exc:
+        raise ConfigError(f"cannot read experiment file {str(p)!r}: {exc.strerror}") from None
+    finally:
+        os.close(fd)
+    if len(data) > MAX_EXPERIMENT_BYTES:
+        raise ConfigError(f"{str(p)!r} is larger than {MAX_EXPERIMENT_BYTES:,} bytes, the limit of an experiment file")
+    try:
+        return data.decode("utf-8")
     except UnicodeDecodeError:
         raise ConfigError(f"{str(p)!r} is not a UTF-8 text file: an experiment is a TOML file") from None
-    return parse(text, str(p), output)
+
+
+def load(path: str | Path, output: str | Path | None = None) -> Experiment:
+    """Read and validate an experiment file (:func:`read_experiment_file`, :func:`parse`)."""
+    return parse(read_experiment_file(path), str(path), output)
 

@@ -123,7 +123,7 @@ def compile_task(text: str, output: str, meta: dict, devices_per_worker: int, co
 def run_chunk_task(text: str, output: str, index: int, meta: dict, devices_per_worker: int = 1,
                    cores: dict | None = None, compile_cache: str | None = None) -> dict:
     """Worker side: simulate chunk ``index`` and write it atomically, with this worker's provenance
-    in the chunk's metadata.  Returns the index, the worker's description, the task's seconds and
+    in the chunk's metadata.  Returns the index, the chunk's manifest record, the worker's description, the task's seconds and
     its start and end (``time.time()``, for the benchmark's figures)."""
     from . import store
     from .runner import simulate_chunk
@@ -131,13 +131,18 @@ def run_chunk_task(text: str, output: str, index: int, meta: dict, devices_per_w
     started, t0 = time.time(), time.perf_counter()
     here = _setup_worker(devices_per_worker, cores, compile_cache)
     exp = _experiment(text, output, meta.get("engine", "leap"))
+    from .runner import expected_rows
+
     final = Path(output) / store.chunk_name(index)
-    if not final.exists():  # a retried task after its first attempt finished
+    first = index * exp.chunk_size
+    if final.exists():  # a retried task after its first attempt finished
+        record = store.chunk_record(final, index, first, expected_rows(exp, index))
+    else:
         chunk_meta = {**meta, **{k: here[k] for k in ("version", "git_revision", "jax_version", "jax_device", "xla_loop_kernels")},
                       "worker_host": here["host"], "worker_name": here["worker"]}
-        store.write_chunk(output, index, simulate_chunk(exp, index), chunk_meta)
+        record = store.write_chunk(output, index, simulate_chunk(exp, index), chunk_meta, first_run=first)
     worker = f"{here['host']}/{here['worker']}: {here['jax_device']} (cores {here['cores']})"
-    return {"index": index, "worker": worker, "seconds": time.perf_counter() - t0,
+    return {"index": index, "record": record, "worker": worker, "seconds": time.perf_counter() - t0,
             "started": started, "ended": time.time()}
 
 
@@ -243,7 +248,7 @@ class DaskExecutor:
                 self.tasks.append(done)
                 if done["worker"] not in self.workers:
                     self.workers = sorted([*self.workers, done["worker"]])
-                yield done["index"]
+                yield done["index"], done["record"]
             self.wall_seconds = time.perf_counter() - t0
         finally:
             try:

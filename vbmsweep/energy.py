@@ -205,8 +205,8 @@ def report(dataset: str | Path, out_dir: str | Path | None = None, reference: di
 
     dataset = Path(dataset)
     out_dir = Path(out_dir) if out_dir else dataset / "energy"
+    df = load(dataset)  # first: nothing is created beside a folder that is not a dataset
     out_dir.mkdir(parents=True, exist_ok=True)
-    df = load(dataset)
     if not (df["controller_id"] == 0).any():
         raise ValueError("the dataset needs VSC runs (controller_id 0) under each condition")
     for k, d in (("drive_efficiency", None), ("brake_release_j", 0.0)):

@@ -14,7 +14,6 @@ from .config import Experiment
 from .integrate import simulate
 from .params import BATTERY_V, make_params
 
-
 CRITERIA = ("stable", "bounded")
 
 
@@ -84,8 +83,6 @@ def refine_experiment(exp: Experiment, out: str | Path | None = None, tol_v: flo
     res = critical_u_switch(full, exp, tol_v=tol_v, th=th, criterion=criterion)
     res = res[[*settings, "critical_u_switch_v", "bracket_low_v", "status", "simulations"]]
     path = Path(out) if out else Path(f"{exp.output}-critical")
-    path.mkdir(parents=True, exist_ok=True)
-    meta = {"experiment": exp.text, "experiment_sha256": exp.sha256, "tol_v": str(tol_v), "criterion": criterion,
+    meta = {"experiment_sha256": exp.sha256, "tol_v": str(tol_v), "criterion": criterion,
             **store.provenance()}
-    store.write_chunk(path, 0, {k: res[k].to_numpy() for k in res.columns}, meta)
-    return path
+    return store.write_dataset(path, {k: res[k].to_numpy() for k in res.columns}, meta, f"{exp.name}-critical")

@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import sys
+import threading
 from pathlib import Path
 from typing import Iterable
 
 import numpy as np
 
-from . import store
+from . import interrupts, store
 from .config import Experiment
 from .controllers import SWITCH, for_batch
 from .disturbances import DisturbanceTerms
@@ -158,33 +159,44 @@ def simulate_table(rows, ts_factor: int = 1, controller=None, chunk_size: int = 
     return out
 
 
-def _manifest(exp: Experiment, complete: bool, prov: dict) -> dict:
-    return {"experiment": exp.name, "sha256": exp.sha256, "n_runs": len(exp), "chunk_size": exp.chunk_size,
-            "n_chunks": n_chunks(exp), "complete": complete, "updated": store.now_iso(), **prov}
+def _manifest(exp: Experiment, complete: bool, prov: dict, records: dict[int, dict]) -> dict:
+    return {"format": store.FORMAT, "experiment": exp.name, "sha256": exp.sha256, "n_runs": len(exp),
+            "chunk_size": exp.chunk_size, "n_chunks": n_chunks(exp), "complete": complete, "updated": store.now_iso(),
+            **prov, "chunks": {str(i): records[i] for i in sorted(records)}}
 
 
-def prepare_output(exp: Experiment, force: bool = False) -> Path:
-    """Create or check the output folder; refuse another experiment's dataset unless ``force``."""
+def prepare_output(exp: Experiment, force: bool = False) -> dict[int, dict]:
+    """Create or check the output folder; refuse another experiment's dataset unless ``force``, and
+    a ``manifest.json`` that is not vbmsweep's always.  Returns the chunk records of the manifest
+    (none where there is no manifest of this experiment, so every chunk on disk is recomputed)."""
     out = Path(exp.output)
     out.mkdir(parents=True, exist_ok=True)
-    man = store.read_manifest(out)
+    state, man = store.manifest_state(out)
+    if state == "foreign":
+        raise RunError(f"{out / store.MANIFEST} is not a vbmsweep manifest (damaged, or another program's); "
+                       "vbmsweep replaces only its own datasets: choose another --out, or remove that file yourself")
+    records: dict[int, dict] = {}
     if man is not None and man.get("sha256") != exp.sha256:
         if not force:
-            raise RunError(f"{out} holds a dataset of a different experiment text (sha256 {man.get('sha256', '?')[:12]}); "
+            raise RunError(f"{out} holds a dataset of a different experiment (sha256 {str(man.get('sha256', '?'))[:12]}); "
                            "rerun with --force to replace it, or choose another --out")
         store.clear(out)
     elif man is None and store.chunk_files(out):
-        # a lost or damaged manifest: the chunks say whose they are (each is verified before reuse)
         owners = {store.chunk_sha256(p) for p in store.chunk_files(out)} - {None}
         if owners != {exp.sha256}:
             if not force:
-                raise RunError(f"{out} holds chunk files of another experiment and no readable manifest; rerun "
+                raise RunError(f"{out} holds chunk files of another experiment and no manifest; rerun "
                                "with --force to replace them, or choose another --out")
             store.clear(out)
         else:
-            print(f"vbmsweep: {out}: manifest missing or damaged; rebuilt from the chunks' metadata", file=sys.stderr)
+            print(f"vbmsweep: {out}: no manifest vouches for the chunk files here; recomputing them", file=sys.stderr)
+    elif man is not None:
+        records = store.recorded_chunks(man)
+        if not records and store.chunk_files(out):
+            print(f"vbmsweep: {out}: the manifest records no chunk contents (an older vbmsweep's); recomputing "
+                  "the chunks", file=sys.stderr)
     store.remove_stale_temporaries(out)
-    return out
+    return records
 
 
 def compile_chunks(exp: Experiment, rank: int = 0, count: int = 1) -> int:
@@ -200,18 +212,18 @@ def compile_chunks(exp: Experiment, rank: int = 0, count: int = 1) -> int:
     return compile_share(programs, rank, count)
 
 
-def pending_chunks(exp: Experiment) -> list[int]:
-    done = store.done_chunks(exp.output)
-    return [i for i in range(n_chunks(exp)) if i not in done]
+def expected_rows(exp: Experiment, index: int) -> int:
+    return min(exp.chunk_size, len(exp) - index * exp.chunk_size)
 
 
 def run_experiment(exp: Experiment, *, force: bool = False, progress: bool = True,
                    executor=None) -> Path:
-    """Run every chunk not yet on disk; return the dataset folder.
+    """Run every chunk the manifest does not vouch for; return the dataset folder.
 
-    ``executor``, if given, is a callable ``(exp, chunk_indices, metadata) -> iterable of finished
-    chunk indices`` (the Dask backend); by default chunks run here, in order.  The whole run holds
-    the dataset's writer lock: a second writer is refused with the holder's PID."""
+    ``executor``, if given, is a callable ``(exp, chunk_indices, metadata) -> iterable of
+    (index, manifest record)`` for finished chunks (the Dask backend); by default chunks run here,
+    in order.  The whole run holds the dataset's writer lock: a second writer is refused with the
+    holder's PID."""
     out = Path(exp.output)
     out.mkdir(parents=True, exist_ok=True)
     try:
@@ -221,50 +233,80 @@ def run_experiment(exp: Experiment, *, force: bool = False, progress: bool = Tru
         raise RunError(str(exc)) from None
 
 
-def verify_chunks(exp: Experiment) -> list[tuple[int, str]]:
-    """Check every chunk file on disk (footer row count, experiment sha256); remove the bad ones so
-    they are recomputed, and return ``(index, why)`` for each."""
-    bad = []
-    for i in sorted(store.done_chunks(exp.output)):
+def verify_chunks(exp: Experiment, records: dict[int, dict]) -> list[tuple[int | str, str]]:
+    """Check every chunk file on disk against the manifest's record of it (size and sha256 of the
+    whole file, run range and row count); remove what the manifest does not vouch for, so it is
+    recomputed, and drop its record.  Returns ``(index or file name, why)`` for each."""
+    bad: list[tuple[int | str, str]] = []
+    out = Path(exp.output)
+    for i in list(records):
+        rec = records[i]
+        if (i >= n_chunks(exp) or rec.get("n_rows") != expected_rows(exp, i)
+                or rec.get("first_run") != i * exp.chunk_size):
+            del records[i]
+    on_disk = {store.chunk_index(p.name): p for p in store.chunk_files(out)}
+    for i, p in sorted(on_disk.items()):
         if i >= n_chunks(exp):
             why = "beyond the experiment's last chunk"
+        elif i not in records:
+            why = "not recorded in the manifest"
         else:
-            why = store.chunk_problem(Path(exp.output) / store.chunk_name(i),
-                                      min(exp.chunk_size, len(exp) - i * exp.chunk_size), exp.sha256)
+            why = store.record_problem(p, records[i])
         if why:
-            (Path(exp.output) / store.chunk_name(i)).unlink()
+            if p.is_dir() and not p.is_symlink():  # not vbmsweep's to delete
+                raise RunError(f"{p} is a folder where a chunk file belongs; move it away and re-run")
+            p.unlink()
+            records.pop(i, None)
             bad.append((i, why))
+    for i in [i for i in records if i not in on_disk]:
+        del records[i]  # listed, never landed (a writer stopped between the manifest and the rename)
     return bad
 
 
 def _run_locked(exp: Experiment, force: bool, progress: bool, executor) -> Path:
-    out = prepare_output(exp, force)
-    for i, why in verify_chunks(exp):
+    out = Path(exp.output)
+    records = prepare_output(exp, force)
+    for i, why in verify_chunks(exp, records):
         print(f"vbmsweep: recomputing {store.chunk_name(i)}: {why}", file=sys.stderr)
     prov = store.provenance()
     earlier_workers = (store.read_manifest(out) or {}).get("workers") or []  # a resumed Dask run keeps them
-    meta = {"experiment": exp.text, "experiment_sha256": exp.sha256, "experiment_name": exp.name,
+    meta = {"experiment_sha256": exp.sha256, "experiment_name": exp.name,
             "engine": "leap" if exp.leap else "per-period", **prov}
     store.write_text_atomic(out / "experiment.toml", exp.text)
-    store.write_manifest(out, _manifest(exp, False, prov))
-    todo = pending_chunks(exp)
+    lock = threading.Lock()
+
+    def record(i: int, rec: dict) -> None:
+        with lock:
+            records[i] = rec
+            store.write_manifest(out, _manifest(exp, False, prov, records))
+
+    store.write_manifest(out, _manifest(exp, False, prov, records))
+    todo = [i for i in range(n_chunks(exp)) if i not in records]
     total = len(exp)
-    done_runs = total - sum(min(exp.chunk_size, total - i * exp.chunk_size) for i in todo)
+    done_runs = total - sum(expected_rows(exp, i) for i in todo)
     bar = _progress(total, done_runs, exp.name, enabled=progress)
-    finished: Iterable[int] = (executor or run_local)(exp, todo, meta)
-    for i in finished:
-        bar.update(min(exp.chunk_size, total - i * exp.chunk_size))
+    if executor is None:
+        finished: Iterable = run_local(exp, todo, meta, record)
+    else:
+        finished = executor(exp, todo, meta)
+    for i, rec in finished:
+        if executor is not None:
+            record(i, rec)
+        bar.update(expected_rows(exp, i))
+        interrupts.check()
     bar.close()
-    complete = not pending_chunks(exp)
+    complete = all(i in records for i in range(n_chunks(exp)))
     workers = sorted(set(earlier_workers) | set(getattr(executor, "workers", None) or []))  # who computed chunks
-    store.write_manifest(out, _manifest(exp, complete, {**prov, "workers": workers} if workers else prov))
+    with lock:
+        store.write_manifest(out, _manifest(exp, complete, {**prov, "workers": workers} if workers else prov, records))
     return out
 
 
-def run_local(exp: Experiment, todo: list[int], meta: dict) -> Iterable[int]:
+def run_local(exp: Experiment, todo: list[int], meta: dict, on_record=None) -> Iterable[tuple[int, dict]]:
     """Simulate the chunks in order; each chunk's Parquet file is written by a second thread while
     the next chunk computes (pyarrow releases the GIL), and a chunk counts as finished once its
-    file is in place.  Writes are atomic, and an interruption waits for the write in flight."""
+    file is in place; ``on_record(index, record)`` runs before each rename (the manifest update).
+    Writes are atomic, and an interruption waits for the write in flight."""
     from concurrent.futures import ThreadPoolExecutor
 
     varying, terms = _varying_mask(exp), _terms(exp)
@@ -275,15 +317,17 @@ def run_local(exp: Experiment, todo: list[int], meta: dict) -> Iterable[int]:
             nonlocal pending
             i_done, fut = pending
             pending = None
-            fut.result()
-            return i_done
+            return i_done, fut.result()
 
         try:
             for i in todo:
+                interrupts.check()  # Ctrl-C under the vbmsweep command lands here (vbmsweep.interrupts)
                 cols = simulate_chunk(exp, i, varying, terms)
+                interrupts.check()
                 if pending is not None:
                     yield landed()
-                pending = (i, writer.submit(store.write_chunk, exp.output, i, cols, meta))
+                pending = (i, writer.submit(store.write_chunk, exp.output, i, cols, meta, i * exp.chunk_size,
+                                            on_record))
             if pending is not None:
                 yield landed()
         finally:
