@@ -12,7 +12,8 @@ each (so both meet a warm JAX compile cache).  Three measurements per repetition
   compile, simulate, write Parquet), wall time of the process;
 - ``resume``: the same command again on the finished dataset (every chunk verified, none
   computed), wall time of the process;
-- ``load``: ``vbmsweep.store.load(D)`` (all columns, all rows) inside a process, import excluded.
+- ``load``: ``vbmsweep.store.load(D)`` (all columns, all rows) inside a process, import excluded:
+  the first call, and the best of three more.
 
 The rows both trees write are compared (identical, column by column).  The table gives medians
 and the ratio after / before.
@@ -38,9 +39,12 @@ REPO = HERE.parent
 LOAD_SNIPPET = """
 import sys, time
 from vbmsweep.store import load
-t = time.perf_counter()
-df = load(sys.argv[1])
-print(time.perf_counter() - t, len(df))
+times = []
+for _ in range(4):
+    t = time.perf_counter()
+    df = load(sys.argv[1])
+    times.append(time.perf_counter() - t)
+print(times[0], min(times[1:]))
 df.to_parquet(sys.argv[2])
 """
 
@@ -53,11 +57,37 @@ def run_cli(tree: Path, args: list[str]) -> float:
     return time.perf_counter() - t0
 
 
-def load_time(tree: Path, dataset: Path, rows_out: Path) -> float:
+def load_times(tree: Path, dataset: Path, rows_out: Path) -> tuple[float, float]:
+    """The first ``load`` in a fresh process (import excluded) and the best of three after it."""
     env = dict(os.environ, PYTHONPATH=str(tree))
     out = subprocess.run([sys.executable, "-c", LOAD_SNIPPET, str(dataset), str(rows_out)], env=env,
                          check=True, capture_output=True, text=True, cwd=tree).stdout.split()
-    return float(out[0])
+    return float(out[0]), float(out[1])
+
+
+def same_rows(a_path: Path, b_path: Path) -> tuple[bool, int, int, list[str]]:
+    """Whether two row files hold the same values, NaN equal to NaN, list columns element by
+    element; with both row counts and the columns that differ."""
+    import pyarrow.compute as pc
+    import pyarrow.parquet as pq
+
+    a, b = pq.read_table(a_path), pq.read_table(b_path)
+    differ = []
+    for name in sorted(set(a.column_names) | set(b.column_names)):
+        if name not in a.column_names or name not in b.column_names:
+            differ.append(name)
+            continue
+        x, y = a[name].combine_chunks(), b[name].combine_chunks()
+        if str(x.type).startswith("list"):
+            if not pc.all(pc.equal(pc.list_value_length(x).fill_null(-1),
+                                   pc.list_value_length(y).fill_null(-1))).as_py():
+                differ.append(name)
+                continue
+            x, y = x.flatten(), y.flatten()
+        xn, yn = x.to_numpy(zero_copy_only=False), y.to_numpy(zero_copy_only=False)
+        if not (np.array_equal(xn, yn, equal_nan=True) if xn.dtype.kind == "f" else np.array_equal(xn, yn)):
+            differ.append(name)
+    return a.num_rows == b.num_rows and not differ, a.num_rows, b.num_rows, differ
 
 
 def git_rev(tree: Path) -> str:
@@ -84,12 +114,12 @@ def main(argv=None) -> int:
     p.add_argument("--before", type=Path, required=True)
     p.add_argument("--after", type=Path, default=REPO)
     p.add_argument("--experiment", type=Path, default=REPO / "experiments" / "grid-1e6.toml")
-    p.add_argument("--repeat", type=int, default=3)
+    p.add_argument("--repeat", type=int, default=5)
     p.add_argument("--out", type=Path, default=HERE / "RUN_LOAD.md")
     a = p.parse_args(argv)
     trees = {"before": a.before.resolve(), "after": a.after.resolve()}
     exp = str(a.experiment.resolve())
-    times = {k: {"run": [], "resume": [], "load": []} for k in trees}
+    times = {k: {"run": [], "resume": [], "load": [], "load_warm": []} for k in trees}
     with tempfile.TemporaryDirectory(prefix="bench-run-load-") as tmp:
         tmp = Path(tmp)
         for rep in range(a.repeat + 1):
@@ -98,20 +128,14 @@ def main(argv=None) -> int:
                 args = ["run", exp, "--out", str(ds), "--no-figure", "--no-progress"]
                 t_run = run_cli(tree, args)
                 t_resume = run_cli(tree, args)
-                t_load = load_time(tree, ds, tmp / f"{name}-rows.parquet")
+                t_load, t_warm = load_times(tree, ds, tmp / f"{name}-rows.parquet")
                 print(f"{name} rep {rep}{' (warm-up)' if rep == 0 else ''}: run {t_run:.2f} s, "
-                      f"resume {t_resume:.2f} s, load {t_load:.2f} s", flush=True)
+                      f"resume {t_resume:.2f} s, load {t_load:.2f} s (then {t_warm:.2f} s)", flush=True)
                 if rep:
-                    for k, v in (("run", t_run), ("resume", t_resume), ("load", t_load)):
+                    for k, v in (("run", t_run), ("resume", t_resume), ("load", t_load), ("load_warm", t_warm)):
                         times[name][k].append(v)
                 shutil.rmtree(ds)
-        import pandas as pd
-
-        before = pd.read_parquet(tmp / "before-rows.parquet")
-        after = pd.read_parquet(tmp / "after-rows.parquet")
-        common = [c for c in before.columns if c in after.columns]
-        same = len(before) == len(after) and all(
-            np.array_equal(before[c].to_numpy(), after[c].to_numpy()) for c in common)
+        same, n_before, n_after, differ = same_rows(tmp / "before-rows.parquet", tmp / "after-rows.parquet")
     lines = [
         "# `run` and `load` before and after content-verified chunks (issue 41)",
         "",
@@ -127,14 +151,15 @@ def main(argv=None) -> int:
     ]
     for k, label in (("run", "`run` (fresh folder, process wall time)"),
                      ("resume", "`run` again (finished dataset: verify only)"),
-                     ("load", "`store.load` (all rows and columns)")):
+                     ("load", "`store.load`, first call in a process (all rows and columns)"),
+                     ("load_warm", "`store.load`, best of the next three calls")):
         b, f = np.median(times["before"][k]), np.median(times["after"][k])
         sb = f"{min(times['before'][k]):.2f}–{max(times['before'][k]):.2f}"
         sf = f"{min(times['after'][k]):.2f}–{max(times['after'][k]):.2f}"
         lines.append(f"| {label} | {b:.2f} | {f:.2f} | {f / b:.3f} | {sb} | {sf} |")
-    lines += ["", f"Rows: {len(after)} after, {len(before)} before; the {len(common)} common columns "
-              f"{'are identical' if same else 'DIFFER'}; columns only after: "
-              f"{sorted(set(after.columns) - set(before.columns)) or 'none'}."]
+    lines += ["", f"Rows: {n_after} after, {n_before} before; "
+              + ("every column identical (NaN equal to NaN, lists element by element)." if same
+                 else f"columns that DIFFER: {', '.join(differ)}.")]
     a.out.write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     return 0 if same else 1
