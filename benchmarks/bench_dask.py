@@ -80,12 +80,12 @@ def scheduling_overhead(text: str, out: Path, engine: str, n_workers: int) -> tu
     1 - (seconds inside tasks) / (the seconds each worker spent from the start of its first task
     to the end of its last), i.e. the gaps Dask leaves between a worker's tasks.  The shared
     compile is how long the chunks waited while the workers compiled their programs, each its
-    share (:mod:`vbmsweep.distributed`), from the first submission."""
+    share (:mod:`vbmsweep.sweep.distributed`), from the first submission."""
     import dataclasses
 
-    from vbmsweep.config import parse
-    from vbmsweep.distributed import DaskExecutor
-    from vbmsweep.runner import run_experiment
+    from vbmsweep.sweep.config import parse
+    from vbmsweep.sweep.distributed import DaskExecutor
+    from vbmsweep.sweep.runner import run_experiment
 
     exp = parse(text, output=out)
     exp = dataclasses.replace(exp, leap=engine == "leap")

@@ -1,5 +1,5 @@
 """Simulated steps per second of the batched engine beside other implementations of the same
-model in the same run (ratios), written to benchmarks/RESULTS.md.
+model in the same run (ratios), written to benchmarks/ENGINE.md.
 
     python benchmarks/bench_engine.py            # N = 1e2 ... 1e6 runs x 1 h at ts = 0.1 s
     python benchmarks/bench_engine.py --quick    # N = 1e3 only, 60 s simulated
@@ -49,6 +49,13 @@ def machine() -> dict:
             "jax": jax.__version__, "numpy": np.__version__, "platform": platform.platform()}
 
 
+def command() -> str:
+    """This process's command line as a results file quotes it: ``python benchmarks/NAME.py ARGS``."""
+    import shlex
+
+    return "python " + shlex.join([f"benchmarks/{Path(sys.argv[0]).name}", *sys.argv[1:]])
+
+
 def numpy_loop(n: int, steps: int, seed: int = 0) -> float:
     """Steps/s of a NumPy vectorised loop: VSC + exact step + metrics, n runs, one step per period."""
     rng = np.random.default_rng(seed)
@@ -63,8 +70,8 @@ def numpy_loop(n: int, steps: int, seed: int = 0) -> float:
     v = np.zeros(n)
     f = psi * rg * z
     up = np.zeros(n)
-    s2 = np.zeros(n); mx = np.abs(e0); on = np.zeros(n); vs = np.zeros(n)
-    sw = np.zeros(n); br = np.zeros(n); alpha = np.full((n, 8), np.nan); na = np.zeros(n, int)
+    s2, mx, on, vs = np.zeros(n), np.abs(e0), np.zeros(n), np.zeros(n)
+    sw, br, alpha, na = np.zeros(n), np.zeros(n), np.full((n, 8), np.nan), np.zeros(n, int)
     rows = np.arange(n)
     t0 = time.perf_counter()
     for _ in range(steps):
@@ -195,15 +202,15 @@ def flops_per_step() -> float:
     import jax.numpy as jnp
 
     jax.config.update("jax_enable_x64", True)
-    from vbmsweep import integrate as ig
-    from vbmsweep.params import RunParams, make_params
+    from vbmsweep.engine import period
+    from vbmsweep.engine.params import RunParams, make_params
 
     p, _ = make_params()
     dp = RunParams(*(jnp.asarray(np.asarray(x), dtype="float64") for x in p))
-    cfg = ig.SimConfig(n_periods=10)
-    setup = ig._step_matrices(dp, cfg)
-    f = jax.jit(lambda c, k: ig._period(c, k, dp, setup, cfg)[0])
-    ca = f.lower(ig._init(dp, cfg), jnp.int32(3)).compile().cost_analysis()
+    cfg = period.SimConfig(n_periods=10)
+    setup = period.step_matrices(dp, cfg)
+    f = jax.jit(lambda c, k: period.period_step(c, k, dp, setup, cfg)[0])
+    ca = f.lower(period.init_carry(dp, cfg), jnp.int32(3)).compile().cost_analysis()
     ca = ca if isinstance(ca, dict) else ca[0]
     return float(ca["flops"])
 
@@ -223,13 +230,13 @@ def peak_rss_mb() -> float:
 
 
 MAX_SIZE = 4_000_000
-"""The largest --sizes entry: an experiment's largest chunk (vbmsweep.config)."""
+"""The largest --sizes entry: an experiment's largest chunk (vbmsweep.sweep.config)."""
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--out", default=str(HERE / "RESULTS.md"))
+    ap.add_argument("--out", default=str(HERE / "ENGINE.md"))
     ap.add_argument("--sizes", help="comma-separated run counts (default 100 ... 1e6; --quick: 1000)")
     args = ap.parse_args()
     sizes = [1000] if args.quick else [100, 1000, 10_000, 100_000, 1_000_000]

@@ -1,4 +1,4 @@
-"""Exact period skipping (``vbmsweep.leap``) beside the per-period engine and the Numba per-period
+"""Exact period skipping (``vbmsweep.engine.leap``) beside the per-period engine and the Numba per-period
 loop, in one run, on the shipped experiments; written to benchmarks/LEAP.md.
 
     python benchmarks/bench_leap.py            # quickstart, paper-fig9, the 1e6 grid (a sample), uncertainty
@@ -10,7 +10,7 @@ is the best of three timed runs, a single one varied by 10-25 %).  The
 per-period engine costs the same for every run of an experiment (every run takes all its periods),
 so it is timed on a random sample of ``--sample`` runs; the leap's cost varies from run to run, so
 it runs the whole experiment except for the 1e6 grid (a random sample of ``--grid-sample`` runs; its
-end-to-end figure through ``vbmsweep run`` is measured separately, see LEAP.md).
+end-to-end figure through ``vbmsweep run`` is measured by grid_verdicts.py, GRID_VERDICTS.md).
 """
 
 from __future__ import annotations
@@ -30,8 +30,8 @@ sys.path.insert(0, str(HERE))
 
 
 def experiment_params(path: Path, sample: int | None, seed: int = 0):
-    from vbmsweep.config import load
-    from vbmsweep.params import make_params
+    from vbmsweep.engine.params import make_params
+    from vbmsweep.sweep.config import load
 
     exp = load(path, output="/tmp/unused")
     n = len(exp)
@@ -48,7 +48,7 @@ def timed(params, steps, leap: bool, dtype: str, chunk_size: int, repeat: int = 
     """``repeat`` timed runs after one that compiles: ``(seconds of each, yardstick values)``, with
     ``yardstick()`` (the Numba loop's periods/s) measured just before each timed run, so that each
     ratio compares two measurements of the same minute."""
-    from vbmsweep.integrate import simulate
+    from vbmsweep.engine.integrate import simulate
 
     simulate(params, n_periods=steps, leap=leap, dtype=dtype, chunk_size=chunk_size)  # compile
     times, ys = [], []
@@ -72,7 +72,7 @@ def main() -> None:
     import vbmsweep
 
     vbmsweep.use_cpu_devices()
-    from bench_engine import machine, numba_loop
+    from bench_engine import command, machine, numba_loop
 
     # (label, experiment, leap sample, chunk size: None = the experiment's)
     cases = [("quickstart", "quickstart", None, None),
@@ -112,13 +112,13 @@ def main() -> None:
             r["vs_numba_best"] = (periods_l / t_l) / nb if nb else None
             print(json.dumps(r), flush=True)
             rows.append(r)
-    write(rows, machine(), args.out)
+    write(rows, machine(), args.out, command())
 
 
-def write(rows, mach, out: str) -> None:
+def write(rows, mach, out: str, cmd: str = "python benchmarks/bench_leap.py") -> None:
     lines = [
         "# Exact period skipping: benchmark", "",
-        f"Measured {time.strftime('%Y-%m-%d')} with `python benchmarks/bench_leap.py`.", "",
+        f"Measured {time.strftime('%Y-%m-%d')} with `{cmd}`.", "",
         "Machine: " + ", ".join(f"{k} {v}" for k, v in mach.items()), "",
         "Control periods per second = runs x periods per run / wall time (compile excluded; best of 3 "
         "timed runs for both engines); both "

@@ -12,7 +12,7 @@ each (so both meet a warm JAX compile cache).  Three measurements per repetition
   compile, simulate, write Parquet), wall time of the process;
 - ``resume``: the same command again on the finished dataset (every chunk verified, none
   computed), wall time of the process;
-- ``load``: ``vbmsweep.store.load(D)`` (all columns, all rows) inside a process, import excluded:
+- ``load``: ``vbmsweep.load(D)`` (all columns, all rows) inside a process, import excluded:
   the first call, and the best of three more.
 
 The rows both trees write are compared (identical, column by column).  The table gives medians
@@ -35,10 +35,11 @@ import numpy as np
 
 HERE = Path(__file__).resolve().parent
 REPO = HERE.parent
+sys.path.insert(0, str(HERE))
 
 LOAD_SNIPPET = """
 import sys, time
-from vbmsweep.store import load
+from vbmsweep import load
 times = []
 for _ in range(4):
     t = time.perf_counter()
@@ -66,28 +67,14 @@ def load_times(tree: Path, dataset: Path, rows_out: Path) -> tuple[float, float]
 
 
 def same_rows(a_path: Path, b_path: Path) -> tuple[bool, int, int, list[str]]:
-    """Whether two row files hold the same values, NaN equal to NaN, list columns element by
-    element; with both row counts and the columns that differ."""
-    import pyarrow.compute as pc
+    """Whether two row files hold the same values bit for bit (:func:`same_rows.differing_columns`),
+    with both row counts and the columns that differ."""
     import pyarrow.parquet as pq
+    from same_rows import differing_columns
 
     a, b = pq.read_table(a_path), pq.read_table(b_path)
-    differ = []
-    for name in sorted(set(a.column_names) | set(b.column_names)):
-        if name not in a.column_names or name not in b.column_names:
-            differ.append(name)
-            continue
-        x, y = a[name].combine_chunks(), b[name].combine_chunks()
-        if str(x.type).startswith("list"):
-            if not pc.all(pc.equal(pc.list_value_length(x).fill_null(-1),
-                                   pc.list_value_length(y).fill_null(-1))).as_py():
-                differ.append(name)
-                continue
-            x, y = x.flatten(), y.flatten()
-        xn, yn = x.to_numpy(zero_copy_only=False), y.to_numpy(zero_copy_only=False)
-        if not (np.array_equal(xn, yn, equal_nan=True) if xn.dtype.kind == "f" else np.array_equal(xn, yn)):
-            differ.append(name)
-    return a.num_rows == b.num_rows and not differ, a.num_rows, b.num_rows, differ
+    differ = differing_columns(a, b)
+    return not differ, a.num_rows, b.num_rows, differ
 
 
 def git_rev(tree: Path) -> str:
@@ -158,7 +145,7 @@ def main(argv=None) -> int:
         sf = f"{min(times['after'][k]):.2f}–{max(times['after'][k]):.2f}"
         lines.append(f"| {label} | {b:.2f} | {f:.2f} | {f / b:.3f} | {sb} | {sf} |")
     lines += ["", f"Rows: {n_after} after, {n_before} before; "
-              + ("every column identical (NaN equal to NaN, lists element by element)." if same
+              + ("every column identical bit for bit." if same
                  else f"columns that DIFFER: {', '.join(differ)}.")]
     a.out.write_text("\n".join(lines) + "\n")
     print("\n".join(lines))

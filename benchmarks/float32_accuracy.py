@@ -1,6 +1,6 @@
 """Accuracy cost of float32 against float64 on the same sweep: stability verdicts and metrics.
 
-    python benchmarks/float32_accuracy.py [EXPERIMENT.toml]     # default experiments/quickstart.toml
+    python benchmarks/float32_accuracy.py [EXPERIMENT.toml] [--out FILE]   # default experiments/quickstart.toml
 
 Runs the experiment in both precisions (temporary outputs), classifies every run, and writes
 benchmarks/FLOAT32.md: verdict agreement and the size of the metric differences.
@@ -8,6 +8,7 @@ benchmarks/FLOAT32.md: verdict agreement and the size of the metric differences.
 
 from __future__ import annotations
 
+import argparse
 import sys
 import tempfile
 import time
@@ -16,22 +17,29 @@ from pathlib import Path
 import numpy as np
 
 HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
 
 
 def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("experiment", nargs="?", default=str(HERE.parent / "experiments" / "quickstart.toml"))
+    ap.add_argument("--out", default=str(HERE / "FLOAT32.md"))
+    args = ap.parse_args()
     import vbmsweep
 
     vbmsweep.use_cpu_devices()
-    from vbmsweep.classify import classify
-    from vbmsweep.runner import run_experiment
+    from bench_engine import command, machine
 
-    path = sys.argv[1] if len(sys.argv) > 1 else str(HERE.parent / "experiments" / "quickstart.toml")
+    from vbmsweep.analysis.classify import classify
+    from vbmsweep.sweep.runner import run_experiment
+
+    path = args.experiment
     frames, times = {}, {}
     with tempfile.TemporaryDirectory() as tmp:
         for dtype in ("float64", "float32"):
             text = Path(path).read_text()
             text = text.replace('method = "exact"', f'method = "exact"\ndtype = "{dtype}"', 1)
-            from vbmsweep.config import parse
+            from vbmsweep.sweep.config import parse
 
             exp = parse(text, path, output=Path(tmp) / dtype)
             t0 = time.perf_counter()
@@ -40,9 +48,10 @@ def main() -> None:
             frames[dtype] = classify(vbmsweep.load(out))
     a, b = frames["float64"], frames["float32"]
     n = len(a)
-    lines = ["# float32 against float64", "", f"Experiment `{Path(path).name}` ({n} runs), "
-             f"`python benchmarks/float32_accuracy.py`, measured {time.strftime('%Y-%m-%d')}. "
+    lines = ["# float32 against float64", "",
+             f"Measured {time.strftime('%Y-%m-%d')} with `{command()}`: experiment `{Path(path).name}` ({n} runs). "
              f"Sweep wall time: float64 {times['float64']:.1f} s, float32 {times['float32']:.1f} s (compile included).", "",
+             "Machine: " + ", ".join(f"{k} {v}" for k, v in machine().items()), "",
              "| verdict | runs that differ | share |", "|---|---:|---:|"]
     for k in ("diverged", "bounded", "contracting", "stable"):
         d = int(np.sum(a[k].to_numpy() != b[k].to_numpy()))
@@ -55,7 +64,7 @@ def main() -> None:
     lines += ["", "Reading: the closed loop amplifies rounding (MODEL.md), so individual switching instants move and "
               "per-run metrics differ by sampling-scale amounts; the verdict columns say whether that matters for a "
               "stability map."]
-    (HERE / "FLOAT32.md").write_text("\n".join(lines) + "\n")
+    Path(args.out).write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 
 

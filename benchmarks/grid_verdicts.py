@@ -8,11 +8,11 @@ Both datasets are written by the command line, as a user would (``--no-figure --
 complete dataset already in ``--work`` is reused (``vbmsweep run`` resumes).  The per-period engine
 takes about 11 minutes for the 1e6 grid on 2 cores, the leap about 35 s.  Compared, run for run
 (``run_id``): the counts (diverged, switch_count, brake_releases), the verdicts of
-``vbmsweep.classify.classify`` (bounded, contracting, stable), the continuous metrics where the
+``vbmsweep.analysis.classify.classify`` (bounded, contracting, stable), the continuous metrics where the
 counts agree, and the stability map: for each (E0, Z_ref) cell, the lowest U_switch at and above
 which every run of the cell is stable (bounded).  Over one hour the closed loop amplifies rounding,
-so a late decision can move by a sample (issue 12; benchmarks/LEAP_FLIPS.md explains the flips
-run by run); this script counts how often that changes what a user reads.
+so a late decision can move by a sample (issue 12; docs/engine.md, "Where the engines' decisions
+differ over an hour", explains such flips); this script counts how often that changes what a user reads.
 """
 
 from __future__ import annotations
@@ -73,11 +73,11 @@ def main() -> None:
     ap.add_argument("--work", default="/tmp/vbmsweep-grid-verdicts", help="folder of the two datasets")
     ap.add_argument("--out", default=str(HERE / "GRID_VERDICTS.md"))
     args = ap.parse_args()
-    from bench_engine import machine
+    from bench_engine import command, machine
 
     from vbmsweep import __version__, load
-    from vbmsweep.classify import classify
-    from vbmsweep.store import git_revision
+    from vbmsweep.analysis.classify import classify
+    from vbmsweep.sweep.store import git_revision
 
     work = Path(args.work)
     wall = {"per-period": run(Path(args.experiment), work / "per-period", leap=False),
@@ -86,7 +86,7 @@ def main() -> None:
     assert len(a) == len(b) and np.array_equal(a["run_id"], b["run_id"]), "the datasets hold different runs"
     n = len(a)
     lines = [f"# The {n:,} runs of `{Path(args.experiment).name}`: leap against `--no-leap`", "",
-             f"Measured {time.strftime('%Y-%m-%d')} with `python benchmarks/grid_verdicts.py` at "
+             f"Measured {time.strftime('%Y-%m-%d')} with `{command()}` at "
              f"{git_revision()[:7]} (vbmsweep {__version__}).", "",
              "Machine: " + ", ".join(f"{k} {v}" for k, v in machine().items()) + ".", "",
              "Wall time through `vbmsweep run --no-figure --no-progress` (0: an earlier complete dataset reused): "

@@ -3,11 +3,11 @@
 
     python benchmarks/leap_600s.py [--runs 20000] [--seed 1] [--out benchmarks/LEAP_600S.md]
 
-Four simulations of the same random runs (tests/test_leap.py::random_runs, 600 s): the
+Four simulations of the same random runs (leap_helpers.random_runs, 600 s): the
 per-period engine (A), the leap (B), the per-period engine with every entry of both modes' step
 matrices Phi moved up by Phi_ij * 2^-52 (D: one or two units in the last place of a float64 Phi,
 about the error the engine made when it stepped with Phi rather than its displacement Phi - I;
-tests/test_leap.py::phi_one_ulp_up), and the per-period engine with E0 moved by one unit in the last
+leap_helpers.phi_one_ulp_up), and the per-period engine with E0 moved by one unit in the last
 place of Z_ref (C).  For each metric it reports the largest relative difference
 |x - y| / max(1, |x|) and how many runs exceed 1e-9, for B, D and C against A, and how many runs
 differ in a count (switch_count, brake_releases, on_time_s, volt_seconds, diverged).  D and C
@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE.parent / "tests"))
+sys.path.insert(0, str(HERE))
 
 
 def main() -> None:
@@ -35,9 +35,11 @@ def main() -> None:
     ap.add_argument("--out", default=str(HERE / "LEAP_600S.md"))
     args = ap.parse_args()
 
-    from test_leap import COUNTS, count_differs, phi_one_ulp_up, random_runs, relative
-    from vbmsweep import integrate
-    from vbmsweep import metrics as mx
+    from bench_engine import machine
+    from leap_helpers import COUNTS, count_differs, phi_one_ulp_up, random_runs, relative
+
+    from vbmsweep.engine import integrate
+    from vbmsweep.engine import metrics as mx
 
     t0 = time.perf_counter()
     p, steps = random_runs(args.runs, seed=args.seed, horizon_s=600.0)
@@ -51,7 +53,9 @@ def main() -> None:
     lines = ["# Leap against per-period over 600 s, next to one rounding of Phi and of the input", "",
              f"Measured {time.strftime('%Y-%m-%d')} with `python benchmarks/leap_600s.py --runs {args.runs} "
              f"--seed {args.seed}` ({time.perf_counter() - t0:.0f} s).", "",
-             f"{args.runs} random 600 s runs (tests/test_leap.py::random_runs), each simulated four times: the "
+             "Machine: " + ", ".join(f"{k} {v}" for k, v in machine().items()), "",
+             f"{args.runs} random 600 s runs (benchmarks/leap_helpers.py::random_runs, a copy of "
+             "tests/test_leap.py's), each simulated four times: the "
              "per-period engine (A); the leap (B); the per-period engine with every entry of both modes' step "
              "matrices Phi moved up by Phi_ij 2^-52, one or two units in the last place of a float64 Phi (D, a "
              "probe of the engine's sensitivity to its matrices: about the error of stepping with Phi "

@@ -3,11 +3,11 @@
 
     python benchmarks/leap_xref.py [--runs 2000] [--seed 5] [--out benchmarks/LEAP_XREF.md]
 
-The reference is tests/xref_longdouble.py, an independent numpy port of the per-period recurrence written
-by the review, run in long double stepping with its long-double Phi - I (X). The same port run in float64
-with the engine's own matrices must reproduce the per-period engine (A) first: that validates the
-port. Then the per-period engine (A) and the leap (B) are each measured against X on
-final_error_m, the metric where they differ most.
+The reference is leap_helpers.simulate_ref (a copy of tests/xref_longdouble.py), an independent numpy
+port of the per-period recurrence written by the review, run in long double stepping with its
+long-double Phi - I (X).  The same port run in float64 with the engine's own matrices must reproduce
+the per-period engine (A) first: that validates the port.  Then the per-period engine (A) and the
+leap (B) are each measured against X on final_error_m, the metric where they differ most.
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE.parent / "tests"))
+sys.path.insert(0, str(HERE))
 
 
 def main() -> None:
@@ -30,10 +30,17 @@ def main() -> None:
     ap.add_argument("--out", default=str(HERE / "LEAP_XREF.md"))
     args = ap.parse_args()
 
-    from test_leap import COUNTS, count_differs, engine_step_matrices, random_runs, relative
-    from xref_longdouble import simulate_ref
+    from bench_engine import machine
+    from leap_helpers import (
+        COUNTS,
+        count_differs,
+        engine_step_matrices,
+        random_runs,
+        relative,
+        simulate_ref,
+    )
 
-    from vbmsweep import integrate
+    from vbmsweep.engine import integrate
 
     t0 = time.perf_counter()
     p, steps = random_runs(args.runs, seed=args.seed, horizon_s=600.0)
@@ -48,8 +55,10 @@ def main() -> None:
     lines = ["# Both engines against a long-double reference over 600 s", "",
              f"Measured {time.strftime('%Y-%m-%d')} with `python benchmarks/leap_xref.py --runs {args.runs} "
              f"--seed {args.seed}` ({time.perf_counter() - t0:.0f} s).", "",
-             f"{args.runs} random 600 s runs (tests/test_leap.py::random_runs). X: the independent port "
-             "`tests/xref_longdouble.py` in long double, stepping with its long-double Phi - I. Validation: the same port in "
+             "Machine: " + ", ".join(f"{k} {v}" for k, v in machine().items()), "",
+             f"{args.runs} random 600 s runs (benchmarks/leap_helpers.py::random_runs). X: the independent port "
+             "`leap_helpers.simulate_ref` (a copy of tests/xref_longdouble.py) in long double, stepping with its "
+             "long-double Phi - I. Validation: the same port in "
              f"float64 with the engine's matrices differs from the per-period engine in **{port_vs_a}** counts "
              f"({', '.join(counts)}) and by at most {port_fe:.2g} in final_error_m.", "",
              "final_error_m, relative difference from X (|x - y| / max(1, |x|)) over the runs whose counts "

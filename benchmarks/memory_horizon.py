@@ -35,7 +35,7 @@ import vbmsweep
 vbmsweep.use_cpu_devices()
 sys.path.insert(0, {here!r})
 from bench_leap import experiment_params
-from vbmsweep.integrate import periods_needed, simulate
+from vbmsweep.engine.integrate import periods_needed, simulate
 leap, horizon, n_runs = {leap!r}, {horizon!r}, {n_runs!r}
 exp, p, _ = experiment_params({path!r}, None)
 p = type(p)(*(np.asarray(x)[:n_runs] for x in p))
@@ -65,7 +65,7 @@ def main() -> None:
         ap.error(f"--horizons: each a finite number of seconds > 0, got {args.horizons}")
     if args.per_period_runs < 1:
         ap.error(f"--per-period-runs: an integer >= 1, got {args.per_period_runs}")
-    from bench_engine import machine
+    from bench_engine import command, machine
 
     path = str(REPO / "experiments" / "uncertainty.toml")
     rows = []
@@ -79,12 +79,12 @@ def main() -> None:
                  **json.loads(res.stdout.strip().splitlines()[-1])}
             print(json.dumps(r), flush=True)
             rows.append(r)
-    write(rows, machine(), args.out, time.perf_counter() - t_all)
+    write(rows, machine(), args.out, time.perf_counter() - t_all, command())
 
 
-def write(rows, mach, out: str, seconds: float) -> None:
+def write(rows, mach, out: str, seconds: float, cmd: str = "python benchmarks/memory_horizon.py") -> None:
     lines = ["# Memory against the horizon", "",
-             f"Measured {time.strftime('%Y-%m-%d')} with `python benchmarks/memory_horizon.py` ({seconds:.0f} s).", "",
+             f"Measured {time.strftime('%Y-%m-%d')} with `{cmd}` ({seconds:.0f} s).", "",
              "Machine: " + ", ".join(f"{k} {v}" for k, v in mach.items()), "",
              "Uncertainty's runs (per-run plants), the horizon replaced; one fresh process per row. Compiled: XLA's "
              "accounting of the programs the batch runs (one device; arguments, outputs, scratch). Peak RSS: the "

@@ -14,9 +14,10 @@ if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
 
-import vbmsweep  # noqa: E402,F401  (first: its import asks XLA for one kernel per loop, read when JAX's backend starts)
 import jax  # noqa: E402
 import pytest  # noqa: E402
+
+import vbmsweep  # noqa: E402,F401  (first: its import asks XLA for one kernel per loop, read when JAX's backend starts)
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
@@ -28,7 +29,7 @@ def _free_compiled_programs():
     suite's programs (the leap's per-run-plant programs are large) was seen to crash inside XLA's
     compiler late in the run."""
     yield
-    from vbmsweep import integrate, leap
+    from vbmsweep.engine import integrate, leap
 
     integrate._batched.cache_clear()
     leap._programs.cache_clear()

@@ -1,4 +1,4 @@
-"""The proof-step audit (vbmsweep.audit): cycle points on hand-built arrays, each audited quantity
+"""The proof-step audit (vbmsweep.analysis.audit): cycle points on hand-built arrays, each audited quantity
 against an independent scipy ``solve_ivp`` integration or a closed form, and the known finding
 (E_alpha = 0.6 m grows although the paper variant admits U = 14 V)."""
 
@@ -6,12 +6,12 @@ import re
 
 import numpy as np
 import pytest
+from reference import TABLE2
 from scipy.integrate import solve_ivp
 
-from reference import TABLE2
-from vbmsweep import audit, bounds
-from vbmsweep.integrate import simulate_trajectory
-from vbmsweep.params import make_params, n_periods
+from vbmsweep.analysis import audit, bounds
+from vbmsweep.engine.integrate import simulate_trajectory
+from vbmsweep.engine.params import make_params, n_periods
 
 A, B = 0.5, 0.035
 RG = TABLE2["rho"] * TABLE2["g"]

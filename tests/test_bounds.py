@@ -6,8 +6,8 @@ import math
 import numpy as np
 import pytest
 
-from vbmsweep import bounds
-from vbmsweep.params import make_params
+from vbmsweep.analysis import bounds
+from vbmsweep.engine.params import make_params
 
 P, _ = make_params()
 # Table 2 by hand
@@ -58,8 +58,7 @@ def test_worked_numbers_for_the_prototype():
 def test_eta_interval_is_exact():
     for u, ea, b in [(14.0, 1.0, 0.035), (12.5, 2.0, 0.07), (14.8, 0.5, 0.0175)]:
         adm = bounds.admissible(u, ea, b, p=P)
-        if not adm.admissible:
-            continue
+        assert adm.admissible  # each case has a non-empty eta interval (the first one by hand above)
         for eta, inside in [(adm.eta_min * (1 + 1e-9), True), (adm.eta_max * (1 - 1e-9), True),
                             (adm.eta_min * (1 - 1e-6), False), (adm.eta_max * (1 + 1e-6), False)]:
             lo = bounds.lower_113_v(eta, ea, b, p=P)

@@ -3,11 +3,11 @@ numpy reading of recorded trajectories (tests/cycle_reference.py)."""
 
 import numpy as np
 import pytest
-
 from cycle_reference import cycle_metrics, from_trajectory
 from test_engine import run_traj
-from vbmsweep import integrate
-from vbmsweep.params import make_params
+
+from vbmsweep.engine import integrate
+from vbmsweep.engine.params import make_params
 
 CYCLE_KEYS = ("alpha_e_m", "alpha_f_net_n", "peak_errors_m", "growth_3a_m", "exit_f_net_n", "growth_3b_n",
               "eta_measured_n_per_s", "z_deepest_m", "limit_cycle_m")
@@ -79,6 +79,7 @@ def test_batch_records_the_same_cycle_points_as_single_runs():
             np.testing.assert_array_equal(out[k][i], single[k], err_msg=f"{names[i]} {k}")
 
 
+@pytest.mark.slow
 def test_confirmation_at_finer_ts_converges():
     # the continuous-time growth is the limit of the sampled one: differences between successive
     # refinements (ts, ts/10, ts/100) of the same-side peak shrink

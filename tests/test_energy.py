@@ -7,9 +7,9 @@ import scipy.linalg
 from reference import TABLE2, reference_run
 from test_engine import CONST_U, _released_closed_form, run_traj
 
-from vbmsweep import integrate
-from vbmsweep.controllers import PID, SWITCH
-from vbmsweep.params import make_params
+from vbmsweep.engine import integrate
+from vbmsweep.engine.controllers import PID, SWITCH
+from vbmsweep.engine.params import make_params
 
 
 def test_zero_energy_when_the_brake_never_releases():
@@ -79,6 +79,7 @@ def test_brake_release_energy_is_added_per_release():
     assert m1["brake_releases"] == m0["brake_releases"]
 
 
+@pytest.mark.slow
 def test_surfacing_run_keeps_work_and_regeneration_non_negative():
     # an upward load step carries the vehicle above the surface within one long period: the gauge
     # pressure there is 0, so no work term (and no regeneration) may turn negative (review finding)
@@ -97,7 +98,7 @@ def test_no_energy_is_drawn_with_the_brake_on():
 
 @pytest.mark.parametrize("r, ok", [(0.98, True), (0.9869, True), (0.99, False), (2.0, False)])
 def test_winding_resistance_above_the_efficiency_limit_is_refused(r, ok):
-    from vbmsweep.params import ParameterError
+    from vbmsweep.engine.params import ParameterError
 
     if ok:
         make_params(motor_r_ohm=r)
@@ -115,8 +116,8 @@ def test_cli_names_the_efficiency_limit(capsys):
 
 
 def test_experiment_file_with_a_winding_resistance_above_the_limit_is_refused(tmp_path):
-    from vbmsweep.config import ConfigError, parse
-    from vbmsweep.runner import run_experiment
+    from vbmsweep.sweep.config import ConfigError, parse
+    from vbmsweep.sweep.runner import run_experiment
 
     text = 'name = "r"\nhorizon_s = 60.0\n[base]\nmotor_r_ohm = 2.0\n[design]\nkind = "grid"\n' \
            '[design.axes]\nu_switch_v = [10.0, 14.0]\n'
@@ -153,9 +154,10 @@ def test_drive_never_makes_energy_on_a_random_sweep_of_the_parameter_table():
     assert np.mean(m["hydraulic_work_out_j"] > 0) > 0.3  # the check is not vacuous
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["drive_efficiency", "motor_i0_a", "u_switch_v", "z_ref_m", "kz_ku", "K1", "A_m2"])
 def test_drive_never_makes_energy_at_the_extremes_of_each_range(name):
-    from vbmsweep.params import PARAMETERS
+    from vbmsweep.engine.params import PARAMETERS
 
     spec = PARAMETERS[name]
     lo = spec.lo * (1 + 1e-9) + 1e-9 if spec.lo_open else spec.lo
@@ -198,6 +200,7 @@ def test_pid_closed_loop_matches_scipy(gains):
     assert m["on_time_s"] > 10
 
 
+@pytest.mark.slow
 def test_controller_is_a_sweep_axis():
     vals = dict(controller_id=np.array([0.0, 1.0]), e0_m=3.0, horizon_s=300.0, pid_kp=3.0, pid_kd=100.0, pid_kf=50.0)
     p, _ = make_params(vals)
@@ -210,7 +213,7 @@ def test_controller_is_a_sweep_axis():
 
 
 def test_pareto_front():
-    from vbmsweep.energy import pareto_front
+    from vbmsweep.analysis.energy import pareto_front
 
     rms = np.array([1.0, 0.5, 0.8, 2.0, 0.5, 3.0])
     en = np.array([10.0, 50.0, 20.0, 5.0, 60.0, 6.0])
@@ -220,8 +223,9 @@ def test_pareto_front():
 def test_energy_report_tunes_the_pid_per_condition(tmp_path):
     import pandas as pd
 
-    from vbmsweep import store
-    from vbmsweep.energy import compare_conditions, report
+    from vbmsweep.analysis.energy import compare_conditions
+    from vbmsweep.sweep import store
+    from vbmsweep.viz.energy_report import report
 
     def row(cond, cid, rms, energy, kf=0.0, u=14.0, div=False):
         return dict(scenario=cond, controller_id=float(cid), u_switch_v=u, a_m=0.5, b_n=0.035, pid_kp=1.0,
@@ -247,19 +251,20 @@ def test_energy_report_tunes_the_pid_per_condition(tmp_path):
     md = report(tmp_path, tune="grid").read_text()
     # per drive assumption: geometric mean of 1.25 and 0.25 = 0.559, a 44 % saving: exceeded
     assert "| 0.6 | 0 | 0.56 | exceeded |" in md
-    from vbmsweep.energy import verdict_22
+    from vbmsweep.analysis.energy import verdict_22
 
     assert [verdict_22(x) for x in (0.5, 0.78, 0.7, 0.95, 3.0, np.nan)] == [
         "exceeded", "reproduced", "reproduced", "contradicted", "contradicted", "no feasible PID"]
 
 
+@pytest.mark.slow
 def test_energy_vs_pid_experiment_end_to_end_reduced(tmp_path):
     import re
     from pathlib import Path
 
     from vbmsweep.cli import main
-    from vbmsweep.config import parse
-    from vbmsweep.runner import run_experiment
+    from vbmsweep.sweep.config import parse
+    from vbmsweep.sweep.runner import run_experiment
 
     text = (Path(__file__).resolve().parents[1] / "experiments" / "energy-vs-pid.toml").read_text()
     text = text.replace("horizon_s = 3600.0", "horizon_s = 300.0")
@@ -279,13 +284,14 @@ def test_energy_vs_pid_experiment_end_to_end_reduced(tmp_path):
     assert set(runs["pid_family"]) == {"pid", "plain_pid"} and (runs.loc[runs["pid_family"] == "plain_pid", "pid_kf"] == 0).all()
 
 
+@pytest.mark.slow
 def test_de_tuner_improves_on_the_grid_optimum():
     # started from the grid's best, the bounded optimiser over a box that contains the grid ends at
     # least as low, and it does search: it evaluates points off the grid
     import pandas as pd
 
-    from vbmsweep.runner import simulate_table
-    from vbmsweep.tune import tune_pid
+    from vbmsweep.analysis.tune import tune_pid
+    from vbmsweep.sweep.runner import simulate_table
 
     cond = dict(z_ref_m=50.0, e0_m=5.0, a_m=0.5, horizon_s=600.0, drive_efficiency=0.6)
     ref = simulate_table(pd.DataFrame([{**cond, "u_switch_v": 14.0, "b_n": 0.035}])).iloc[0]
@@ -301,13 +307,14 @@ def test_de_tuner_improves_on_the_grid_optimum():
     assert runs["pid_kp"].nunique() > 100
 
 
+@pytest.mark.slow
 def test_a_padded_table_gives_the_same_rows():
     # the tuner pads each population to one batch shape and passes every gain per run, so that all
     # its batches share one program; the rows must be those of the table simulated as it is
     import pandas as pd
 
-    from vbmsweep.metrics import METRIC_NAMES
-    from vbmsweep.runner import simulate_table
+    from vbmsweep.engine.metrics import METRIC_NAMES
+    from vbmsweep.sweep.runner import simulate_table
 
     rows = pd.DataFrame({"pid_kp": [1.0, 4.0, 2.0], "pid_kd": [50.0, 25.0, 100.0], "pid_kf": [0.0, 0.0, 0.0],
                          "controller_id": [1.0, 1.0, 1.0], "z_ref_m": [50.0] * 3, "e0_m": [5.0, -3.0, 2.0],

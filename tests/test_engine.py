@@ -1,13 +1,14 @@
 """The simulator against independent references (scipy, closed forms, MODEL.md statements)."""
 
+import jax
 import numpy as np
 import pytest
 import scipy.linalg
-
 from reference import TABLE2, reference_run
-from vbmsweep import integrate
-from vbmsweep.controllers import Controller
-from vbmsweep.params import ParameterError, make_params, n_periods
+
+from vbmsweep.engine import integrate, period
+from vbmsweep.engine.controllers import Controller
+from vbmsweep.engine.params import ParameterError, make_params, n_periods
 
 
 def run_traj(method="exact", substeps=1, controller=None, **values):
@@ -73,6 +74,7 @@ def _released_closed_form(u, x0, t):
 CONST_U = Controller("const-1.6V", lambda p: (), lambda obs, s, p: (1.6 + 0.0 * obs.z_m, s))
 
 
+@pytest.mark.slow
 def test_rk4_converges_at_order_4_on_the_released_mode():
     horizon, ts = 200.0, 20.0
     z0 = 50.0 - 1.0
@@ -128,9 +130,11 @@ def test_diverged_runs_are_frozen_and_finite():
     assert m["diverged"] and 0 < m["diverged_at_s"] < 3600
     k = int(round(m["diverged_at_s"] / 0.1))
     assert np.all(tr.z_m[k:] == tr.z_m[k])
-    from vbmsweep.metrics import NAN_WHEN_ABSENT
+    # NaN where what they measure did not happen (docs/MODEL.md); every other metric is finite
+    nan_when_absent = {"diverged_at_s", "alpha_e_m", "alpha_f_net_n", "growth_3a_m", "growth_3b_n",
+                       "eta_measured_n_per_s", "limit_cycle_m", "alpha_errors_m", "peak_errors_m", "exit_f_net_n"}
     for name, v in m.items():
-        if name not in NAN_WHEN_ABSENT:
+        if name not in nan_when_absent:
             assert np.all(np.isfinite(v)), name
     assert np.isfinite(m["diverged_at_s"]) and m["z_deepest_m"] > DIVERGING["div_depth_m"]
 
@@ -175,17 +179,28 @@ def test_batch_equals_single_runs_and_compiles_once():
     vals = dict(u_switch_v=rng.uniform(4, 14.8, 6), e0_m=rng.uniform(-2, 2, 6), horizon_s=300.0)
     p, _ = make_params(vals)
     p2, _ = make_params({**vals, "u_switch_v": rng.uniform(4, 14.8, 6)})
-    for leap in (True, False):  # the lane engine (one program per phase; one phase here) and per period
-        before = integrate.TRACE_COUNT
-        out = integrate.simulate(p, n_periods=3000, chunk_size=4, leap=leap)  # 2 chunks, the last one padded
-        integrate.simulate(p2, n_periods=3000, chunk_size=4, leap=leap)
-        assert integrate.TRACE_COUNT - before <= 1
+    compiles = []
+
+    def listener(event, duration_s, **kwargs):
+        if event == "/jax/core/compile/backend_compile_duration":  # JAX's own compile event
+            compiles.append(event)
+
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    try:
+        for leap in (True, False):  # the lane engine and the per-period engine
+            out = integrate.simulate(p, n_periods=3000, chunk_size=4, leap=leap)  # 2 chunks, the last one padded
+            first = len(compiles)
+            integrate.simulate(p2, n_periods=3000, chunk_size=4, leap=leap)  # same shapes, other values
+            assert len(compiles) == first, "a batch of the same shapes compiled again"
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listener)
     for i in (0, 5):
         single, _ = run_traj(u_switch_v=vals["u_switch_v"][i], e0_m=vals["e0_m"][i], horizon_s=300.0)
         for k in ("final_error_m", "switch_count", "on_time_s"):
             assert out[k][i] == pytest.approx(single[k], rel=1e-12, abs=1e-12)
 
 
+@pytest.mark.slow
 def test_compiled_memory_is_the_same_for_a_minute_and_for_a_hundred_hours():
     # issue 12's "memory independent of the horizon", for both engines: the compiled programs'
     # argument, output and scratch bytes (XLA's own accounting, the buffers a run allocates) do not
@@ -211,7 +226,7 @@ SWEEPABLE = ["u_switch_v", "a_m", "b_n", "z_ref_m", "e0_m", "f_dist_n", "ts_s", 
 
 @pytest.mark.parametrize("name", SWEEPABLE)
 def test_every_sweepable_parameter_changes_the_result(name):
-    from vbmsweep.params import PARAMETERS
+    from vbmsweep.engine.params import PARAMETERS
 
     base = dict(STABLE, horizon_s=300.0)
     x0 = base.get(name, PARAMETERS[name].default)
@@ -238,6 +253,7 @@ def test_a_constant_disturbance_is_absorbed_by_the_trimmed_start(f_dist_n):
         np.testing.assert_allclose(y, x, rtol=1e-12, atol=1e-12, equal_nan=True, err_msg=k)
 
 
+@pytest.mark.slow
 def test_float32_is_selectable_and_close():
     p, _ = make_params(dict(STABLE))
     f64 = integrate.simulate(p if np.ndim(p.K2) else _batch(p), n_periods=6000, dtype="float64")
@@ -250,7 +266,7 @@ def test_float32_is_selectable_and_close():
 
 
 def _batch(p):
-    from vbmsweep.params import RunParams
+    from vbmsweep.engine.params import RunParams
 
     return RunParams(*(np.asarray(x)[None] for x in p))
 
@@ -272,13 +288,13 @@ def test_rk4_with_a_wave_matches_scipy():
     # time-varying F_dist: RK4 with substeps against DOP853 over 120 s (1e-9 m: 4th order at 0.025 s)
     from scipy.integrate import solve_ivp
 
-    amp, period = 0.03, 30.0
-    m, tr = run_traj(method="rk4", substeps=4, horizon_s=120.0, sine_amp_n=amp, sine_period_s=period)
+    amp, period_s = 0.03, 30.0
+    m, tr = run_traj(method="rk4", substeps=4, horizon_s=120.0, sine_amp_n=amp, sine_period_s=period_s)
     p = TABLE2
     rg = p["rho"] * p["g"]
 
     def fd(t):
-        return amp * np.sin(2 * np.pi * t / period)
+        return amp * np.sin(2 * np.pi * t / period_s)
 
     def rhs(t, x, u):
         z, v, f = x
@@ -293,8 +309,8 @@ def test_rk4_with_a_wave_matches_scipy():
 
 
 def test_expm_matches_scipy_on_both_modes_and_on_random_matrices():
-    from vbmsweep.model import expm, mode_matrices
-    from vbmsweep.params import RunParams
+    from vbmsweep.engine.model import expm, mode_matrices
+    from vbmsweep.engine.params import RunParams
 
     p, _ = make_params()
     p = RunParams(*(np.asarray(x, float) for x in p))
@@ -321,7 +337,7 @@ def test_a_vmapped_expm_squares_each_matrix_as_often_as_its_own_norm_needs():
     import jax
     import jax.numpy as jnp
 
-    from vbmsweep.model import expm
+    from vbmsweep.engine.model import expm
 
     rng = np.random.default_rng(3)
     s = rng.normal(size=(7, 5, 5))
@@ -339,13 +355,13 @@ def test_no_program_calls_lapack():
     # every engine, the observer's included, are plain array arithmetic
     import jax
 
-    from vbmsweep import leap
-    from vbmsweep.params import RunParams
+    from vbmsweep.engine import leap
+    from vbmsweep.engine.params import RunParams
 
     p, _ = make_params({"K2": np.linspace(7000.0, 9000.0, 8), "ts_s": np.linspace(0.05, 0.5, 8)})
     p = RunParams(*(np.asarray(x) for x in p))
-    for cfg in (integrate.SimConfig(n_periods=10), integrate.SimConfig(n_periods=10, observer=True)):
-        axes = RunParams(*(0 if np.ndim(x) > integrate._RUN_RANK[i] else None for i, x in enumerate(p)))
+    for cfg in (period.SimConfig(n_periods=10), period.SimConfig(n_periods=10, observer=True)):
+        axes = RunParams(*(0 if np.ndim(x) > period.RUN_RANK[i] else None for i, x in enumerate(p)))
         chunk = leap._Chunk(cfg, axes, 8, 4, True, False, leap.SCHEDULE)
         hlo = jax.jit(chunk.tables).lower(p).as_text()
         assert "lapack" not in hlo.lower() and "custom_call" not in hlo, cfg

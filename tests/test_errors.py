@@ -75,6 +75,7 @@ def test_one_line_errors(workdir, args, code, text):
     assert _tree(workdir) == before  # nothing written, nothing lost
 
 
+@pytest.mark.slow
 def test_unreachable_scheduler_is_refused_before_anything_is_written(workdir):
     r = _cli(["run", "ok.toml", "--out", "sched", "--scheduler", "tcp://127.0.0.1:9", "--no-progress"], workdir)
     assert "cannot reach a Dask scheduler" in _one_line(r, 2)
@@ -117,7 +118,7 @@ def test_ctrl_c_exits_130_with_one_line(tmp_path):
     # the installed command's entry point, with the default SIGINT handler first: a suite started in the
     # background (`cmd &` without job control) ignores SIGINT, and its children would inherit that
     entry = ("import signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
-             "from vbmsweep.console import console; sys.argv[0] = 'vbmsweep'; console()")
+             "from vbmsweep.cli.console import console; sys.argv[0] = 'vbmsweep'; console()")
     p = subprocess.Popen([sys.executable, "-c", entry, "run", "slow.toml", "--out", "d", "--no-progress", "--no-figure",
                           "--no-leap"], cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
                          env={**os.environ, "JAX_PLATFORMS": "cpu"})
@@ -156,7 +157,7 @@ def test_a_full_disk_is_one_line_naming_the_chunk_and_leaves_no_partial_file(tmp
 def test_a_figure_on_a_full_disk_names_its_file(tmp_path, monkeypatch):
     from matplotlib.figure import Figure
 
-    from vbmsweep.plots import save_figure
+    from vbmsweep.viz.plots import save_figure
 
     monkeypatch.setattr(Figure, "savefig", lambda self, *a, **k: (_ for _ in ()).throw(OSError(28, "No space left on device")))
     with pytest.raises(OSError) as exc:
@@ -165,7 +166,7 @@ def test_a_figure_on_a_full_disk_names_its_file(tmp_path, monkeypatch):
 
 
 def test_an_atomic_text_write_on_a_full_disk_names_the_file_and_leaves_nothing(tmp_path, monkeypatch):
-    from vbmsweep import store
+    from vbmsweep.sweep import store
 
     def full(self, *a, **k):
         raise OSError(28, "No space left on device")

@@ -4,9 +4,9 @@ import json
 
 import numpy as np
 
-from vbmsweep import bounds, theorem
+from vbmsweep.analysis import bounds, theorem
+from vbmsweep.analysis.falsify import Search, falsify, score
 from vbmsweep.cli import main
-from vbmsweep.falsify import Search, falsify, score
 
 
 def loosened(u_switch_v, e_alpha_m, b_n, a_m=None, z_max_m=100.0, p=None, variant="paper"):
@@ -19,10 +19,12 @@ SEARCH = Search(box={"u_switch_v": (0.5, 4.0), "z_ref_m": (60.0, 95.0)},
                 base={"a_m": 0.5, "b_n": 0.035, "e0_m": 3.0, "ts_s": 0.1, "horizon_s": 300.0})
 
 
-def test_falsify_finds_a_planted_violation_the_true_bound_excludes():
+def test_falsify_finds_a_planted_violation_the_true_bound_excludes(monkeypatch):
     # below the pressure load (kz/ku) Z the vehicle sinks away: with the loosened bound such runs
     # are "covered", and the falsifier must find one; the true bound excludes it
-    ev, worst = falsify(SEARCH, budget=96, conclusions=("bounded",), admissible_fn=loosened, confirm_top=2)
+    with monkeypatch.context() as m:
+        m.setattr(bounds, "admissible", loosened)
+        ev, worst = falsify(SEARCH, budget=96, conclusions=("bounded",), confirm_top=2)
     w = worst["bounded"]
     assert w is not None and w["diverged"] and w["confirmed"]
     assert w["u_switch_v"] < 0.0331 * (w["z_ref_m"] + 6)

@@ -21,10 +21,10 @@ from pathlib import Path
 import pytest
 
 import vbmsweep
-from vbmsweep import store
 from vbmsweep.cli import main as _cli_main
-from vbmsweep.config import ConfigError, canonical_sha256, parse
-from vbmsweep.runner import run_experiment
+from vbmsweep.sweep import store
+from vbmsweep.sweep.config import ConfigError, canonical_sha256, parse
+from vbmsweep.sweep.runner import run_experiment
 
 EXP = """
 name = "h"
@@ -38,7 +38,7 @@ e0_m = [1.0, 2.0]
 """
 N_RUNS = 6
 ENTRY = ("import signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
-         "from vbmsweep.console import console; sys.argv[0] = 'vbmsweep'; console()")
+         "from vbmsweep.cli.console import console; sys.argv[0] = 'vbmsweep'; console()")
 """The installed command's entry point, with the default SIGINT handler first: a suite started in
 the background (`cmd &` without job control) ignores SIGINT, and vbmsweep keeps an ignored SIGINT
 ignored, as Unix commands do."""

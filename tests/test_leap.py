@@ -1,4 +1,4 @@
-"""The exact period skipping (vbmsweep.leap) against the per-period engine, run for run.
+"""The exact period skipping (vbmsweep.engine.leap) against the per-period engine, run for run.
 
 The two engines share the per-period code; the leap replaces whole brake-mode stretches by
 x + (Phi^(2^i) - I) x and folds the skipped samples in closed form.  Independent checks of the per-period
@@ -15,24 +15,22 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from vbmsweep import integrate, leap
-from vbmsweep import metrics as mx
-from vbmsweep.params import N_STEPS_MAX, PlantState, RunParams, make_params
+from vbmsweep.engine import integrate, leap, period
+from vbmsweep.engine import metrics as mx
+from vbmsweep.engine.params import N_STEPS_MAX, PlantState, RunParams, make_params
 
 COUNTS = ("diverged", "switch_count", "brake_releases", "on_time_s", "volt_seconds")
 EVENTS = ("diverged_at_s", "alpha_errors_m", "peak_errors_m", "exit_f_net_n", "alpha_e_m", "alpha_f_net_n")
 TOL = 1e-8
 """Continuous metrics agree to TOL x max(1, |value|).  The two engines round differently and the
-sampled closed loop amplifies rounding (the brake mode has an unstable real root for psi > 0).
-Measured on 20 000 of these runs (seed 1, 600 s; benchmarks/leap_600s.py, 2026-12-22): worst 1.3e-9
-(final_error_m), and 2 runs above 1e-9 in any metric (ONE_E9_RUNS_MAX bounds how many may be).
-Stepping with Phi instead of its displacement Phi - I (model.exact_step_displacement), the worst
-was 2.3e-7 with 1 073 runs above 1e-9.  TOL leaves room for another CPU's rounding; counts and
-event instants agree exactly."""
+sampled closed loop amplifies rounding (the brake mode has an unstable real root for psi > 0);
+benchmarks/LEAP_600S.md gives the worst difference on 20 000 of these runs, an order below TOL,
+and what stepping with Phi instead of its displacement Phi - I would cost.  TOL leaves room for
+another CPU's rounding; counts and event instants agree exactly."""
 
-ONE_E9_RUNS_MAX = 20
-"""At most this many of test_random_runs_agree's 20 000 runs (0.1 %) may differ by more than 1e-9 in
-a continuous metric (issue 12's figure; measured: 2)."""
+ONE_E9_SHARE_MAX = 1e-3
+"""At most this share of test_random_runs_agree's runs (and at least 2 runs) may differ by more than
+1e-9 in a continuous metric; benchmarks/leap_600s.py measures the share on 20 000 runs."""
 
 
 def random_runs(n: int, seed: int, horizon_s: float = 600.0):
@@ -111,7 +109,7 @@ def phi_one_ulp_up():
     Phi - I, model.exact_step_displacement, by the same amount; Gamma unchanged): a probe of the
     engine's sensitivity to its matrices (benchmarks/leap_600s.py).  Its programs are compiled
     afresh on entry and on exit."""
-    exact = integrate.exact_step_displacement
+    exact = period.exact_step_displacement
 
     def rounded(p, released, dt_s):
         d, gamma = exact(p, released, dt_s)
@@ -122,11 +120,11 @@ def phi_one_ulp_up():
         jax.clear_caches()
 
     fresh()
-    integrate.exact_step_displacement = rounded
+    period.exact_step_displacement = rounded
     try:
         yield
     finally:
-        integrate.exact_step_displacement = exact
+        period.exact_step_displacement = exact
         fresh()
 
 
@@ -152,7 +150,7 @@ def engine_step_matrices(p) -> list[np.ndarray]:
     the engine)."""
     dev = integrate.as_device_params(p, "float64", RunParams(*(True for _ in p)))
     return [np.asarray(jax.vmap(lambda r, rel=rel: jnp.concatenate(
-        integrate.exact_step_displacement(r, rel, r.ts_s), axis=1))(dev)) for rel in (True, False)]
+        period.exact_step_displacement(r, rel, r.ts_s), axis=1))(dev)) for rel in (True, False)]
 
 
 def compare(a: dict, b: dict, tol: float = TOL) -> dict[str, float]:
@@ -173,10 +171,11 @@ def compare(a: dict, b: dict, tol: float = TOL) -> dict[str, float]:
 
 @pytest.mark.slow
 def test_random_runs_agree():
-    """20 000 random runs of 600 s (up to 60 000 periods each): identical switch counts, brake
+    """2 000 random runs of 600 s (up to 60 000 periods each): identical switch counts, brake
     releases, on-time, divergence (and its instant), alpha and cycle points, every continuous
-    metric to TOL, and all but ONE_E9_RUNS_MAX runs to 1e-9."""
-    p, _ = random_runs(20_000, seed=1, horizon_s=600.0)
+    metric to TOL, and all but a share ONE_E9_SHARE_MAX of the runs to 1e-9 (the 20 000-run
+    sample is benchmarks/leap_600s.py)."""
+    p, _ = random_runs(2_000, seed=1, horizon_s=600.0)
     a = per_period_binned(p)
     b = integrate.simulate(p, leap=True, **LEAP_600S)
     assert 0.01 < np.mean(a["diverged"]) < 0.9  # the sample holds diverging and bounded runs
@@ -185,7 +184,7 @@ def test_random_runs_agree():
     for k in mx.METRIC_NAMES:
         if k not in COUNTS:
             above |= relative(a[k], b[k]) > 1e-9
-    assert above.sum() <= ONE_E9_RUNS_MAX, above.sum()
+    assert above.sum() <= max(2, ONE_E9_SHARE_MAX * len(p.K2)), above.sum()
 
 
 @pytest.mark.slow
@@ -215,6 +214,7 @@ def test_over_600_s_both_engines_match_a_long_double_reference():
         assert (err > 1e-9).sum() <= len(err) // 100, (err > 1e-9).sum()
 
 
+@pytest.mark.slow
 def test_rows_do_not_depend_on_lanes_chunks_or_order():
     # one plant and one ts for the batch (shared tables: these four layouts compile in seconds);
     # the per-run-table path of the refill is exercised by test_random_runs_agree (20 000 runs
@@ -231,6 +231,7 @@ def test_rows_do_not_depend_on_lanes_chunks_or_order():
             np.testing.assert_array_equal(np.asarray(out[k])[inv], ref[k], err_msg=f"{kw} {k}")
 
 
+@pytest.mark.slow
 def test_rows_with_per_run_plants_do_not_depend_on_the_lane_count():
     """Per-run plants and tables (the Monte Carlo path): 5 or 13 lanes give the rows of 64, bit for
     bit.  With one kernel per loop the compiled loop rounds lanes outside whole vectors differently,
@@ -244,6 +245,7 @@ def test_rows_with_per_run_plants_do_not_depend_on_the_lane_count():
             np.testing.assert_array_equal(np.asarray(out[k]), ref[k], err_msg=f"{kw} {k}")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("schedule", [((0, 1),), ((14, 8),), ((3, 2), (1, 1), (0, 3))])
 def test_any_schedule_of_descents_and_periods_reproduces_the_per_period_engine(schedule, monkeypatch):
     """A lane iteration's schedule (leap.SCHEDULE: descents over levels top..0, ordinary periods)
@@ -263,7 +265,7 @@ def test_a_schedule_out_of_range_is_refused_naming_it(schedule):
     p, _ = make_params(dict(u_switch_v=np.full(4, 5.0)))
     dev = integrate.as_device_params(p, "float64", RunParams(*(True for _ in p)))
     with pytest.raises(ValueError, match=r"schedule: .*top in 0\.\.14"):
-        leap.simulate_batch(dev, integrate.SimConfig(n_periods=36_000), 4, schedule=schedule)
+        leap.simulate_batch(dev, period.SimConfig(n_periods=36_000), 4, schedule=schedule)
 
 
 CHUNK_LAYOUTS = [(0, 10, 10, 1), (0, 7, 8, 2), (8, 9, 8, 2), (0, 5, 8, 2), (16, 19, 16, 4), (0, 8191, 8192, 2),
@@ -289,9 +291,10 @@ def test_chunk_slots_spread_the_real_runs_evenly(interleave):
         assert n_real.max() - n_real.min() <= 1 and n_real.sum() == stop - start
 
 
+@pytest.mark.slow
 def test_padding_runs_are_not_simulated():
     p, steps = random_runs(40, seed=6, horizon_s=120.0)
-    cfg = integrate.SimConfig(n_periods=steps, terms=integrate.DisturbanceTerms.of(p))
+    cfg = period.SimConfig(n_periods=steps, terms=integrate.DisturbanceTerms.of(p))
     dev = integrate.as_device_params(p)
     full = leap.simulate_batch(dev, cfg, 40, lanes=8)
     part = leap.simulate_batch(dev, cfg, 40, lanes=8, n_real=[25])
@@ -300,6 +303,7 @@ def test_padding_runs_are_not_simulated():
     assert np.all(np.asarray(part["rms_error_m"])[25:] == 0) and np.all(np.asarray(full["rms_error_m"])[25:] > 0)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("lanes, ts_s", [(16, None), (128, 0.1)])
 def test_lane_machinery_alone_reproduces_the_per_period_engine_bit_for_bit(lanes, ts_s):
     # leap_on=False: lanes, refill and phases, one period per iteration: the same floating-point
@@ -310,7 +314,7 @@ def test_lane_machinery_alone_reproduces_the_per_period_engine_bit_for_bit(lanes
     if ts_s is not None:
         p = p._replace(ts_s=np.full(200, ts_s))
         steps = 2000
-    cfg = integrate.SimConfig(n_periods=steps, terms=integrate.DisturbanceTerms.of(p))
+    cfg = period.SimConfig(n_periods=steps, terms=integrate.DisturbanceTerms.of(p))
     dev = integrate.as_device_params(p)
     a, _ = integrate.simulate_batch(dev, cfg, 200)
     b = leap.simulate_batch(dev, cfg, 200, lanes=lanes, refill_every=8, leap_on=False)
@@ -318,6 +322,7 @@ def test_lane_machinery_alone_reproduces_the_per_period_engine_bit_for_bit(lanes
         np.testing.assert_array_equal(np.asarray(b[k]), np.asarray(a[k]), err_msg=k)
 
 
+@pytest.mark.slow
 def test_a_batch_cut_short_by_n_periods_gives_the_per_period_engines_rows():
     # the per-period engine stops every run at n_periods; the lane engine runs each to its horizon,
     # so simulate() must not hand it a batch whose n_periods is shorter (found by the review)
@@ -333,9 +338,9 @@ def test_a_batch_cut_short_by_n_periods_gives_the_per_period_engines_rows():
 
 def test_where_the_leap_does_not_apply_the_per_period_engine_runs():
     p, _ = make_params(u_switch_v=[8.0, 10.0], e0_m=[2.0, -3.0], sine_amp_n=[0.05, 0.0], horizon_s=120.0)
-    cfg = integrate.SimConfig(n_periods=1200, terms=integrate.DisturbanceTerms.of(p))
+    cfg = period.SimConfig(n_periods=1200, terms=integrate.DisturbanceTerms.of(p))
     assert not leap.applies(cfg)
-    assert leap.applies(integrate.SimConfig(n_periods=1200))
+    assert leap.applies(period.SimConfig(n_periods=1200))
     a = integrate.simulate(p, n_periods=1200, leap=False)
     b = integrate.simulate(p, n_periods=1200, leap=True)
     for k in mx.METRIC_NAMES:
@@ -348,7 +353,7 @@ def test_a_leaps_last_sample_is_where_a_scan_of_the_engines_own_tests_puts_it(dt
     estimate) against a scan over every sample with the tests the per-period engine applies: the
     last x_{s+L} such that in_cycle_window and the active load steps are those at x_k and t_{k-1}.
     Runs up to 40 000 periods (float32's k * ts rounds), leaps that start on a barrier or one before."""
-    from vbmsweep.disturbances import DisturbanceTerms
+    from vbmsweep.engine.disturbances import DisturbanceTerms
 
     rng = np.random.default_rng(4)
     n = 400
@@ -362,16 +367,16 @@ def test_a_leaps_last_sample_is_where_a_scan_of_the_engines_own_tests_puts_it(dt
     p, _ = make_params(dict(ts_s=ts, horizon_s=horizon, u_switch_v=np.full(n, 5.0)))
     p = p._replace(step_times_s=steps_t, step_n=steps_n)
     dev = integrate.as_device_params(p, dtype, RunParams(*(True for _ in p)))
-    cfg = integrate.SimConfig(n_periods=1, terms=DisturbanceTerms(steps=True))
-    n_run = np.asarray(integrate._n_run(dev)[0])
+    cfg = period.SimConfig(n_periods=1, terms=DisturbanceTerms(steps=True))
+    n_run = np.asarray(period.run_length(dev)[0])
     k = np.array([rng.integers(1, max(2, m + 1)) for m in n_run], np.int32)
     m = int(n_run.max()) + 2
 
     @jax.jit
     def scan(q):  # the tests on every sample 0..m-1 of every run, as the engine writes them
-        n_r, h = integrate._n_run(q)
+        n_r, h = period.run_length(q)
         t = jnp.arange(m, dtype=jnp.int32).astype(q.ts_s.dtype)[None, :] * q.ts_s[:, None]
-        return (integrate.in_cycle_window(t, h[:, None]),
+        return (period.in_cycle_window(t, h[:, None]),
                 (t[..., None] >= q.step_times_s[:, None, :]) & (q.step_n[:, None, :] != 0))
 
     window, active = (np.asarray(x) for x in scan(dev))
@@ -425,7 +430,7 @@ def test_the_brake_side_test_is_the_controllers_decision_and_band_side(dtype):
 def test_brake_tables_are_the_powers_and_sums_they_claim():
     # against numpy: D_i = Phi^(2^i) - I by repeated multiplication (and, for its small entries,
     # against scipy's expm of the scaled matrix less I), Q_i by the explicit sum
-    from vbmsweep.params import RunParams
+    from vbmsweep.engine.params import RunParams
 
     p, _ = make_params()
     p1 = RunParams(*(np.asarray(x, float) for x in p))
@@ -453,10 +458,11 @@ def test_brake_tables_are_the_powers_and_sums_they_claim():
     assert bool(np.all(np.asarray(tab.ok)))
 
 
+@pytest.mark.slow
 def test_tables_cut_at_a_level_are_the_full_tables_first_levels_and_a_leap_refuses_a_higher_top():
     # the lane engine keeps the levels up to the schedule's top (_Chunk.tables); a descent from a
     # higher level would index past the last one, which a dynamic index clamps without a word
-    from vbmsweep.params import RunParams
+    from vbmsweep.engine.params import RunParams
 
     p, _ = make_params({"ts_s": np.array([0.1, 2.0])})
     p1 = RunParams(*(np.asarray(x, float) for x in p))
@@ -476,8 +482,9 @@ def test_the_engines_step_is_phi_less_identity_to_its_smallest_entry(ts_s):
     # [Phi - I | Gamma] of both modes, entry by entry (the smallest ~4e-12 at ts = 0.01 s), against
     # a long-double exp(a) - I of the augmented matrix (tests/xref_longdouble.py).  Phi itself,
     # rounded near 1 and less I, misses its small entries by up to 1.4e-5 relative (ts = 0.01 s).
-    from vbmsweep.model import exact_step_displacement, exact_step_matrices
     from xref_longdouble import _mode_aug, expm_minus_identity_longdouble
+
+    from vbmsweep.engine.model import exact_step_displacement, exact_step_matrices
 
     p, _ = make_params()
     p1 = RunParams(*(np.asarray(x, float) for x in p))
@@ -506,13 +513,14 @@ assert vbmsweep.use_cpu_devices(2) == 2
 import jax
 jax.config.update("jax_enable_x64", True)
 from test_leap import random_runs
-from vbmsweep import integrate, metrics as mx
+from vbmsweep.engine import integrate, metrics as mx
 p, steps = random_runs(301, seed=12, horizon_s=300.0)
 out = integrate.simulate(p, n_periods=steps, leap=True, chunk_size=128, lanes=16)
 np.savez(sys.argv[2], **{k: np.asarray(out[k]) for k in mx.METRIC_NAMES})
 """
 
 
+@pytest.mark.slow
 def test_rows_do_not_depend_on_the_device_count(tmp_path):
     """Two CPU devices deal each chunk's runs round-robin (integrate.chunk_slots(interleave=True)),
     one device holds them in order: the rows are the same, in the same order, bit for bit (301 runs

@@ -13,8 +13,9 @@ import numpy as np
 import pytest
 from test_leap import COUNTS, compare
 
-from vbmsweep import LOOP_KERNELS_ENV, metrics as mx
+from vbmsweep import LOOP_KERNELS_ENV
 from vbmsweep.cli import main
+from vbmsweep.engine import metrics as mx
 
 PROBE = """
 import sys
@@ -27,8 +28,9 @@ import vbmsweep
 import jax
 jax.config.update("jax_enable_x64", True)
 from test_leap import random_runs
-from vbmsweep import integrate, metrics as mx, store
-print("loop_kernels", integrate.loop_kernels(), store.provenance()["xla_loop_kernels"])
+from vbmsweep.engine import integrate, metrics as mx, period
+from vbmsweep.sweep import store
+print("loop_kernels", period.loop_kernels(), store.provenance()["xla_loop_kernels"])
 p, steps = random_runs(400, seed=31, horizon_s=600.0)
 for engine in ("leap", "per-period"):
     out = integrate.simulate(p, n_periods=steps, leap=engine == "leap", chunk_size=256)

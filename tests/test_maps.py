@@ -8,18 +8,18 @@ import pandas as pd
 import pytest
 
 import vbmsweep
-from vbmsweep.classify import (
+from vbmsweep.analysis.classify import (
     Thresholds,
     classify,
     contracting,
     contracting_band,
     list_matrix,
 )
+from vbmsweep.analysis.compare import confusion, evaluate
+from vbmsweep.analysis.refine import critical_u_switch
 from vbmsweep.cli import main
-from vbmsweep.compare import confusion, evaluate
-from vbmsweep.config import parse
-from vbmsweep.refine import critical_u_switch
-from vbmsweep.runner import run_experiment
+from vbmsweep.sweep.config import parse
+from vbmsweep.sweep.runner import run_experiment
 
 REPO = Path(__file__).resolve().parents[1]
 NAN = np.nan
@@ -89,7 +89,7 @@ def test_list_matrix_pads_each_row_with_nan_in_order():
 
 
 def test_lowest_bounded_reads_only_its_columns_and_takes_na_as_no_alpha():
-    from vbmsweep.compare import lowest_bounded
+    from vbmsweep.analysis.compare import lowest_bounded
 
     ev = pd.DataFrame({"e0_m": [1.0] * 4, "u_switch_v": [2.0, 4.0, 6.0, 8.0],
                        "has_alpha": pd.array([True, True, pd.NA, True], dtype="boolean"),
@@ -101,8 +101,8 @@ def test_lowest_bounded_reads_only_its_columns_and_takes_na_as_no_alpha():
 
 
 def test_verdict_classes_say_not_re_simulated_unless_the_confirmation_ran():
-    from vbmsweep import theorem
-    from vbmsweep.compare import VERDICT_CLASSES, verdict_classes
+    from vbmsweep.analysis import theorem
+    from vbmsweep.analysis.compare import VERDICT_CLASSES, verdict_classes
 
     # runs: no alpha; not covered (bounded, diverged); covered and holding; covered and broken x 3
     ev = pd.DataFrame({"run_id": np.arange(7), "has_alpha": [False] + [True] * 6,
@@ -140,7 +140,7 @@ def test_evaluate_uses_each_runs_own_point():
     # admissible U_switch is ~ 1.67 + 29.8 * 3.34 / 26.4 = 5.4 V: 14, 12 and 6 V admissible; 2 V
     # is not, and its deepest point (120 m) puts the pressure load alone at 4 V
     assert list(ev["admissible_paper"].iloc[[0, 1, 2, 4, 5]]) == [1.0, 1.0, 1.0, 1.0, 0.0]
-    from vbmsweep import bounds
+    from vbmsweep.analysis import bounds
 
     assert 5.2 < float(bounds.min_admissible_u_switch_v(2.0, 0.035, 0.5, 50.5)) < 5.6
 
@@ -155,6 +155,7 @@ def reduced(name: str, horizon: float = 600.0) -> str:
     return text
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["paper-fig8", "paper-fig9", "paper-fig10"])
 def test_paper_fig_experiments_end_to_end_reduced(tmp_path, name, capsys):
     exp = parse(reduced(name), output=tmp_path / name)
@@ -185,8 +186,8 @@ def test_map_cli_errors(tmp_path, capsys):
 
 
 def _scan(settings, i, grid, criterion):
-    from vbmsweep.integrate import simulate
-    from vbmsweep.params import make_params
+    from vbmsweep.engine.integrate import simulate
+    from vbmsweep.engine.params import make_params
 
     p, _ = make_params(u_switch_v=grid, z_ref_m=settings["z_ref_m"][i], e0_m=settings["e0_m"][i], b_n=0.035,
                        horizon_s=600.0)
@@ -201,6 +202,7 @@ def _scan(settings, i, grid, criterion):
 # ts = 0.1 s: the sampled limit cycle wanders by ~0.2 m; bisection is only meaningful for "bounded")
 @pytest.mark.parametrize("criterion, z_ref, e0", [("bounded", 50.0, 3.0), ("bounded", 95.0, -3.0),
                                                   ("bounded", 20.0, -3.0)])
+@pytest.mark.slow
 def test_refinement_matches_a_brute_force_scan(criterion, z_ref, e0):
     exp = parse('name = "r"\nhorizon_s = 600.0\nts_s = 0.1\nchunk_size = 1024\n')
     settings = {"z_ref_m": np.array([z_ref]), "e0_m": np.array([e0]), "b_n": np.array([0.035]),
@@ -218,8 +220,9 @@ def test_refinement_matches_a_brute_force_scan(criterion, z_ref, e0):
         assert 0.0331 * z_ref < brute < 0.0331 * (z_ref + 6.0)
 
 
+@pytest.mark.slow
 def test_refine_runs_the_experiments_own_observer_and_sensor(monkeypatch):
-    import vbmsweep.refine as rf
+    import vbmsweep.analysis.refine as rf
 
     seen = {}
     real = rf.simulate
@@ -237,11 +240,11 @@ def test_refine_runs_the_experiments_own_observer_and_sensor(monkeypatch):
 @pytest.mark.parametrize("metric", ["alpha_errors_m", "peak_errors_m", "exit_f_net_n"])
 def test_map_refuses_a_list_metric_and_names_scalar_ones(metric, tmp_path, capsys):
     from vbmsweep.cli import main
-    from vbmsweep.maps import SCALAR_ALTERNATIVES
-    from vbmsweep.metrics import LIST_METRICS
+    from vbmsweep.engine.metrics import LIST_METRICS
+    from vbmsweep.viz.maps import SCALAR_ALTERNATIVES
 
     assert set(SCALAR_ALTERNATIVES) == set(LIST_METRICS)
-    from vbmsweep import store
+    from vbmsweep.sweep import store
 
     store.write_dataset(tmp_path, {"run_id": np.arange(2), "u_switch_v": np.array([6.0, 8.0]),
                                    "e0_m": np.array([1.0, 2.0])}, {}, "by-hand")
@@ -287,6 +290,7 @@ relative_std = { K1 = 0.1, psi = 0.1 }
 }
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", sorted(DESIGNS))
 def test_overview_figure_fits_every_design_kind(kind, tmp_path):
     # the issue's cases: 100 facet values made a 42 120 px wide image; a 40-run random design
@@ -296,7 +300,7 @@ def test_overview_figure_fits_every_design_kind(kind, tmp_path):
 
     from PIL import Image
 
-    from vbmsweep.maps import MAX_FACETS, overview_figure
+    from vbmsweep.viz.maps import MAX_FACETS, overview_figure
 
     exp = parse(f'name = "{kind}"\nseed = 3\nhorizon_s = 120.0\nts_s = 0.5\nchunk_size = 4096\n' + DESIGNS[kind],
                 output=tmp_path / kind)
@@ -310,7 +314,7 @@ def test_overview_figure_fits_every_design_kind(kind, tmp_path):
     assert w <= 1800 and h <= 1200, (w, h)
     assert MAX_FACETS <= 12
     # the map command on the same design, faceted over Z_ref: capped panels, bounded size, seconds
-    from vbmsweep.maps import map_figure
+    from vbmsweep.viz.maps import map_figure
 
     t0 = time.perf_counter()
     m = map_figure(out, "u_switch_v", "e0_m", tmp_path / "map.png", facet="z_ref_m", metric="cycle_amplitude_m")
@@ -319,11 +323,12 @@ def test_overview_figure_fits_every_design_kind(kind, tmp_path):
     assert w <= 1900 and h <= 1300, (w, h)
 
 
+@pytest.mark.slow
 def test_the_maps_bound_is_compares_bound_run_for_run(tmp_path):
     # compare decides admissibility per run at its own |E(alpha)| and deepest point; the maps draw the
     # 0.5 contour of the cell mean of maps.admitted, which must be the same per-run verdict
-    from vbmsweep.compare import evaluate
-    from vbmsweep.maps import admitted
+    from vbmsweep.analysis.compare import evaluate
+    from vbmsweep.viz.maps import admitted
 
     exp = parse('name = "bnd"\nhorizon_s = 300.0\nts_s = 0.1\n[design.axes]\nu_switch_v = { linspace = [1.0, 14.8, 12] }\n'
                 'e0_m = [-4.0, -2.0, 0.2, 2.0, 4.0]\nz_ref_m = [10.0, 60.0]\nb_n = [0.0175, 0.07]\n', output=tmp_path / "bnd")
@@ -340,7 +345,7 @@ def test_the_maps_bound_is_compares_bound_run_for_run(tmp_path):
 
 
 def test_overview_facets_are_capped_and_chosen_evenly():
-    from vbmsweep.maps import _facet_groups
+    from vbmsweep.viz.maps import _facet_groups
 
     z = np.repeat(np.linspace(10.0, 95.0, 100), 5)  # a grid axis: every value repeats
     groups = _facet_groups(z, 12, "z_ref_m")
@@ -370,8 +375,8 @@ def test_report_links_existing_images_and_names_the_sweep(tmp_path, capsys, monk
     assert "--max-confirm" not in text  # a few counter-examples: confirm them all
     import shlex
 
-    from vbmsweep import report
     from vbmsweep.cli import build_parser
+    from vbmsweep.viz import report
 
     monkeypatch.setattr(report, "CONFIRM_SAMPLE_HINT", 1)  # as if there were tens of thousands
     assert main(["report", str(out)]) == 0

@@ -5,10 +5,10 @@ import numpy as np
 import pytest
 import scipy.linalg
 import scipy.signal
-
 from reference import TABLE2
-from vbmsweep import integrate
-from vbmsweep.params import make_params, n_periods
+
+from vbmsweep.engine import integrate
+from vbmsweep.engine.params import make_params, n_periods
 
 RG = 9810.0
 

@@ -8,8 +8,8 @@ from pathlib import Path
 import pytest
 
 from vbmsweep.cli import main
-from vbmsweep.config import parse
-from vbmsweep.runner import run_experiment
+from vbmsweep.sweep.config import parse
+from vbmsweep.sweep.runner import run_experiment
 
 EXP = """
 name = "q"
@@ -82,7 +82,7 @@ def test_csv_writes_list_columns_as_json_arrays_and_load_takes_one_name(dataset,
 
     import numpy as np
 
-    from vbmsweep.store import load
+    from vbmsweep.sweep.store import load
 
     assert main(["query", str(dataset), "SELECT run_id, alpha_errors_m FROM runs ORDER BY run_id", "--csv"]) == 0
     rows = list(csv.DictReader(io.StringIO(capsys.readouterr().out)))

@@ -92,7 +92,7 @@ def test_the_readme_shows_the_commands_this_test_expects():
 @pytest.mark.parametrize("argv", COMMANDS, ids=[" ".join(c)[:60] for c in COMMANDS])
 def test_every_readme_command_parses_and_names_valid_inputs(argv):
     from vbmsweep.cli import build_parser
-    from vbmsweep.config import load
+    from vbmsweep.sweep.config import load
 
     if "--help" in argv:
         with pytest.raises(SystemExit) as done:
@@ -123,11 +123,12 @@ def test_the_cheap_readme_commands_run_as_written(argv, scratch):
     assert "Traceback" not in r.stderr
 
 
+@pytest.mark.slow
 def test_the_readme_query_answers_its_question(scratch):
     import numpy as np
 
-    from vbmsweep.config import parse
-    from vbmsweep.runner import run_experiment
+    from vbmsweep.sweep.config import parse
+    from vbmsweep.sweep.runner import run_experiment
 
     query = next(c for c in COMMANDS if c[0] == "query" and c[1] == "results/paper-fig9")
     text = (REPO / "experiments" / "paper-fig9.toml").read_text()

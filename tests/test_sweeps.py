@@ -13,11 +13,11 @@ import pandas as pd
 import pytest
 
 import vbmsweep
-from vbmsweep import runner, store
 from vbmsweep.cli import main
-from vbmsweep.config import ConfigError, load, parse
-from vbmsweep.metrics import LIST_METRICS
-from vbmsweep.runner import RunError, run_experiment
+from vbmsweep.engine.metrics import LIST_METRICS
+from vbmsweep.sweep import runner, store
+from vbmsweep.sweep.config import ConfigError, load, parse
+from vbmsweep.sweep.runner import RunError, run_experiment
 
 
 def assert_same_rows(a, b):
@@ -143,6 +143,7 @@ def _run(text, out, **kw):
     return run_experiment(exp, progress=False, **kw), exp
 
 
+@pytest.mark.slow
 def test_dataset_rows_metadata_and_reproducibility(tmp_path):
     out, exp = _run(SMALL, tmp_path / "a")
     df = vbmsweep.load(out)
@@ -152,8 +153,8 @@ def test_dataset_rows_metadata_and_reproducibility(tmp_path):
         assert k in df
     assert len(df["alpha_errors_m"].iloc[0]) == 8 and len(df["peak_errors_m"].iloc[0]) == 16
     # each row equals a single simulation with the same inputs
-    from vbmsweep.integrate import simulate_trajectory
-    from vbmsweep.params import make_params, n_periods
+    from vbmsweep.engine.integrate import simulate_trajectory
+    from vbmsweep.engine.params import make_params, n_periods
 
     r = df.iloc[13]
     p, _ = make_params(u_switch_v=r.u_switch_v, e0_m=r.e0_m, K2=r.K2, step0_time_s=r.step0_time_s,
@@ -207,6 +208,7 @@ e0_m = { linspace = [-3.0, 3.0, 12] }
 """
 
 
+@pytest.mark.slow
 def test_sigkill_then_resume_gives_the_uninterrupted_rows(tmp_path):
     exp_file = tmp_path / "kill.toml"
     exp_file.write_text(KILL)
@@ -238,7 +240,7 @@ def test_sigkill_then_resume_gives_the_uninterrupted_rows(tmp_path):
 def test_an_interrupt_lands_the_chunk_being_written_and_resume_completes(tmp_path, monkeypatch):
     # chunk files are written by a second thread while the next chunk computes: an interruption
     # during chunk 2's computation must still leave chunks 0 and 1 complete on disk
-    from vbmsweep import runner
+    from vbmsweep.sweep import runner
 
     real = runner.simulate_chunk
 
@@ -267,7 +269,7 @@ def test_query_equals_pandas(tmp_path, capsys):
     df = vbmsweep.load(out)
     sql = ("SELECT scenario, count(*) AS n, avg(on_time_s) AS on_time, sum(CAST(diverged AS INT)) AS n_div "
            "FROM runs GROUP BY scenario ORDER BY scenario")
-    from vbmsweep.query import query
+    from vbmsweep.sweep.query import query
 
     got = query(out, sql)
     want = df.groupby("scenario").agg(n=("run_id", "size"), on_time=("on_time_s", "mean"),
@@ -301,9 +303,10 @@ def test_shipped_experiments_validate():
         assert len(exp) > 0
 
 
+@pytest.mark.slow
 def test_dask_local_cluster_gives_identical_rows_and_resumes(tmp_path):
     pytest.importorskip("dask.distributed")
-    from vbmsweep.distributed import dask_executor
+    from vbmsweep.sweep.distributed import dask_executor
 
     clean, _ = _run(SMALL, tmp_path / "local")
     exp = parse(SMALL, output=tmp_path / "dask")
@@ -330,7 +333,7 @@ def test_dask_local_cluster_gives_identical_rows_and_resumes(tmp_path):
 
 
 def test_a_worker_parses_the_experiment_once_and_writes_what_a_local_run_writes(tmp_path):
-    from vbmsweep import distributed
+    from vbmsweep.sweep import distributed
 
     clean, exp = _run(SMALL, tmp_path / "local")
     out = tmp_path / "tasks"
@@ -349,7 +352,7 @@ def test_a_worker_parses_the_experiment_once_and_writes_what_a_local_run_writes(
 
 
 def test_compile_share_compiles_every_distinct_program_once_across_the_shares():
-    from vbmsweep.integrate import compile_share
+    from vbmsweep.engine.integrate import compile_share
 
     class Lowered:  # stands in for jax.stages.Lowered
         compiled: list = []
@@ -385,6 +388,7 @@ horizon_s = [30.0, 60.0, 90.0]
 
 @pytest.mark.parametrize("leap, text", [(True, SMALL), (False, SMALL), (False, HORIZONS)],
                          ids=["leap", "per-period", "per-period-horizon-axis"])
+@pytest.mark.slow
 def test_programs_lowered_for_a_shared_compile_are_the_ones_the_chunks_run(tmp_path, leap, text):
     """A chunk run after compile_chunks adds nothing to the compilation cache: the programs lowered
     from abstract shapes have the same cache keys as those a real run compiles (else every Dask
@@ -395,8 +399,9 @@ def test_programs_lowered_for_a_shared_compile_are_the_ones_the_chunks_run(tmp_p
     code = f"""
 import sys
 from pathlib import Path
-from vbmsweep import distributed, runner, use_cpu_devices
-from vbmsweep.config import load
+from vbmsweep.sweep import distributed, runner
+from vbmsweep import use_cpu_devices
+from vbmsweep.sweep.config import load
 cache = Path(sys.argv[1])
 distributed._use_compile_cache(str(cache))
 use_cpu_devices(1)
@@ -421,7 +426,7 @@ print(n, len(before))
 
 
 def test_worker_cores_are_disjoint_shares_of_the_machine():
-    from vbmsweep.distributed import worker_cores
+    from vbmsweep.sweep.distributed import worker_cores
 
     assert [worker_cores(i, 2, [0, 1, 2, 3]) for i in range(2)] == [[0, 1], [2, 3]]
     assert [worker_cores(i, 3, [4, 5, 6, 7]) for i in range(3)] == [[4], [5], [6]]  # one core left idle
@@ -514,7 +519,7 @@ def test_comments_and_formatting_do_not_change_the_experiment(tmp_path):
 
 
 def test_grids_are_indexed_by_arithmetic_never_materialised():
-    from vbmsweep import design as dz
+    from vbmsweep.sweep import design as dz
 
     big = ('name = "big"\nhorizon_s = 60.0\n[design.axes]\nu_switch_v = { linspace = [1.0, 14.0, 10000] }\n'
            'e0_m = { linspace = [-2.0, 2.0, 1000] }\n')

@@ -9,10 +9,10 @@ import pandas as pd
 import pytest
 from scipy.stats import beta
 
-from vbmsweep import bounds, theorem
+from vbmsweep.analysis import bounds, theorem
 from vbmsweep.cli import main
-from vbmsweep.config import parse
-from vbmsweep.runner import run_experiment
+from vbmsweep.sweep.config import parse
+from vbmsweep.sweep.runner import run_experiment
 
 
 @pytest.mark.parametrize("k, n", [(0, 51_840), (3, 40), (17, 17), (5, 1000)])
@@ -94,7 +94,7 @@ def test_compare_json_confirms_the_small_e_alpha_counterexample(tmp_path, capsys
     small = [c for c in cex.values() if c["e0_m"] == 0.6]
     assert len(small) == 2 and all(c["confirmed"] == 1.0 and c["growth_3a_m"] > 0.1 for c in small)
     assert all({"u_switch_v", "b_n", "a_m", "z_ref_m", "e0_m", "ts_s", "e_alpha_m"} <= set(c) for c in small)
-    assert rep["paper"]["confirmed_3a"] == 2
+    assert rep["paper"]["confirmed_3a"] == len(small)  # the E0 = 0.6 m runs, one per U_switch
     # E0 = 4 m contracts onto the limit cycle once ts is fine enough: never a confirmed 3(a) case
     assert all(c["confirmed"] != 1.0 for c in cex.values() if c["e0_m"] == 4.0)
     assert (out / "counterexamples.parquet").exists()
@@ -117,8 +117,8 @@ def test_audit_cli_prints_both_tables(capsys):
 
 
 def test_reproduce_lines_name_every_non_default_input_with_its_exact_value():
-    from vbmsweep.cli import _parse_sets
-    from vbmsweep.params import PARAMETERS
+    from vbmsweep.cli.common import parse_sets as _parse_sets
+    from vbmsweep.engine.params import PARAMETERS
 
     rng = np.random.default_rng(3)
     n = 50
@@ -146,7 +146,7 @@ def test_reproduce_lines_name_every_non_default_input_with_its_exact_value():
 
 
 def test_same_side_pairs_pair_successive_turning_points_on_each_side():
-    from vbmsweep.compare import same_side_pairs
+    from vbmsweep.analysis.compare import same_side_pairs
 
     rng = np.random.default_rng(5)
     peaks = []
@@ -167,7 +167,7 @@ def test_same_side_pairs_pair_successive_turning_points_on_each_side():
 
 
 def test_lowest_bounded_is_the_bottom_of_each_groups_all_bounded_top():
-    from vbmsweep.compare import lowest_bounded
+    from vbmsweep.analysis.compare import lowest_bounded
 
     rng = np.random.default_rng(9)
     n = 2000

@@ -2,7 +2,13 @@
 
 from __future__ import annotations
 
-__version__ = "0.2.0"
+from importlib.metadata import PackageNotFoundError, version
+
+try:
+    __version__ = version("vbmsweep")
+    """The installed distribution's version (pyproject.toml is its one source)."""
+except PackageNotFoundError:  # imported from a source tree that was never installed
+    __version__ = "0+unknown"
 
 LOOP_KERNELS_ENV = "VBMSWEEP_LOOP_KERNELS"
 """``on`` (default) or ``off``: whether importing vbmsweep asks XLA's CPU backend to compile each
@@ -25,7 +31,7 @@ def _request_loop_kernels() -> None:
     (``VBMSWEEP_LOOP_KERNELS=off``; the CLI refuses any value but on and off) or already sets
     XLA's backend options.  XLA reads the variable once, when JAX's backend starts: where that
     happened before this import the flag does not take effect, and
-    :func:`vbmsweep.integrate.loop_kernels` says so."""
+    :func:`vbmsweep.engine.period.loop_kernels` says so."""
     import os
 
     flags = os.environ.get("XLA_FLAGS", "")
@@ -66,7 +72,7 @@ def use_compile_cache_dir(folder: str, min_compile_time_s: float = 0.0, min_entr
 
 
 def load(path, filters=None, columns=None):
-    """Rows of a dataset as a pandas DataFrame (see :func:`vbmsweep.store.load`)."""
-    from .store import load as _load
+    """Rows of a dataset as a pandas DataFrame (see :func:`vbmsweep.sweep.store.load`)."""
+    from .sweep.store import load as _load
 
     return _load(path, filters=filters, columns=columns)

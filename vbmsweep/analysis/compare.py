@@ -1,0 +1,131 @@
+"""The theorem against simulation (``vbmsweep compare``): coverage and conclusions per variant,
+counter-examples confirmed at finer ts, exact binomial intervals, conservatism of the lower bound,
+and the return map of the same-side turning points.  VSC rows only."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from . import theorem
+from .classify import Thresholds, classify, list_matrix
+
+COUNTEREXAMPLES_FILE = "counterexamples.parquet"
+
+
+def confusion(analytic: np.ndarray, empirical: np.ndarray) -> dict[str, float]:
+    """Counts of an analytic verdict (covered / admissible) against an empirical one (holds)."""
+    an = np.asarray(analytic, bool)
+    em = np.asarray(empirical, bool)
+    c = {"covered & holds": int(np.sum(an & em)), "covered & broken": int(np.sum(an & ~em)),
+         "not covered & holds": int(np.sum(~an & em)), "not covered & broken": int(np.sum(~an & ~em))}
+    c["n"] = len(an)
+    c["violation rate"] = c["covered & broken"] / max(1, int(an.sum()))
+    c["covered fraction of holding"] = c["covered & holds"] / max(1, int(em.sum()))
+    return c
+
+
+def evaluate(df: pd.DataFrame, tol: theorem.Tolerances = theorem.Tolerances()) -> pd.DataFrame:
+    """VSC rows with the empirical classes, the run-level admissibility (at |E(alpha)|, Z_max =
+    z_deepest_m) and the theorem's verdicts (coverage, broken conclusions, counter-examples)."""
+    out = classify(theorem.vsc_only(df), Thresholds(max_amplitude_m=tol.max_amplitude_m, contract_tol_m=tol.tol_3a_m))
+    return out.join(theorem.verdicts(out, tol))
+
+
+def lowest_bounded(ev: pd.DataFrame) -> pd.DataFrame:
+    """Per (E0, Z_ref, b, a) with a point alpha: the lowest simulated U_switch at and above which
+    every run stays bounded (NaN where the highest one does not), against the lowest simulated U_switch the bounds admit (each run at its
+    own |E(alpha)| and deepest point; paper variant) and the pressure load (kz/ku) Z_ref."""
+    keys = [k for k in ("e0_m", "z_ref_m", "b_n", "a_m") if k in ev]
+    need = [*keys, "u_switch_v", "bounded", "admissible_paper", "kz_ku", "z_ref_m"]
+    has_alpha = ev["has_alpha"]
+    has_alpha = has_alpha.fillna(False) if has_alpha.dtype == "boolean" else has_alpha  # NA: no point alpha
+    g = ev.loc[has_alpha.to_numpy(bool), list(dict.fromkeys(c for c in need if c in ev))]  # not the list columns
+    g = g.iloc[np.lexsort([g["u_switch_v"].to_numpy(float)] + [g[k].to_numpy() for k in reversed(keys)])]
+    gid = g.groupby(keys, sort=True).ngroup().to_numpy() if keys else np.zeros(len(g), int)
+    g, gid = g[gid >= 0], gid[gid >= 0]  # a run with a NaN key belongs to no group
+    if not len(g):
+        return pd.DataFrame()
+    u = g["u_switch_v"].to_numpy(float)
+    pos = np.arange(len(g))
+    start = np.flatnonzero(np.r_[True, gid[1:] != gid[:-1]])
+    end = np.r_[start[1:], len(g)]
+    # the all-bounded top of each group: the runs above its highest unbounded U_switch (runs that
+    # share a U_switch stand or fall together, whatever their order)
+    worst = np.maximum.reduceat(np.where(g["bounded"].to_numpy(bool), -np.inf, u), start)
+    top = np.minimum.reduceat(np.where(u > worst[np.repeat(np.arange(len(start)), end - start)], pos, len(g)), start)
+    adm = np.minimum.reduceat(np.where(g["admissible_paper"].to_numpy() == 1.0, pos, len(g)), start)
+    first = g.iloc[start]
+    out = {k: first[k].to_numpy() for k in keys}
+    out["lowest_bounded_u_v"] = np.where(top < end, u[np.minimum(top, len(g) - 1)], np.nan)
+    out["lowest_admissible_paper_v"] = np.where(adm < end, u[np.minimum(adm, len(g) - 1)], np.nan)
+    out["pressure_load_v"] = (first["kz_ku"].to_numpy(float) * first["z_ref_m"].to_numpy(float)
+                              if "kz_ku" in g else np.full(len(start), np.nan))
+    return pd.DataFrame(out)
+
+
+def same_side_pairs(peaks) -> tuple[np.ndarray, np.ndarray]:
+    """(|P_j|, |P_j+1|) for successive turning points on the same side, from ``peak_errors_m``
+    (one sequence per run, NaN-padded; the pairs in no particular order)."""
+    a = list_matrix(peaks)
+    width = a.shape[1]
+    if width < 2:
+        return np.zeros(0), np.zeros(0)
+    xs, ys = [], []
+    for side in (a, -a):
+        on = np.isfinite(side) & (side > 0)
+        # each run's turning points on this side, moved to the front in their order
+        packed = np.take_along_axis(np.where(on, side, np.nan), np.argsort(~on, axis=1, kind="stable"), axis=1)
+        pair = np.arange(width - 1) < (on.sum(axis=1) - 1)[:, None]
+        xs.append(packed[:, :-1][pair])
+        ys.append(packed[:, 1:][pair])
+    return np.concatenate(xs), np.concatenate(ys)
+
+
+VERDICT_CLASSES = (
+    ("no point α (dead-band start, or region 2 never left)", "#bdbdbd"),
+    ("not covered, bounded", "#9ecae1"),
+    ("not covered, diverged", "#252525"),
+    ("covered, conclusions hold", "#31a354"),
+    ("covered, broken at ts only (sampled)", "#fed976"),
+    ("covered, confirmed counter-example", "#de2d26"),
+    ("covered, broken, not re-simulated", "#fd8d3c"),
+)
+
+
+def verdict_classes(ev: pd.DataFrame, cex: pd.DataFrame, variant: str = "paper") -> np.ndarray:
+    """Index into :data:`VERDICT_CLASSES` per row of ``ev``.  A covered run that breaks a conclusion
+    is "not re-simulated" unless ``cex`` has its confirmation (``confirmed`` 1: confirmed, 0: broken at
+    ts only); without a confirmation run (``vbmsweep report`` without ``--confirm``) every such run is."""
+    cls = np.where(~ev["has_alpha"].to_numpy(bool), 0,
+                   np.where(ev["broken_bounded"].to_numpy(bool), 2, 1))
+    cov = ev[f"covered_{variant}"].to_numpy(bool)
+    anyc = np.zeros(len(ev), bool)
+    for c in theorem.CONCLUSIONS:
+        anyc |= ev[f"counterexample_{c}_{variant}"].to_numpy(bool)
+    cls = np.where(cov, np.where(anyc, 6, 3), cls)
+    if len(cex) and "confirmed" in cex:
+        conf = pd.Series(np.nan, index=ev["run_id"].to_numpy())
+        keys = [f"confirmed_{c}_{variant}" for c in theorem.CONCLUSIONS if f"confirmed_{c}_{variant}" in cex]
+        if keys:
+            val = cex[keys].max(axis=1, skipna=True).where(cex[keys].notna().any(axis=1))
+            conf.loc[cex["run_id"].to_numpy()] = val.to_numpy()
+        conf = conf.to_numpy()
+        cls = np.where(cov & anyc & (conf == 1.0), 5, np.where(cov & anyc & (conf == 0.0), 4, cls))
+    return cls
+
+
+def analyse(dataset: str | Path, tol: theorem.Tolerances = theorem.Tolerances(), confirm: bool = True,
+            max_confirm: int | None = None, max_confirm_fine: int | None = None, df: pd.DataFrame | None = None):
+    """``(ev, report, counterexamples)`` for a dataset (see :func:`vbmsweep.analysis.theorem.summary`);
+    ``df``: its rows if already loaded (every column)."""
+    from ..sweep.store import load
+
+    df = load(dataset) if df is None else df
+    ev = evaluate(df, tol)
+    rep, cex = theorem.summary(ev, tol, confirm_runs=confirm, max_confirm=max_confirm,
+                               max_confirm_fine=max_confirm_fine)
+    rep["ts_s"] = sorted(float(t) for t in ev["ts_s"].unique()) if "ts_s" in ev else []
+    return ev, rep, cex

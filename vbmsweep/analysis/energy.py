@@ -1,0 +1,137 @@
+"""The VSC-versus-PID energy comparison (``vbmsweep energy-report``).
+
+Per operating condition (scenario): the reference VSC is the run at the reference setting
+(default U_switch = 14 V, a = 0.5 m, b = 0.035 N); its RMS depth error is the tracking tolerance.
+A condition is a scenario under one drive assumption (``drive_efficiency``, ``brake_release_j``).
+The PID is tuned per condition by a bounded optimiser (:mod:`vbmsweep.analysis.tune`, differential
+evolution on the batched engine) or, with ``tune = "grid"``, by the sweep's own PID runs: the
+lowest ``energy_j`` among the PIDs that do not diverge and track at least as well
+(``rms_error_m`` <= the reference's).  The report gives energy per condition, the VSC/PID ratios
+with their tracking cost, a verdict on the group's 22 % claim per drive assumption, and the
+energy-tracking Pareto fronts of the families.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+
+REFERENCE = {"u_switch_v": 14.0, "a_m": 0.5, "b_n": 0.035}
+CLAIMED_SAVING = 0.22  # Sensors 2024, 24(17), 5771: 22 % less energy than the next best PID
+
+
+def pareto_front(rms: np.ndarray, energy: np.ndarray) -> np.ndarray:
+    """Indices of the non-dominated points (lower RMS error and lower energy are better), sorted by RMS."""
+    order = np.lexsort((energy, rms))
+    front, best = [], np.inf
+    for i in order:
+        if energy[i] < best:
+            front.append(i)
+            best = energy[i]
+    return np.array(front, dtype=int)
+
+
+GROUP_KEYS = ("scenario", "drive_efficiency", "brake_release_j")
+"""An operating condition: the scenario and the drive assumptions (efficiency, brake energy)."""
+
+TUNED = ("pid_kp", "pid_ki", "pid_kd", "pid_kf", "pid_u_min_v")
+
+
+def _condition_inputs(ref: pd.Series) -> dict[str, float]:
+    """The simulator inputs of a condition, from its reference VSC row (controller settings dropped)."""
+    from ..engine.params import PARAMETERS
+
+    drop = {"controller_id", "u_switch_v", "b_n", *TUNED}
+    return {k: float(ref[k]) for k in ref.index if k in PARAMETERS and not PARAMETERS[k].static and k not in drop}
+
+
+def _grid_tuner(pid: pd.DataFrame):
+    """The sweep's own PID grid as the tuner: the lowest-energy feasible grid run."""
+    def tune(condition, rms_max_m, plain, group):
+        g = pid.loc[pid.index.intersection(group.index)]
+        ok = g[~g["diverged"] & (g["rms_error_m"] <= rms_max_m)]
+        if plain:
+            ok = ok[ok["pid_kf"] == 0]
+        if not len(ok):
+            return {"feasible": False, "evaluated": int(len(g))}, g.iloc[:0]
+        best = ok.loc[ok["energy_j"].idxmin()]
+        return {"feasible": True, "evaluated": int(len(g)), "at_edge": [],
+                **{k: float(best[k]) for k in (*TUNED, "energy_j", "rms_error_m", "on_time_s", "brake_releases")}}, g
+    return tune
+
+
+def de_tuner(budget: int = 400, seed: int = 0, observer: bool = False, grid: pd.DataFrame | None = None):
+    """Differential evolution on the batched engine (:func:`vbmsweep.analysis.tune.tune_pid`) as the tuner,
+    started from the best feasible run of the sweep's own PID grid where there is one."""
+    from .tune import tune_pid
+
+    grid_tune = _grid_tuner(grid) if grid is not None and len(grid) else None
+
+    def tune(condition, rms_max_m, plain, group):
+        x0 = None
+        if grid_tune is not None:
+            g, _ = grid_tune(condition, rms_max_m, plain, group)
+            x0 = {k: g[k] for k in TUNED} if g["feasible"] else None
+        return tune_pid(condition, rms_max_m, plain=plain, budget=budget, seed=seed, observer=observer, x0=x0)
+    return tune
+
+
+def _gains(r: dict) -> str:
+    if not r.get("feasible"):
+        return "none feasible"
+    edge = f" (at the box edge: {', '.join(r['at_edge'])})" if r.get("at_edge") else ""
+    return (f"kp {r['pid_kp']:.3g}, ki {r['pid_ki']:.3g}, kd {r['pid_kd']:.3g}, kf {r['pid_kf']:.3g}, "
+            f"brake < {r['pid_u_min_v']:.3g} V{edge}")
+
+
+def compare_conditions(df: pd.DataFrame, reference: dict[str, float] = REFERENCE, tuner=None,
+                       runs_out: list | None = None) -> pd.DataFrame:
+    """One row per condition (scenario x drive efficiency x brake energy): the reference VSC, the
+    VSC family's best setting at the same tolerance, and the tuned PID with and without F_net
+    feedback (``tuner``: default the sweep's own PID grid; :func:`de_tuner` for a bounded optimiser).
+    ``runs_out`` collects the PID runs each tuning evaluated (for the Pareto figure)."""
+    keys = [k for k in GROUP_KEYS if k in df]
+    tuner = tuner or _grid_tuner(df[df["controller_id"] == 1])
+    rows = []
+    for key, g in df.groupby(keys, sort=False):
+        key = key if isinstance(key, tuple) else (key,)
+        vsc = g[g["controller_id"] == 0]
+        sel = np.ones(len(vsc), bool)
+        for k, v in reference.items():
+            sel &= np.isclose(vsc[k].to_numpy(float), v)
+        if not sel.any():
+            raise ValueError(f"condition {dict(zip(keys, key))}: no VSC run at the reference setting {reference}")
+        ref = vsc[sel].iloc[0]
+        rec = {"condition": key[0], **dict(zip(keys[1:], key[1:])), "vsc_energy_j": ref["energy_j"],
+               "vsc_rms_error_m": ref["rms_error_m"], "vsc_on_time_s": ref["on_time_s"],
+               "vsc_brake_releases": ref["brake_releases"]}
+        vsc_ok = vsc[~vsc["diverged"] & (vsc["rms_error_m"] <= ref["rms_error_m"])]
+        rec["vsc_best_energy_j"] = float(vsc_ok["energy_j"].min())
+        cond = _condition_inputs(ref)
+        for plain, tag in ((False, "pid"), (True, "plain_pid")):
+            res, evaluated = tuner(cond, float(ref["rms_error_m"]), plain, g)
+            if runs_out is not None and len(evaluated):
+                runs_out.append(evaluated.assign(**dict(zip(keys, key)), pid_family=tag))
+            rec[f"{tag}_feasible"] = res["feasible"]
+            rec[f"{tag}_evaluated"] = res["evaluated"]
+            rec[f"{tag}_energy_j"] = res.get("energy_j", np.nan)
+            rec[f"{tag}_rms_error_m"] = res.get("rms_error_m", np.nan)
+            rec[f"{tag}_brake_releases"] = res.get("brake_releases", np.nan)
+            rec[f"{tag}_gains"] = _gains(res)
+            e = rec[f"{tag}_energy_j"]
+            rec[f"ratio_vsc_over_{tag}"] = ref["energy_j"] / e if np.isfinite(e) and e > 0 else np.nan
+        rows.append(rec)
+    return pd.DataFrame(rows)
+
+
+def verdict_22(ratio: float) -> str:
+    """How a VSC/PID energy ratio stands against the group's "22 % less": reproduced when the saving
+    is 12-32 %, exceeded above 32 %, contradicted below 12 % (or when the VSC uses more)."""
+    if not np.isfinite(ratio):
+        return "no feasible PID"
+    saving = 1.0 - ratio
+    if saving > CLAIMED_SAVING + 0.10:
+        return "exceeded"
+    if saving >= CLAIMED_SAVING - 0.10:
+        return "reproduced"
+    return "contradicted"

@@ -1,0 +1,5 @@
+"""``python -m vbmsweep.cli``: the ``vbmsweep`` command."""
+
+from .console import console
+
+console()

@@ -1,0 +1,193 @@
+"""The commands that analyse a dataset or search the parameter space: ``map``, ``compare``,
+``falsify``, ``audit``, ``refine``, ``energy-report``."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+from .common import (
+    CliError,
+    check_confirm_limits,
+    check_dataset_folder,
+    check_writable_dir,
+    check_writable_file,
+    input_names,
+    jsonable,
+    parse_floats,
+    parse_sets,
+    parse_where,
+    thresholds_from_args,
+    tolerances_from_args,
+)
+
+
+def cmd_map(args) -> int:
+    from ..viz.maps import map_figure
+
+    check_dataset_folder(args.dataset, "map")
+    check_writable_file(args.out, "--out")
+    try:
+        out = map_figure(args.dataset, x=args.x, y=args.y, out=args.out, facet=args.facet, metric=args.metric,
+                         agg=args.agg, where=parse_where(args.where), th=thresholds_from_args(args), z_max_m=args.z_max_m)
+    except (ValueError, FileNotFoundError) as exc:
+        raise CliError(str(exc)) from None
+    print(out)
+    return 0
+
+
+def cmd_compare(args) -> int:
+    from .. import use_cpu_devices
+    from ..viz.compare_report import report
+
+    check_confirm_limits(args, "max_confirm", "max_confirm_fine")
+    check_dataset_folder(args.dataset, "compare")
+    if args.out_dir is not None:
+        check_writable_dir(args.out_dir, "--out-dir")
+    use_cpu_devices(args.devices)
+    try:
+        path, rep, cex = report(args.dataset, args.out_dir, tolerances_from_args(args), confirm=not args.no_confirm,
+                                max_confirm=args.max_confirm, max_confirm_fine=args.max_confirm_fine)
+    except (FileNotFoundError, ValueError) as exc:
+        raise CliError(str(exc)) from None
+    if args.json:
+        keep = ["run_id", *[k for k in cex.columns if k in input_names()], "e_alpha_m", "growth_3a_m",
+                "growth_3b_n", "confirmed", "reproduce"]
+        keep += [k for k in cex.columns if k.startswith(("counterexample_", "confirmed_"))]
+        records = cex[[k for k in dict.fromkeys(keep) if k in cex]].to_dict("records")
+        rep = {**rep, "report": str(path),
+               "counterexamples": [{k: jsonable(v) for k, v in r.items()} for r in records]}
+        print(json.dumps(rep))
+    else:
+        for v in ("paper", "consistent"):
+            r = rep[v]
+            print(f"{v}: {r['covered']} covered, counter-examples 3(a) {r['counterexamples_3a']} "
+                  f"(confirmed {r.get('confirmed_3a', '-')}), 3(b) {r['counterexamples_3b']} "
+                  f"(confirmed {r.get('confirmed_3b', '-')}), unbounded {r['unbounded']}; "
+                  f"rate < {r['rate_upper95']:.3g} (95 %)")
+        print(path)
+    return 0
+
+
+def cmd_falsify(args) -> int:
+    from .. import use_cpu_devices
+    from ..analysis.falsify import Search, falsify, search_from_experiment, write
+    from ..sweep.config import ConfigError, load
+
+    use_cpu_devices(args.devices)
+    if args.budget < 48:
+        raise CliError(f"--budget = {args.budget} must be at least 48 simulations (16 per conclusion)")
+    check_writable_dir(args.out or f"results/falsify-{args.variant}", "--out")
+    try:
+        exp = load(args.experiment) if args.experiment else None
+        search = search_from_experiment(exp) if exp else Search()
+        search = Search(search.box, search.base, tolerances_from_args(args))
+    except (ConfigError, ValueError) as exc:
+        raise CliError(str(exc)) from None
+
+    def progress(conclusion, gen, best):
+        if not args.json:
+            print(f"  {conclusion}: generation {gen}, worst violation in it {best:.4g}", file=sys.stderr)
+
+    evaluated, worst = falsify(search, variant=args.variant, budget=args.budget, seed=args.seed,
+                               progress=None if args.no_progress else progress)
+    out = Path(args.out or f"results/falsify-{args.variant}")
+    meta = {"variant": args.variant, "budget": str(args.budget), "seed": str(args.seed),
+            "search_box": json.dumps(search.box), "search_base": json.dumps(search.base),
+            "experiment": exp.text if exp else ""}
+    write(evaluated, worst, out, meta)
+    res = {"variant": args.variant, "evaluated": int(len(evaluated)),
+           "covered": int(evaluated[f"covered_{args.variant}"].sum()), "box": search.box, "base": search.base,
+           "worst": worst, "dataset": str(out)}
+    if args.json:
+        print(json.dumps(res, default=float))
+    else:
+        print(f"{res['evaluated']} runs evaluated ({res['covered']} covered, variant {args.variant}); "
+              f"dataset {out}/evaluated.parquet")
+        for c, w in worst.items():
+            if w is None:
+                print(f"  {c}: no covered run breaks it")
+            else:
+                print(f"  {c}: worst violation {w['violation']:.4g} at |E(alpha)| = {w['e_alpha_m']:.3g} m, "
+                      f"{'confirmed at ts/10 and ts/100' if w['confirmed'] else 'NOT confirmed (sampled only)'}\n"
+                      f"      {w['reproduce']}")
+    return 0
+
+
+def cmd_audit(args) -> int:
+    from ..engine.params import validate_value
+
+    check_writable_file(args.md, "--md")
+    from ..analysis.audit import (
+        MARGIN_COLUMNS,
+        SUMMARY_COLUMNS,
+        audit_table,
+        markdown_table,
+    )
+
+    base = {"b_n": 0.035, "a_m": 0.5, "z_ref_m": 50.0, "ts_s": args.ts_s, "horizon_s": args.horizon_s,
+            **parse_sets(args.set or [])}
+    runs = [{**base, "u_switch_v": u, "e0_m": e} for u in parse_floats(args.u_switch_v, "--u-switch-v")
+            for e in parse_floats(args.e0_m, "--e0-m")]
+    for r in runs:
+        for k, v in r.items():
+            validate_value(k, v)
+    df = audit_table(runs)
+    if args.json:
+        print(df.to_json(orient="records"))
+        return 0
+    text = ("## Proof steps against the trajectory\n\n" + markdown_table(df, SUMMARY_COLUMNS) +
+            "\n## Condition (i)/(ii) margins [m], split by proof step\n\n" + markdown_table(df, MARGIN_COLUMNS))
+    if args.md:
+        from ..sweep.store import write_text_atomic
+
+        write_text_atomic(args.md, text)
+        print(args.md)
+    else:
+        print(text)
+    return 0
+
+
+def cmd_refine(args) -> int:
+    from .. import use_cpu_devices
+    from ..analysis.refine import refine_experiment
+    from ..sweep.config import ConfigError, load
+
+    use_cpu_devices(args.devices)
+    try:
+        exp = load(args.experiment)
+    except ConfigError as exc:
+        raise CliError(str(exc)) from None
+    check_writable_dir(args.out or f"{exp.output}-critical", "--out")
+    try:
+        out = refine_experiment(exp, out=args.out, tol_v=args.tol_v, th=thresholds_from_args(args), criterion=args.criterion)
+    except (ConfigError, ValueError) as exc:
+        raise CliError(str(exc)) from None
+    print(f"critical U_switch dataset: {out}")
+    return 0
+
+
+def cmd_energy_report(args) -> int:
+    from .. import use_cpu_devices
+    from ..analysis.energy import REFERENCE
+    from ..viz.energy_report import report
+
+    if args.budget < 16:
+        raise CliError(f"--budget = {args.budget} must be at least 16 runs per tuning")
+    check_dataset_folder(args.dataset, "energy-report")
+    if args.out_dir is not None:
+        check_writable_dir(args.out_dir, "--out-dir")
+    use_cpu_devices(args.devices)
+    ref = dict(REFERENCE)
+    for k, v in parse_where(args.reference).items():
+        if k not in ref:
+            raise CliError(f"--reference {k}: one of {', '.join(ref)}")
+        ref[k] = v
+    try:
+        print(report(args.dataset, args.out_dir, ref, tune=args.tune, budget=args.budget, seed=args.seed))
+    except (ValueError, FileNotFoundError) as exc:
+        raise CliError(str(exc)) from None
+    return 0
+
+

@@ -1,0 +1,190 @@
+"""``compare.md`` and its figures: the theorem against simulation, per variant, with the return
+map and the run-by-run verdict maps (``vbmsweep compare``)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from ..analysis import bounds, theorem
+from ..analysis.classify import Thresholds
+from ..analysis.compare import (
+    COUNTEREXAMPLES_FILE,
+    VERDICT_CLASSES,
+    analyse,
+    lowest_bounded,
+    same_side_pairs,
+    verdict_classes,
+)
+from .plots import new_subplots, save_figure
+
+
+def return_map_figure(ev: pd.DataFrame, path: Path) -> Path:
+    x, y = same_side_pairs(ev["peak_errors_m"])
+    fig, ax = new_subplots(figsize=(6.2, 5.5), constrained_layout=True)
+    hi = float(np.nanmax(np.r_[x, y, 1.0])) * 1.02
+    if len(x):
+        hb = ax.hexbin(x, y, gridsize=60, bins="log", cmap="viridis", mincnt=1, extent=(0, hi, 0, hi))
+        fig.colorbar(hb, ax=ax, label="pairs (log count)")
+    ax.plot([0, hi], [0, hi], "k--", lw=1, label="identity: |E(ε2)| = |E(α)| (condition 3(a))")
+    ax.set_xlabel("|E| at a turning point [m]")
+    ax.set_ylabel("|E| at the next turning point on the same side [m]")
+    ax.set_title("Return map of the same-side turning points (γ2, ε2, …)", fontsize=10)
+    ax.legend(fontsize=8, loc="upper left")
+    save_figure(fig, path, dpi=100)
+    return path
+
+
+def verdict_map_figure(ev: pd.DataFrame, cex: pd.DataFrame, path: Path, variant: str = "paper",
+                       max_panels: int = 5) -> Path | None:
+    """Per run over (U_switch, E0), one panel per Z_ref (at most ``max_panels``, evenly chosen): the
+    theorem's verdict class (:data:`VERDICT_CLASSES`).  None unless the dataset is a grid over both."""
+    from matplotlib.colors import ListedColormap
+    from matplotlib.patches import Patch
+
+    from .maps import cell_edges
+
+    if not {"u_switch_v", "e0_m"} <= set(ev) or ev["u_switch_v"].nunique() < 2 or ev["e0_m"].nunique() < 2:
+        return None
+    ev = ev.assign(_cls=verdict_classes(ev, cex, variant))
+    zs = np.sort(ev["z_ref_m"].unique()) if "z_ref_m" in ev else np.array([np.nan])
+    if len(zs) > max_panels:
+        zs = zs[np.unique(np.round(np.linspace(0, len(zs) - 1, max_panels)).astype(int))]
+    fig, axes = new_subplots(1, len(zs), figsize=(3.3 * len(zs) + 0.5, 3.9), squeeze=False, constrained_layout=True)
+    cmap = ListedColormap([c for _, c in VERDICT_CLASSES])
+    us, es = np.sort(ev["u_switch_v"].unique()), np.sort(ev["e0_m"].unique())
+    for ax, z in zip(axes[0], zs):
+        sub = ev if np.isnan(z) else ev[ev["z_ref_m"] == z]
+        # several runs per cell (other inputs): show the worst class
+        grid = sub.groupby(["e0_m", "u_switch_v"])["_cls"].max().unstack().reindex(index=es, columns=us)
+        ax.pcolormesh(cell_edges(us), cell_edges(es), grid.to_numpy(float), cmap=cmap, vmin=-0.5,
+                      vmax=len(VERDICT_CLASSES) - 0.5, shading="flat")
+        ax.set_title(f"Z_ref = {z:g} m", fontsize=9)
+        ax.set_xlabel("U_switch [V]")
+        ax.set_ylabel("E0 [m]")
+    fig.legend(handles=[Patch(color=c, label=l) for l, c in VERDICT_CLASSES], loc="outside lower center", ncol=4,
+               fontsize=7, frameon=False)
+    fig.suptitle(f"The theorem run by run ({variant} variant; confirmed = still broken at ts/10 and ts/100)",
+                 fontsize=10)
+    save_figure(fig, path, dpi=100)
+    return path
+
+
+def _fmt_rate(k: int, n: int, cp_hi: float) -> str:
+    if n == 0:
+        return "no covered run"
+    return f"{k} of {n} ⇒ rate {k / n:.3g}, one-sided 95 % upper bound {cp_hi:.2g}"
+
+
+def report(dataset: str | Path, out_dir: str | Path | None = None, tol: theorem.Tolerances = theorem.Tolerances(),
+           confirm: bool = True, max_confirm: int | None = None, max_confirm_fine: int | None = None,
+           df: pd.DataFrame | None = None):
+    """Write ``compare.md`` and its figures (default ``DATASET/compare``) and
+    ``DATASET/counterexamples.parquet``; returns ``(path, report, counterexamples)``.  ``df``: the
+    dataset's rows if already loaded (every column)."""
+    from ..sweep import store
+    from .maps import map_figure
+
+    dataset = Path(dataset)
+    out_dir = Path(out_dir) if out_dir is not None else dataset / "compare"
+    ev, rep, cex = analyse(dataset, tol, confirm, max_confirm, max_confirm_fine, df=df)
+    out_dir.mkdir(parents=True, exist_ok=True)  # after the dataset is read: nothing made beside a non-dataset
+    name = (store.read_manifest(dataset) or {}).get("experiment", dataset.name)
+    ts = ", ".join(f"{t:g}" for t in rep["ts_s"])
+    lines = [f"# The paper's theorem against simulation: `{name}`", "",
+             f"{rep['vsc_runs']} VSC runs (ts = {ts} s); {rep['out_of_scope']} outside the proof's assumptions "
+             f"(time-varying F_dist, observer or sensor); {rep['with_alpha']} reach a point α (|E(α)| > a).", "",
+             "A run is **covered** when it is in scope, has a point α, U_switch is admissible (eqs. 95, 107, 113) at "
+             "E_α = |E(α)| with Z_max = the deepest point reached, and an admissible η is at most the smallest F_net "
+             f"rate measured in region 2 (condition 2). Conclusions: **3(a)** no same-side turning point farther than "
+             f"the one before (from α; tolerance {tol.tol_3a_m:g} m), **3(b)** |F_net| at same-side band exits does not "
+             f"grow (tolerance {tol.tol_3b_n:g} N), **bounded** (not diverged, cycle amplitude ≤ "
+             f"{tol.max_amplitude_m:g} m). A counter-example is *confirmed* when it is still covered and still broken "
+             "when re-simulated with exact stepping at ts/10 and at ts/100; otherwise it is *sampled-only*.", ""]
+    inscope = ev.loc[theorem.in_scope(ev) & ev["has_alpha"].to_numpy(bool),
+                     ["broken_3a", "broken_3b", "broken_bounded"] + [f"covered_{v}" for v in bounds.VARIANTS]]
+    for v in bounds.VARIANTS:
+        r = rep[v]
+        lines += [f"## Variant `{v}`", "", f"Covered runs: **{r['covered']}**.", "",
+                  "| conclusion | covered runs breaking it (at ts) | confirmed at ts/10 and ts/100 | not re-simulated |",
+                  "|---|---:|---:|---:|"]
+        for c, label in (("3a", "3(a) turning points"), ("3b", "3(b) exit forces"), ("bounded", "bounded")):
+            k = "unbounded" if c == "bounded" else f"counterexamples_{c}"
+            kc = "confirmed_unbounded" if c == "bounded" else f"confirmed_{c}"
+            lines.append(f"| {label} | {r[k]} | {r.get(kc, '–')} | {r.get(f'unchecked_{c}', '–')} |")
+        lines += ["", f"- counter-examples (any conclusion, at ts): {_fmt_rate(r['counterexamples'], r['covered'], r['rate_upper95'])}"]
+        if "confirmed" in r:
+            lines.append(f"- confirmed (continuous-time) counter-examples: "
+                         f"{_fmt_rate(r['confirmed'], r['covered'], r['confirmed_rate_upper95'])}")
+            for c in ("3a", "3b", "unbounded"):
+                if f"confirmed_{c}_estimate" in r:
+                    lo, hi = r[f"confirmed_{c}_estimate_ci95"]
+                    stage = next(k for k in r if k.startswith(f"sampled_{c}_ts"))
+                    lines.append(f"- {c}: a random sample of {r[stage][0]} of the {r[stage][1]} candidates was re-simulated "
+                                 f"at {stage.rsplit('_', 1)[1].replace('ts', 'ts/')}; estimated confirmed count "
+                                 f"{r[f'confirmed_{c}_estimate']:.0f} (95 % CI {lo:.0f}–{hi:.0f})")
+        lines += ["", "Runs in scope with a point α: covered against conclusion held (at ts):", "",
+                  "| | 3(a) holds | 3(a) broken | 3(b) holds | 3(b) broken | bounded | unbounded |",
+                  "|---|---:|---:|---:|---:|---:|---:|"]
+        cov = inscope[f"covered_{v}"].to_numpy(bool)
+        a_ok = ~inscope["broken_3a"].to_numpy(bool)
+        f_ok = ~inscope["broken_3b"].to_numpy(bool)
+        b_ok = ~inscope["broken_bounded"].to_numpy(bool)
+        for label, m in (("covered", cov), ("not covered", ~cov)):
+            lines.append(f"| {label} | {int((m & a_ok).sum())} | {int((m & ~a_ok).sum())} | "
+                         f"{int((m & f_ok).sum())} | {int((m & ~f_ok).sum())} | "
+                         f"{int((m & b_ok).sum())} | {int((m & ~b_ok).sum())} |")
+        lines.append("")
+    if len(cex):
+        store.write_parquet_atomic(cex, dataset / COUNTEREXAMPLES_FILE)
+        order = cex.sort_values("growth_3a_m", ascending=False, na_position="last")
+        cols = [c for c in ("run_id", "u_switch_v", "b_n", "a_m", "z_ref_m", "e0_m", "ts_s", "e_alpha_m", "growth_3a_m",
+                            "growth_3a_m_ts10", "growth_3a_m_ts100", "growth_3b_n", "diverged", "confirmed")
+                if c in order]
+        lines += [f"## Counter-examples ({len(cex)} runs; the 20 with the largest 3(a) growth; all in "
+                  f"`{COUNTEREXAMPLES_FILE}`)", "", _table(order.head(20)[cols]), "",
+                  "Reproduce the worst ones:", "", "```bash",
+                  *[f"{line}" for line in order["reproduce"].head(5)], "```", ""]
+    else:
+        (dataset / COUNTEREXAMPLES_FILE).unlink(missing_ok=True)
+        lines += ["## Counter-examples", "", "None among the covered runs.", ""]
+    low = lowest_bounded(ev)
+    if len(low) and low["lowest_bounded_u_v"].notna().any():
+        ratio = low["lowest_admissible_paper_v"] / low["lowest_bounded_u_v"]
+        lines += ["## Conservatism of the lower bound", "",
+                  "Per (E0, Z_ref, b, a): the lowest simulated U_switch from which every higher one stays bounded, "
+                  "against the lowest simulated U_switch the paper variant admits (each run at its own |E(α)| and "
+                  "deepest point) and the pressure load (kz/ku)·Z_ref:", "",
+                  f"- lowest bounded U_switch: median {np.nanmedian(low['lowest_bounded_u_v']):.2f} V "
+                  f"({np.nanmedian(low['lowest_bounded_u_v'] / low['pressure_load_v']):.2f} × the pressure load)",
+                  f"- lowest admissible U_switch (paper): median {np.nanmedian(low['lowest_admissible_paper_v']):.2f} V, "
+                  f"{np.nanmedian(ratio):.1f} × the lowest bounded one", "",
+                  _table(low.groupby("z_ref_m")[["lowest_bounded_u_v", "lowest_admissible_paper_v",
+                                                 "pressure_load_v"]].median().reset_index()), ""]
+        low.to_csv(out_dir / "lowest_bounded.csv", index=False)
+    rm = return_map_figure(ev, out_dir / "return_map.png")
+    lines += ["## Return map", "", f"![return map]({rm.name})", ""]
+    for v in bounds.VARIANTS:
+        vm = verdict_map_figure(ev, cex, out_dir / f"verdict_map_{v}.png", variant=v)
+        if vm is not None:
+            lines += [f"## Verdicts, {v} variant", "", f"![verdict map]({vm.name})", ""]
+    try:
+        facet = next((f for f in ("z_ref_m", "b_n") if f in ev and ev[f].nunique() > 1), None)
+        mp = map_figure(dataset, x="u_switch_v", y="e0_m", facet=facet, metric="bounded",
+                        out=out_dir / "bounded_map.png", df=ev, th=Thresholds(max_amplitude_m=tol.max_amplitude_m))
+        lines += ["## Bounded runs", "", f"![bounded map]({mp.name})", ""]
+    except ValueError:
+        pass
+    path = out_dir / "compare.md"
+    store.write_text_atomic(path, "\n".join(lines) + "\n")
+    return path, rep, cex
+
+
+def _table(df: pd.DataFrame) -> str:
+    cols = list(df.columns)
+    out = ["| " + " | ".join(cols) + " |", "|" + "---:|" * len(cols)]
+    for _, r in df.iterrows():
+        out.append("| " + " | ".join(f"{v:.3g}" if isinstance(v, float) else str(v) for v in r) + " |")
+    return "\n".join(out)

@@ -1,0 +1,160 @@
+"""``energy.md`` and the Pareto figure: the VSC-versus-PID energy comparison per operating
+condition (``vbmsweep energy-report``)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from ..analysis.energy import (
+    REFERENCE,
+    compare_conditions,
+    de_tuner,
+    pareto_front,
+    verdict_22,
+)
+from ..analysis.tune import PID_BOX
+from ..sweep import store
+from .plots import new_subplots, save_figure
+
+
+def pareto_figure(df: pd.DataFrame, pid_runs: pd.DataFrame, path: Path, drive: dict | None = None) -> Path:
+    """Energy against RMS error per operating condition (one panel each): the VSC family's runs and
+    the PID runs the tuning evaluated, with each family's Pareto front.  ``drive`` picks the drive
+    assumptions shown (default: the middle efficiency, no brake energy)."""
+    drive = drive or {}
+    sub, psub = df, pid_runs
+    for k, v in drive.items():
+        if k in sub:
+            sub = sub[np.isclose(sub[k].to_numpy(float), v)]
+        if len(psub) and k in psub:
+            psub = psub[np.isclose(psub[k].to_numpy(float), v)]
+    conds = list(dict.fromkeys(sub["scenario"]))
+    ncol = min(4, len(conds))
+    nrow = -(-len(conds) // ncol)
+    fig, axes = new_subplots(nrow, ncol, figsize=(4.2 * ncol, 3.6 * nrow + 0.4), squeeze=False, constrained_layout=True)
+    for ax in axes.ravel()[len(conds):]:
+        ax.set_visible(False)
+    for ax, cond in zip(axes.ravel(), conds):
+        g = sub[(sub["scenario"] == cond) & ~sub["diverged"]]
+        fams = [("VSC", "C0", g[g["controller_id"] == 0])]
+        if len(psub):
+            p = psub[(psub["scenario"] == cond) & ~psub["diverged"]]
+            fams.append(("PID (F_net feedback)", "C3", p[p["pid_family"] == "pid"]))
+            fams.append(("plain PID", "C2", p[p["pid_family"] == "plain_pid"]))
+        for name, col, s in fams:
+            if not len(s):
+                continue
+            e = np.maximum(s["energy_j"].to_numpy(float), 1e-1)
+            r = s["rms_error_m"].to_numpy(float)
+            ax.scatter(r, e, s=5, color=col, alpha=0.25)
+            f = pareto_front(r, e)
+            ax.step(r[f], e[f], where="post", color=col, lw=1.8, label=f"{name} front")
+        ax.set_yscale("log")
+        ax.set_xlim(0, max(2.0, 2.5 * float(g.loc[g["controller_id"] == 0, "rms_error_m"].max())))
+        ax.set_xlabel("RMS depth error [m]")
+        ax.set_ylabel("energy [J per hour]")
+        n_div = int(sub.loc[sub["scenario"] == cond, "diverged"].sum()) + (
+            int(psub.loc[psub["scenario"] == cond, "diverged"].sum()) if len(psub) else 0)
+        ax.set_title(cond + (f" ({n_div} diverged run{'s' if n_div > 1 else ''} not drawn)" if n_div else ""), fontsize=9)
+        ax.legend(fontsize=7)
+    shown = ", ".join(f"{k} = {v:g}" for k, v in drive.items())
+    fig.suptitle("Energy-tracking trade-off per operating condition: runs (dots) and Pareto fronts"
+                 + (f" ({shown})" if shown else ""), fontsize=10)
+    save_figure(fig, path, dpi=100)
+    return path
+
+
+def _f(x, fmt=".1f"):
+    return "–" if not np.isfinite(x) else format(x, fmt)
+
+
+def report(dataset: str | Path, out_dir: str | Path | None = None, reference: dict[str, float] = REFERENCE,
+           tune: str = "de", budget: int = 400, seed: int = 0) -> Path:
+    """Write ``energy.md``, ``energy_conditions.csv``, ``pid_runs.parquet`` (every PID run the
+    tuning evaluated) and ``pareto.png``.  ``tune``: ``de`` (differential evolution, ``budget``
+    runs per tuning) or ``grid`` (the sweep's own PID runs)."""
+    from ..sweep.store import load, read_manifest
+
+    dataset = Path(dataset)
+    out_dir = Path(out_dir) if out_dir else dataset / "energy"
+    df = load(dataset)  # first: nothing is created beside a folder that is not a dataset
+    out_dir.mkdir(parents=True, exist_ok=True)
+    if not (df["controller_id"] == 0).any():
+        raise ValueError("the dataset needs VSC runs (controller_id 0) under each condition")
+    for k, d in (("drive_efficiency", None), ("brake_release_j", 0.0)):
+        if k not in df:
+            df[k] = d if d is not None else np.nan
+    observer = False
+    exp_file = dataset / "experiment.toml"
+    if exp_file.exists():
+        from ..sweep.config import parse
+
+        observer = parse(exp_file.read_text()).use_observer
+    if tune == "de":
+        tuner = de_tuner(budget=budget, seed=seed, observer=observer, grid=df[df["controller_id"] == 1])
+    elif tune == "grid":
+        if not (df["controller_id"] == 1).any():
+            raise ValueError("tune = grid needs PID runs (controller_id 1) in the dataset")
+        tuner = None
+    else:
+        raise ValueError(f"tune must be 'de' or 'grid', got {tune!r}")
+    runs: list[pd.DataFrame] = []
+    table = compare_conditions(df, reference, tuner, runs_out=runs)
+    pid_runs = pd.concat(runs, ignore_index=True) if runs else pd.DataFrame()
+    store.write_text_atomic(out_dir / "energy_conditions.csv", table.to_csv(index=False))
+    if len(pid_runs):
+        from ..engine.metrics import LIST_METRICS
+
+        store.write_parquet_atomic(pid_runs.drop(columns=[c for c in LIST_METRICS if c in pid_runs]), out_dir / "pid_runs.parquet")
+    etas = sorted(df["drive_efficiency"].dropna().unique())
+    drive = {"drive_efficiency": etas[len(etas) // 2]} if etas else {}
+    drive["brake_release_j"] = float(df["brake_release_j"].min())
+    fig = pareto_figure(df, pid_runs, out_dir / "pareto.png", drive)
+    name = (read_manifest(dataset) or {}).get("experiment", dataset.name)
+    lines = [f"# VSC against tuned PID-based controllers: `{name}`", "",
+             f"Reference VSC: {', '.join(f'{k} = {v:g}' for k, v in reference.items())}. Per condition (scenario × drive "
+             "efficiency × brake-release energy) the PID is tuned "
+             + ("by differential evolution on the batched engine (box: "
+                + ", ".join(f"{k} {lo:g}–{hi:g}" for k, (lo, hi) in PID_BOX.items())
+                + f"; {budget} runs per tuning, started from the best run of the sweep's PID grid where one is feasible)"
+                if tune == "de" else "by the sweep's own PID grid")
+             + ": the lowest-energy PID that does not diverge and tracks at least as well (RMS depth error at most the "
+             "reference VSC's). *Plain PID*: the same without F_net feedback (kf = 0)."
+             + (" Every controller uses the disturbance observer and the experiment's depth sensor." if observer else ""),
+             "", "| condition | η | brake [J] | VSC energy [J] | VSC RMS [m] | VSC releases | tuned PID [J] | PID RMS [m] "
+             "| VSC/PID | tuned plain PID [J] | VSC/plain PID | tuned PID gains |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
+    for _, r in table.iterrows():
+        lines.append(f"| {r['condition']} | {r.get('drive_efficiency', np.nan):g} | {r.get('brake_release_j', 0.0):g} | "
+                     f"{r['vsc_energy_j']:.1f} | {r['vsc_rms_error_m']:.3f} | {int(r['vsc_brake_releases'])} | "
+                     f"{_f(r['pid_energy_j'])} | {_f(r['pid_rms_error_m'], '.3f')} | {_f(r['ratio_vsc_over_pid'], '.2f')} | "
+                     f"{_f(r['plain_pid_energy_j'])} | {_f(r['ratio_vsc_over_plain_pid'], '.2f')} | {r['pid_gains']} |")
+    lines += ["", "Per drive assumption (geometric means over the conditions with a feasible PID), against the group's "
+              "\"22 % less than the best PID-based controller\" (reproduced: a saving of 12–32 %; exceeded: more; "
+              "contradicted: less, or the VSC uses more):", "",
+              "| η | brake [J] | VSC/PID | verdict | VSC/plain PID | verdict | best VSC/PID |", "|---:|---:|---:|---|---:|---|---:|"]
+    dkeys = [k for k in ("drive_efficiency", "brake_release_j") if k in table]
+    for key, g in table.groupby(dkeys, sort=True):
+        key = key if isinstance(key, tuple) else (key,)
+        gm = {c: _gmean(g[c]) for c in ("ratio_vsc_over_pid", "ratio_vsc_over_plain_pid")}
+        best = _gmean(g["vsc_best_energy_j"] / g["pid_energy_j"])
+        lines.append(f"| {key[0]:g} | {key[1] if len(key) > 1 else 0:g} | {_f(gm['ratio_vsc_over_pid'], '.2f')} | "
+                     f"{verdict_22(gm['ratio_vsc_over_pid'])} | {_f(gm['ratio_vsc_over_plain_pid'], '.2f')} | "
+                     f"{verdict_22(gm['ratio_vsc_over_plain_pid'])} | {_f(best, '.2f')} |")
+    edges = table["pid_gains"].str.contains("box edge").sum() + table["plain_pid_gains"].str.contains("box edge").sum()
+    lines += ["", f"- tuned optima on the upper edge of the box: {int(edges)} of {2 * len(table)}",
+              f"- reference VSC brake releases per hour: median {np.median(table['vsc_brake_releases']):.0f}; tuned PID: "
+              f"median {np.nanmedian(table['pid_brake_releases']):.0f}",
+              "", f"![Pareto fronts]({fig.name})", ""]
+    path = out_dir / "energy.md"
+    store.write_text_atomic(path, "\n".join(lines) + "\n")
+    return path
+
+
+def _gmean(x) -> float:
+    x = np.asarray(x, float)
+    x = x[np.isfinite(x) & (x > 0)]
+    return float(np.exp(np.mean(np.log(x)))) if len(x) else np.nan

@@ -1,0 +1,100 @@
+"""``vbmsweep report PATH``: one Markdown page per dataset (``PATH/report.md``) with what was swept,
+the theorem's headline per variant of the bounds, the worst counter-examples with the line that
+reproduces each, an energy summary where the dataset has one, and the maps as relative links."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from ..analysis import bounds
+
+REPORT_FILE = "report.md"
+CONFIRM_SAMPLE_HINT = 20_000
+"""From this many counter-examples on, the report suggests confirming a sample of them (at ts/100
+each one takes 100 times the control periods it took in the sweep)."""
+AUTO_REPORT_MAX_RUNS = 100_000
+"""``vbmsweep run`` writes the report itself up to this many runs (``vbmsweep report`` takes about 24 s per
+10^6 runs on 2 cores)."""
+INPUTS = ("u_switch_v", "e0_m", "z_ref_m", "b_n", "a_m", "f_dist_n", "ts_s", "horizon_s", "controller_id")
+
+
+def swept_inputs(df: pd.DataFrame) -> list[tuple[str, int, float, float]]:
+    """``(name, distinct values, min, max)`` of each input that varies in the dataset."""
+    out = []
+    for name in INPUTS:
+        if name in df and df[name].nunique() > 1:
+            x = df[name].to_numpy(float)
+            out.append((name, int(df[name].nunique()), float(np.nanmin(x)), float(np.nanmax(x))))
+    return out
+
+
+def _energy_lines(df: pd.DataFrame) -> list[str]:
+    if "energy_j" not in df:
+        return []
+    names = {0: "VSC", 1: "PID", 2: "PID + F_net feedback"}
+    ctrl = df["controller_id"] if "controller_id" in df else pd.Series(0, index=df.index)
+    lines = ["## Energy", "", "Per controller, over the runs that did not diverge (the drive model of the README):", "",
+             "| controller | runs | energy_j median | energy_j mean | on_time_s median | rms_error_m median |",
+             "|---|---:|---:|---:|---:|---:|"]
+    for cid, g in df[~df["diverged"].astype(bool)].groupby(ctrl):
+        lines.append(f"| {names.get(int(cid), int(cid))} | {len(g)} | {g['energy_j'].median():.1f} | "
+                     f"{g['energy_j'].mean():.1f} | {g['on_time_s'].median():.1f} | {g['rms_error_m'].median():.3f} |")
+    return lines + [""]
+
+
+def write_report(dataset: str | Path, confirm: bool = False, max_confirm: int | None = None) -> Path:
+    """Write ``DATASET/report.md`` (and the figures it links: ``stability.png`` and ``compare/``).
+    ``confirm`` re-simulates counter-examples at ts/10 and ts/100 (:func:`vbmsweep.viz.compare_report.report`);
+    without it every counter-example is reported as seen at the dataset's ts."""
+    from ..sweep.store import load, read_manifest, read_metadata, write_text_atomic
+    from . import compare_report
+    from .maps import overview_figure
+
+    dataset = Path(dataset)
+    scalar = INPUTS + ("diverged", "energy_j", "on_time_s", "rms_error_m", "cycle_amplitude_m")
+    rows = load(dataset)  # every column, once: the figures and the comparison read it too
+    df = rows[[c for c in scalar if c in rows]]
+    manifest = read_manifest(dataset) or {}
+    meta = read_metadata(dataset)
+    name = meta.get("experiment_name", dataset.name)
+    lines = [f"# `{name}`: stability and energy of the VSC", "",
+             f"{len(df):,} runs; vbmsweep {meta.get('version', '?')}, code revision "
+             f"`{meta.get('git_revision', '?')}`; dataset {'complete' if manifest.get('complete') else 'INCOMPLETE'}.", "",
+             "## What was swept", "", "| input | values | from | to |", "|---|---:|---:|---:|"]
+    lines += [f"| {n} | {k} | {lo:g} | {hi:g} |" for n, k, lo, hi in swept_inputs(df)]
+    lines += ["", f"Diverged: {int(df['diverged'].sum()):,} runs ({df['diverged'].mean():.1%}).", ""]
+    fig = overview_figure(dataset, dataset / "stability.png", df=rows)
+    if fig is not None:
+        lines += ["![stability](stability.png)", ""]
+    path_c, rep, cex = compare_report.report(dataset, dataset / "compare", confirm=confirm, max_confirm=max_confirm,
+                                      df=rows)
+    lines += ["## The theorem against the runs", "",
+              "A run is covered when the paper's conditions admit it (eqs. 95, 107, 113 at its own |E(α)| and deepest "
+              "point, an admissible η at most the F_net rate it measured). "
+              + ("Counter-examples were re-simulated at ts/10 and ts/100." if confirm else
+                 "Counter-examples are as seen at the dataset's ts, **not re-simulated**: "
+                 f"`vbmsweep compare {dataset}` confirms them at ts/10 and ts/100."
+                 + (f" With {len(cex):,} of them, a seeded sample gives the confirmed fraction with its exact "
+                    f"95 % interval at a fraction of the cost: `vbmsweep compare {dataset} --max-confirm 5000 "
+                    "--max-confirm-fine 1000`." if len(cex) >= CONFIRM_SAMPLE_HINT else "")), "",
+              "| variant | covered | 3(a) broken | 3(b) broken | unbounded | confirmed |", "|---|---:|---:|---:|---:|---:|"]
+    for v in bounds.VARIANTS:
+        r = rep[v]
+        lines.append(f"| {v} | {r['covered']} | {r['counterexamples_3a']} | {r['counterexamples_3b']} | "
+                     f"{r['unbounded']} | {r.get('confirmed', '–')} |")
+    lines += ["", f"Details, confusion tables and maps: [compare/compare.md](compare/{path_c.name}).", ""]
+    if len(cex):
+        worst = cex.sort_values("growth_3a_m", ascending=False, na_position="last").head(5)
+        lines += ["Largest 3(a) growths, with the line that reproduces each:", "", "```bash",
+                  *[f"{r}   # growth_3a_m = {g:.3g} m" for r, g in zip(worst["reproduce"], worst["growth_3a_m"])],
+                  "```", ""]
+    lines += _energy_lines(df)
+    images = sorted(p.name for p in (dataset / "compare").glob("*.png"))
+    if images:
+        lines += ["## Maps", ""] + [f"![{Path(n).stem}](compare/{n})" for n in images] + [""]
+    path = dataset / REPORT_FILE
+    write_text_atomic(path, "\n".join(lines) + "\n")
+    return path
