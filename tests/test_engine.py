@@ -362,7 +362,7 @@ def test_no_program_calls_lapack():
     p = RunParams(*(np.asarray(x) for x in p))
     for cfg in (period.SimConfig(n_periods=10), period.SimConfig(n_periods=10, observer=True)):
         axes = RunParams(*(0 if np.ndim(x) > period.RUN_RANK[i] else None for i, x in enumerate(p)))
-        chunk = leap._Chunk(cfg, axes, 8, 4, True, False, leap.SCHEDULE)
+        chunk = leap._Chunk(cfg, axes, 8, 4, True, leap.SCHEDULE)
         hlo = jax.jit(chunk.tables).lower(p).as_text()
         assert "lapack" not in hlo.lower() and "custom_call" not in hlo, cfg
 

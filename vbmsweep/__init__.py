@@ -18,9 +18,8 @@ LOOP_KERNEL_FLAG = "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_th
 """XLA's CPU backend (jaxlib >= 0.7) runs a loop as a sequence of separately dispatched kernels, one
 per fused operation, unless the loop's estimated bytes accessed are under this threshold: then it
 is compiled into one function.  The engines' loops carry tens of (lanes,) arrays and run a few
-microseconds per iteration, so the dispatch is a large share of their time: measured on a 2-core
-AMD EPYC (benchmarks/RESULTS.md, "One kernel per loop"), a 65 536-run sample of the 1e6 grid took
-2.36 s with separate kernels and 1.87 s with one per loop.  The two compile the same arithmetic
+microseconds per iteration, so the dispatch is a large share of their time (docs/engine.md, "One
+kernel per loop").  The two compile the same arithmetic
 through different code generators, so rows differ in the last bits (and one-hour runs by the
 amplified rounding the leap's rows already show against the per-period engine's); the dataset's
 provenance records which one computed it (``xla_loop_kernels``)."""

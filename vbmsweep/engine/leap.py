@@ -47,7 +47,7 @@ DEFAULT_LANES = 128
 the loop's arrays closer to the core: 512 lanes of per-run plants hold about 1.2 MB of lane state
 (carry, leap tables, step matrices), and a lane holds only the table levels the schedule reaches
 (:meth:`_Chunk.tables`).  Rows are bit-identical for every lane count; 128 is the fastest CPU
-choice measured (benchmarks/RESULTS.md, "128 lanes")."""
+choice measured (docs/engine.md, "128 lanes per CPU device")."""
 
 ACCELERATOR_LANES = 512
 """Lanes per device on another backend: a GPU wants many more threads than a CPU core has lanes
@@ -75,14 +75,13 @@ the band), and the next can start two periods later (the carry's previous sample
 must have crossed it too), so a second, shorter descent in the same iteration saves most of an
 iteration per barrier; a lane whose motor runs cannot leap and advances by the periods.  From the
 samples of traced grid runs a leap reaches a median of about 150 periods
-(benchmarks/leap_schedule_model.py), so levels above 10 rarely take (a longer stretch simply takes
+(docs/engine.md, "Why the first descent starts at level 10"), so levels above 10 rarely take (a longer stretch simply takes
 more iterations).
 
 Four periods before the second descent, not two: most barriers a first descent stops at are
 switch-ons, and the motor's short run plus the two brake periods after it then end before the
 second descent more often, so a run takes fewer iterations at the same cost per iteration (the
-same 20 levels and 8 periods).  ``python benchmarks/leap_schedule.py`` compares schedules by wall
-time and iterations per run (benchmarks/LEAP_SCHEDULE.md)."""
+same 20 levels and 8 periods; docs/engine.md, "The lane iteration's schedule")."""
 
 
 def checked_schedule(schedule) -> tuple[tuple[int, int], ...]:
@@ -123,9 +122,9 @@ class _Chunk:
     in :func:`vbmsweep.engine.integrate.simulate_local`."""
 
     def __init__(self, cfg: SimConfig, axes: RunParams, n: int, refill_every: int, leap_on: bool,
-                 final_state: bool, schedule: tuple):
+                 schedule: tuple):
         self.cfg, self.axes, self.n, self.refill_every, self.leap_on = cfg, axes, n, refill_every, leap_on
-        self.final_state, self.schedule = final_state, schedule
+        self.schedule = schedule
         self.highest = max(t for t, _ in schedule)  # the top level the tables must hold
         self.plant_varies = any(getattr(axes, f) == 0 for f in PLANT_FIELDS)
         # per-run step matrices and leap tables keep the run axis last: one entry of every lane is
@@ -139,7 +138,7 @@ class _Chunk:
         fit), and a run's result must not depend on the lane or phase that serves it."""
         # written with the run axis last (leaves of shape (n,)), not vmapped: every multiply-add of
         # the matrix exponentials and squarings is then elementwise over contiguous runs, about
-        # twice as fast as vmapped (benchmarks/RESULTS.md)
+        # twice as fast as vmapped (docs/engine.md)
         plant = p if not self.plant_varies else p._replace(**{
             f: jnp.broadcast_to(getattr(p, f), (self.n,)) for f in PLANT_FIELDS})
         if self.cfg.observer:  # the observer's matrices are written for one plant (the lane engine
@@ -175,10 +174,7 @@ class _Chunk:
         k = ls.run.shape[0]
         _, horizon = jax.vmap(run_length, in_axes=(self.lane_axes,), axis_size=k)(ls.p)
         final_e = ls.p.z_ref_m - ls.c.x.z_m
-        met = jax.vmap(mx.finalize, axis_size=k)(ls.c.m, final_e, horizon, jnp.broadcast_to(ls.p.ts_s, (k,)))
-        if self.final_state:
-            met = {**met, "final_z_m": ls.c.x.z_m, "final_v_mps": ls.c.x.v_mps, "final_f_vbm_n": ls.c.x.f_vbm_n}
-        return met
+        return jax.vmap(mx.finalize, axis_size=k)(ls.c.m, final_e, horizon, jnp.broadcast_to(ls.p.ts_s, (k,)))
 
     def start(self, p, setup_all, tab_all, c0_all, n_real, lanes: int) -> _State:
         run0 = jnp.arange(lanes, dtype=jnp.int32)
@@ -207,7 +203,7 @@ class _Chunk:
 
         # the stages as a loop, their tops and periods read from arrays: the descent and the period
         # are compiled once, not once per stage, which shortens the compile at the same run time
-        # and rows (benchmarks/RESULTS.md, "The stages as one loop")
+        # and rows (docs/engine.md, "The stages as one loop")
         tops = jnp.asarray([t for t, _ in self.schedule], jnp.int32)
         periods = jnp.asarray([n for _, n in self.schedule], jnp.int32)
 
@@ -327,18 +323,18 @@ def _state_specs(st: _State, chunk: _Chunk):
 
 @functools.lru_cache(maxsize=8)  # compiled programs: bounded, a long-lived worker sees many layouts
 def _programs(in_axes: RunParams, axis_size: int, cfg: SimConfig, mesh, lanes: int, refill_every: int,
-              leap_on: bool, final_state: bool, schedule: tuple):
+              leap_on: bool, schedule: tuple):
     """The compiled programs of one chunk layout, in the order they run: ``(first, later)``.
     ``first`` computes the per-run tables (once, so that a run's matrices do not depend on which
     phase or lane serves it), starts the lanes and advances them; it returns the metrics where the
     layout has one phase (the CPU default), else ``(tables, state)`` for ``later``, a list of
     ``(shrink, advance)`` pairs, one per further phase.  One program for the first phase, not
     three (tables, start, advance): each program's launch and its state of ~150 buffers cost
-    milliseconds (benchmarks/RESULTS.md)."""
+    milliseconds (docs/engine.md)."""
     opts = CPU_COMPILER_OPTIONS if jax.default_backend() == "cpu" else None
     n_dev = 1 if mesh is None else mesh.devices.size
     n_local = axis_size // n_dev
-    chunk = _Chunk(cfg, in_axes, n_local, refill_every, leap_on, final_state, schedule)
+    chunk = _Chunk(cfg, in_axes, n_local, refill_every, leap_on, schedule)
     phase_lanes = lane_schedule(n_local, lanes)
     stops = phase_lanes[1:] + [0]
 
@@ -386,13 +382,11 @@ def _programs(in_axes: RunParams, axis_size: int, cfg: SimConfig, mesh, lanes: i
 
 
 def simulate_batch(p: RunParams, cfg: SimConfig, n_runs: int, mesh=None, lanes: int | None = None,
-                   refill_every: int = DEFAULT_REFILL_EVERY, leap_on: bool = True, final_state: bool = False,
+                   refill_every: int = DEFAULT_REFILL_EVERY, leap_on: bool = True,
                    schedule: tuple | None = None, n_real=None, lowered: bool = False):
     """The lane engine on a device batch (as :func:`vbmsweep.engine.integrate.simulate_batch`): the
     metrics of every run.  From 512 lanes up, phases with 1/8 of the lanes serve the tail of long
-    runs (:func:`lane_schedule`; the CPU default of 128 lanes runs one phase).  ``final_state``
-    adds each run's state at its last sample (``final_z_m``, ``final_v_mps``, ``final_f_vbm_n``;
-    for analyses such as benchmarks/leap_flips.py).  ``n_real``: per device, how many of its runs
+    runs (:func:`lane_schedule`; the CPU default of 128 lanes runs one phase).  ``n_real``: per device, how many of its runs
     (a prefix of its share of the batch) are real; the others pad the chunk to the compiled shape,
     are never simulated and come back as zeros (default: all are real).  ``lowered``: instead of
     simulating, return the layout's programs lowered for their arguments' shapes, in the order
@@ -407,7 +401,7 @@ def simulate_batch(p: RunParams, cfg: SimConfig, n_runs: int, mesh=None, lanes: 
         np.asarray(n_real, np.int32).reshape(-1)
     schedule = checked_schedule(schedule or SCHEDULE)
     first, later = _programs(axes, int(n_runs), cfg, mesh, int(lanes or default_lanes()), int(refill_every),
-                             bool(leap_on), bool(final_state), schedule)
+                             bool(leap_on), schedule)
     if lowered:
         return _lowered(first, later, abstract(p), abstract(jnp.asarray(n_real)))
     if not later:

@@ -115,7 +115,7 @@ def leap_tables(p: RunParams, levels: int = J_LEVELS) -> LeapTables:
         return dq, dq
 
     # a loop, not unrolled: unrolled, the compiler fuses the levels' chain into the stacked outputs
-    # and is many times slower (benchmarks/RESULTS.md)
+    # and is many times slower (docs/engine.md)
     _, (ds, qs) = lax.scan(square, (d, q), None, length=levels)
     ds, qs = jnp.concatenate([d[None], ds]), jnp.concatenate([q[None], qs])
     ok = jnp.all(jnp.isfinite(ds) & (jnp.abs(ds) < TABLE_LIMIT), axis=(1, 2)) & jnp.all(
@@ -274,7 +274,7 @@ def leap(c: Carry, k, p: RunParams, tab: LeapTables, cfg: SimConfig, top=J_LEVEL
             # per-run tables: level i's entries are sliced out once, behind an optimisation barrier;
             # a plain dynamic slice is fused into each of the level's consumers, and there it loads
             # slowly.  The barrier is also faster than a switch over static slices, with the same
-            # rows (benchmarks/RESULTS.md)
+            # rows (docs/engine.md)
             return lax.optimization_barrier(
                 tuple(lax.dynamic_index_in_dim(x, i, 0, keepdims=False) for x in (tab.d, tab.q, tab.ok)))
         return tab.d[i], tab.q[i], tab.ok[i]
@@ -312,7 +312,7 @@ def leap(c: Carry, k, p: RunParams, tab: LeapTables, cfg: SimConfig, top=J_LEVEL
         return ok, taken, sp
 
     # rolled for shared and per-run tables alike: unrolled per-run levels are slower
-    # (benchmarks/RESULTS.md)
+    # (docs/engine.md)
     sp = accept(*lax.fori_loop(J_LEVELS - top, J_LEVELS + 1, level, (jnp.zeros_like(start_ok), sp, sp)))
 
     moved = sp.k != k

@@ -78,7 +78,7 @@ def small_matmul(a, b):
     multiply-add is elementwise over contiguous runs and vectorises; vmapped over runs it sees one
     matrix and does the same arithmetic.  A batched dot of 3x3 or 5x5 matrices runs one small
     product at a time on the CPU, about three times slower than these multiply-adds
-    (benchmarks/RESULTS.md); computing only the top rows (:func:`expm_minus_identity_top`) saves
+    (docs/engine.md); computing only the top rows (:func:`expm_minus_identity_top`) saves
     more."""
     out = a[:, 0, None] * b[None, 0, :]
     for k in range(1, a.shape[1]):
@@ -169,7 +169,7 @@ def exact_step_displacement(p: RunParams, released: bool, dt_s):
     (ts = 0.01 s; tests/test_leap.py), the same error in every period, which the unstable brake mode
     (psi > 0) accumulates over a run.  Phi - I holds every entry to its own rounding, and its
     final_error_m against a long-double reference (benchmarks/LEAP_XREF.md) is about a hundred
-    times smaller than Phi's (benchmarks/RESULTS.md)."""
+    times smaller than Phi's (docs/engine.md)."""
     a, b = mode_matrices(p, released)
     d = expm_minus_identity_top(a * dt_s, b * dt_s)
     return d[:, :3], d[:, 3:]

@@ -9,14 +9,13 @@ Costs, and what keeps them small (measured in ``benchmarks/bench_dask.py``):
 * the experiment travels once: its TOML text is scattered to every worker, and each worker
   parses and validates it once (cached per process), not once per task;
 * workers own their cores: a local cluster's worker *i* is pinned to its share of the machine's
-  cores (two unpinned single-device workers on 2 cores ran 1.7x slower per chunk than two pinned
-  ones, which matched one process on both cores), with one JAX CPU device per worker thread;
+  cores (unpinned workers on a small machine contend for the same cores;
+  ``benchmarks/DASK.md``), with one JAX CPU device per worker thread;
 * a local cluster compiles each program once, not once per worker: before the chunks, its
   workers split the chunks' programs between them, each compiles its share on its own core into
   a JAX compilation cache (``JAX_COMPILATION_CACHE_DIR``, which the CLI sets to its compile
-  cache, :func:`vbmsweep.cli.use_compile_cache`; else a temporary folder), and
-  then every worker loads all of them from there in a fraction of a second (measured, the leap's
-  five programs for one device: 9.6 s to compile on one core, 0.3 s to load);
+  cache, :func:`vbmsweep.cli.main.use_compile_cache`; else a temporary folder), and
+  then every worker loads all of them from there, which takes a small fraction of compiling them;
 * a task is one chunk: size chunks so a task computes for a second or more (Dask's own cost is
   about a millisecond per task) and so there are several chunks per worker core (see the
   README, "Running on a cluster").
