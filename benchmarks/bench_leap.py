@@ -50,13 +50,13 @@ def timed(params, steps, leap: bool, dtype: str, chunk_size: int, repeat: int = 
     ratio compares two measurements of the same minute."""
     from vbmsweep.engine.integrate import simulate
 
-    simulate(params, n_periods=steps, leap=leap, dtype=dtype, chunk_size=chunk_size)  # compile
+    simulate(params, n_periods=steps, engine="auto" if leap else "per-period", dtype=dtype, chunk_size=chunk_size)  # compile
     times, ys = [], []
     for _ in range(repeat):
         if yardstick is not None:
             ys.append(yardstick())
         t0 = time.perf_counter()
-        simulate(params, n_periods=steps, leap=leap, dtype=dtype, chunk_size=chunk_size)
+        simulate(params, n_periods=steps, engine="auto" if leap else "per-period", dtype=dtype, chunk_size=chunk_size)
         times.append(time.perf_counter() - t0)
     return times, ys
 

@@ -44,11 +44,11 @@ def main() -> None:
     t0 = time.perf_counter()
     p, steps = random_runs(args.runs, seed=args.seed, horizon_s=600.0)
     one_ulp = p._replace(e0_m=np.asarray(p.e0_m) + np.spacing(np.maximum(np.abs(np.asarray(p.z_ref_m)), 1.0)))
-    a = integrate.simulate(p, n_periods=steps, leap=False)
-    b = integrate.simulate(p, n_periods=steps, leap=True)
-    c = integrate.simulate(one_ulp, n_periods=steps, leap=False)
+    a = integrate.simulate(p, n_periods=steps, engine="per-period")
+    b = integrate.simulate(p, n_periods=steps, engine="auto")
+    c = integrate.simulate(one_ulp, n_periods=steps, engine="per-period")
     with phi_one_ulp_up():
-        d = integrate.simulate(p, n_periods=steps, leap=False)
+        d = integrate.simulate(p, n_periods=steps, engine="per-period")
     leap_counts, ulp_counts, phi_counts = (count_differs(a, x, COUNTS) for x in (b, c, d))
     lines = ["# Leap against per-period over 600 s, next to one rounding of Phi and of the input", "",
              f"Measured {time.strftime('%Y-%m-%d')} with `python benchmarks/leap_600s.py --runs {args.runs} "

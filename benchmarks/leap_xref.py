@@ -44,8 +44,8 @@ def main() -> None:
 
     t0 = time.perf_counter()
     p, steps = random_runs(args.runs, seed=args.seed, horizon_s=600.0)
-    a = integrate.simulate(p, n_periods=steps, leap=False)
-    b = integrate.simulate(p, n_periods=steps, leap=True)
+    a = integrate.simulate(p, n_periods=steps, engine="per-period")
+    b = integrate.simulate(p, n_periods=steps, engine="auto")
     port = simulate_ref(p, np.float64, engine_step_matrices(p), displacement=True)
     x = simulate_ref(p)
     counts = ("switch_count", "brake_releases", "diverged")

@@ -35,17 +35,17 @@ import vbmsweep
 vbmsweep.use_cpu_devices()
 sys.path.insert(0, {here!r})
 from bench_leap import experiment_params
-from vbmsweep.engine.integrate import periods_needed, simulate
+from vbmsweep.engine.integrate import lower_programs, periods_needed, simulate
 leap, horizon, n_runs = {leap!r}, {horizon!r}, {n_runs!r}
 exp, p, _ = experiment_params({path!r}, None)
 p = type(p)(*(np.asarray(x)[:n_runs] for x in p))
 p = p._replace(horizon_s=np.full_like(np.asarray(p.horizon_s), horizon))
 steps = periods_needed(p.horizon_s, p.ts_s)
 t0 = time.perf_counter()
-simulate(p, n_periods=steps, leap=leap, chunk_size=exp.chunk_size)
+simulate(p, n_periods=steps, engine="auto" if leap else "per-period", chunk_size=exp.chunk_size)
 wall = time.perf_counter() - t0
 rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # before the one-device compiles below
-programs = simulate(p, n_periods=steps, leap=leap, chunk_size=exp.chunk_size, n_devices=1, lowered=True)
+programs = lower_programs(p, n_periods=steps, engine="auto" if leap else "per-period", chunk_size=exp.chunk_size, n_devices=1)
 sizes = [prog.compile().memory_analysis() for prog in programs]
 print(json.dumps({{"runs": int(len(p.K2)), "periods_per_run": steps, "wall_s": wall,
                   "peak_rss_mb": rss_mb,

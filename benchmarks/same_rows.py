@@ -7,7 +7,8 @@
 experiment in ``experiments/`` is run by ``vbmsweep run EXP --out D --no-figure --no-progress`` in
 a fresh process with each tree's own ``PYTHONPATH``; the datasets' rows are then read with
 pyarrow (no vbmsweep code) and compared column by column: floats by their bit patterns (so -0.0
-differs from 0.0 and NaN equals only the same NaN), lists element by element with their lengths.
+differs from 0.0 and NaN equals only the same NaN), lists element by element with their lengths
+(whether a list column's lists have a fixed size or not).
 A refactoring that claims to change no arithmetic must leave every experiment identical.
 """
 
@@ -62,10 +63,11 @@ def differing_columns(a, b) -> list[str]:
             differ.append(name)
             continue
         x, y = a[name].combine_chunks(), b[name].combine_chunks()
-        if x.type != y.type:
-            differ.append(name)
+        listlike = str(x.type).startswith(("list", "fixed_size_list", "large_list"))
+        if x.type != y.type and not (listlike and str(y.type).startswith(("list", "fixed_size_list", "large_list"))):
+            differ.append(name)  # a list column counts as its values, whether its lists have a fixed size or not
             continue
-        if str(x.type).startswith(("list", "fixed_size_list", "large_list")):
+        if listlike:
             lx, ly = pc.list_value_length(x).fill_null(-1), pc.list_value_length(y).fill_null(-1)
             if not pc.all(pc.equal(lx, ly)).as_py():
                 differ.append(name)
@@ -110,7 +112,7 @@ def main(argv=None) -> int:
              f"before = {rev(before)}, after = {rev(after)} (with its uncommitted changes, if any).",
              f"Machine: {platform.processor() or platform.machine()}, {len(os.sched_getaffinity(0))} cores, "
              f"Python {platform.python_version()}.",
-             "Floats compared by bit pattern, lists element by element.", "",
+             "Floats compared by bit pattern, lists element by element (a fixed-size list equals a list of the same values).", "",
              "| experiment | rows | columns | rows bit for bit | before (s) | after (s) |", "|---|---:|---:|---|---:|---:|",
              *rows]
     a.out.write_text("\n".join(lines) + "\n")

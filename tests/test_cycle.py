@@ -72,7 +72,7 @@ def test_batch_records_the_same_cycle_points_as_single_runs():
              for n in names]
     vals = {k: np.array([c[k] for c in cases], float) for k in cases[0]}
     p, _ = make_params(vals)
-    out = integrate.simulate(p, n_periods=9000, chunk_size=4, leap=False)  # per-period batch vs single
+    out = integrate.simulate(p, n_periods=9000, chunk_size=4, engine="per-period")  # per-period batch vs single
     for i, c in enumerate(cases):
         single, _ = run_traj(**c)
         for k in CYCLE_KEYS:

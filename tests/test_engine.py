@@ -187,10 +187,10 @@ def test_batch_equals_single_runs_and_compiles_once():
 
     jax.monitoring.register_event_duration_secs_listener(listener)
     try:
-        for leap in (True, False):  # the lane engine and the per-period engine
-            out = integrate.simulate(p, n_periods=3000, chunk_size=4, leap=leap)  # 2 chunks, the last one padded
+        for engine in ("leap", "per-period"):
+            out = integrate.simulate(p, n_periods=3000, chunk_size=4, engine=engine)  # 2 chunks, the last one padded
             first = len(compiles)
-            integrate.simulate(p2, n_periods=3000, chunk_size=4, leap=leap)  # same shapes, other values
+            integrate.simulate(p2, n_periods=3000, chunk_size=4, engine=engine)  # same shapes, other values
             assert len(compiles) == first, "a batch of the same shapes compiled again"
     finally:
         jax.monitoring.unregister_event_duration_listener(listener)
@@ -207,16 +207,15 @@ def test_compiled_memory_is_the_same_for_a_minute_and_for_a_hundred_hours():
     # change from 600 to 3.6e6 periods.  The per-period engine once scanned over an index array of
     # n_periods int32 (14.4 MB more scratch at 100 h); the lane engine holds no time axis at all
     vals = dict(u_switch_v=np.linspace(4.0, 14.8, 64), e0_m=np.linspace(-2.0, 2.0, 64))
-    for leap in (True, False):
+    for engine in ("leap", "per-period"):
         sizes = {}
         for horizon_s in (60.0, 360_000.0):
             p, _ = make_params({**vals, "horizon_s": horizon_s})
-            programs = integrate.simulate(p, n_periods=n_periods(horizon_s, 0.1), leap=leap, n_devices=1,
-                                          lowered=True)
+            programs = integrate.lower_programs(p, n_periods=n_periods(horizon_s, 0.1), engine=engine, n_devices=1)
             analyses = [prog.compile().memory_analysis() for prog in programs]
             sizes[horizon_s] = [(a.argument_size_in_bytes, a.output_size_in_bytes, a.temp_size_in_bytes)
                                 for a in analyses]
-        assert sizes[60.0] == sizes[360_000.0], (leap, sizes)
+        assert sizes[60.0] == sizes[360_000.0], (engine, sizes)
         assert all(t > 0 for prog in sizes[60.0] for t in prog[1:]), sizes  # the analysis is not empty
 
 

@@ -93,7 +93,7 @@ def per_period_binned(p) -> dict[str, np.ndarray]:
     for g in np.unique(group):
         rows = np.flatnonzero(group == g)
         part = type(p)(*(np.asarray(x)[rows] for x in p))
-        res = integrate.simulate(part, n_periods=integrate.periods_needed(part.horizon_s, part.ts_s), leap=False)
+        res = integrate.simulate(part, n_periods=integrate.periods_needed(part.horizon_s, part.ts_s), engine="per-period")
         for k, v in res.items():
             v = np.asarray(v)
             if k not in out:
@@ -177,7 +177,7 @@ def test_random_runs_agree():
     sample is benchmarks/leap_600s.py)."""
     p, _ = random_runs(2_000, seed=1, horizon_s=600.0)
     a = per_period_binned(p)
-    b = integrate.simulate(p, leap=True, **LEAP_600S)
+    b = integrate.simulate(p, engine="auto", **LEAP_600S)
     assert 0.01 < np.mean(a["diverged"]) < 0.9  # the sample holds diverging and bounded runs
     compare(a, b)
     above = np.zeros(len(p.K2), bool)
@@ -198,8 +198,8 @@ def test_over_600_s_both_engines_match_a_long_double_reference():
     from xref_longdouble import simulate_ref
 
     p, steps = random_runs(600, seed=5, horizon_s=600.0)
-    a = integrate.simulate(p, n_periods=steps, leap=False)
-    b = integrate.simulate(p, leap=True, **LEAP_600S)
+    a = integrate.simulate(p, n_periods=steps, engine="per-period")
+    b = integrate.simulate(p, engine="auto", **LEAP_600S)
     mats = engine_step_matrices(p)
     counts = ("switch_count", "brake_releases", "diverged")
     port = simulate_ref(p, np.float64, mats, displacement=True)
@@ -221,12 +221,12 @@ def test_rows_do_not_depend_on_lanes_chunks_or_order():
     # over the default lanes, compared with the per-period engine)
     p = one_plant(random_runs(300, seed=3, horizon_s=600.0)[0])
     steps = 3000
-    ref = integrate.simulate(p, n_periods=steps, leap=True)
+    ref = integrate.simulate(p, n_periods=steps, engine="auto")
     perm = np.random.default_rng(0).permutation(300)
     inv = np.argsort(perm)
     shuffled = type(p)(*(np.asarray(x)[perm] for x in p))
     for kw in ({"lanes": 4}, {"lanes": 64, "chunk_size": 100}, {"chunk_size": 37}, {"chunk_size": 1}):
-        out = integrate.simulate(shuffled, n_periods=steps, leap=True, **kw)
+        out = integrate.simulate(shuffled, n_periods=steps, engine="auto", **kw)
         for k in mx.METRIC_NAMES:
             np.testing.assert_array_equal(np.asarray(out[k])[inv], ref[k], err_msg=f"{kw} {k}")
 
@@ -238,9 +238,9 @@ def test_rows_with_per_run_plants_do_not_depend_on_the_lane_count():
     so lane counts are rounded up to leap.LANE_MULTIPLE (without that, 5 lanes changed
     final_error_m, rms_error_m and energy_j of this batch)."""
     p, steps = random_runs(64, seed=5, horizon_s=300.0)
-    ref = integrate.simulate(p, n_periods=steps, leap=True, chunk_size=64)
+    ref = integrate.simulate(p, n_periods=steps, engine="auto", chunk_size=64)
     for kw in ({"lanes": 5}, {"chunk_size": 13}):
-        out = integrate.simulate(p, n_periods=steps, leap=True, **kw)
+        out = integrate.simulate(p, n_periods=steps, engine="auto", **kw)
         for k in mx.METRIC_NAMES:
             np.testing.assert_array_equal(np.asarray(out[k]), ref[k], err_msg=f"{kw} {k}")
 
@@ -254,10 +254,10 @@ def test_any_schedule_of_descents_and_periods_reproduces_the_per_period_engine(s
     and events exactly, continuous metrics to TOL)."""
     p = one_plant(random_runs(200, seed=11, horizon_s=600.0)[0])
     steps = 3000
-    ref = integrate.simulate(p, n_periods=steps, leap=False)
+    ref = integrate.simulate(p, n_periods=steps, engine="per-period")
     assert 0.01 < np.mean(ref["diverged"]) < 0.9
     monkeypatch.setattr(leap, "SCHEDULE", schedule)
-    compare(ref, integrate.simulate(p, n_periods=steps, leap=True, lanes=64))
+    compare(ref, integrate.simulate(p, n_periods=steps, engine="auto", lanes=64))
 
 
 @pytest.mark.parametrize("schedule", [((15, 8),), ((-1, 8),), ((3, 0),), ((3, -1), (2, 4))])
@@ -328,11 +328,11 @@ def test_a_batch_cut_short_by_n_periods_gives_the_per_period_engines_rows():
     # so simulate() must not hand it a batch whose n_periods is shorter (found by the review)
     p, _ = random_runs(40, seed=8, horizon_s=100.0)
     p = p._replace(ts_s=np.full(40, 0.1))
-    a = integrate.simulate(p, n_periods=500, leap=False)
-    b = integrate.simulate(p, n_periods=500, leap=True)
+    a = integrate.simulate(p, n_periods=500, engine="per-period")
+    b = integrate.simulate(p, n_periods=500, engine="auto")
     for k in mx.METRIC_NAMES:
         np.testing.assert_array_equal(np.asarray(a[k]), np.asarray(b[k]), err_msg=k)
-    full = integrate.simulate(p, n_periods=1000, leap=False)
+    full = integrate.simulate(p, n_periods=1000, engine="per-period")
     assert not np.array_equal(np.asarray(full["final_error_m"]), np.asarray(a["final_error_m"]))
 
 
@@ -341,8 +341,8 @@ def test_where_the_leap_does_not_apply_the_per_period_engine_runs():
     cfg = period.SimConfig(n_periods=1200, terms=integrate.DisturbanceTerms.of(p))
     assert not leap.applies(cfg)
     assert leap.applies(period.SimConfig(n_periods=1200))
-    a = integrate.simulate(p, n_periods=1200, leap=False)
-    b = integrate.simulate(p, n_periods=1200, leap=True)
+    a = integrate.simulate(p, n_periods=1200, engine="per-period")
+    b = integrate.simulate(p, n_periods=1200, engine="auto")
     for k in mx.METRIC_NAMES:
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)
 
@@ -515,7 +515,7 @@ jax.config.update("jax_enable_x64", True)
 from test_leap import random_runs
 from vbmsweep.engine import integrate, metrics as mx
 p, steps = random_runs(301, seed=12, horizon_s=300.0)
-out = integrate.simulate(p, n_periods=steps, leap=True, chunk_size=128, lanes=16)
+out = integrate.simulate(p, n_periods=steps, engine="auto", chunk_size=128, lanes=16)
 np.savez(sys.argv[2], **{k: np.asarray(out[k]) for k in mx.METRIC_NAMES})
 """
 
@@ -535,6 +535,22 @@ def test_rows_do_not_depend_on_the_device_count(tmp_path):
     assert proc.returncode == 0, proc.stderr[-3000:]
     two = np.load(f)
     p, steps = random_runs(301, seed=12, horizon_s=300.0)
-    one = integrate.simulate(p, n_periods=steps, leap=True, chunk_size=128, lanes=16)
+    one = integrate.simulate(p, n_periods=steps, engine="auto", chunk_size=128, lanes=16)
     for k in mx.METRIC_NAMES:
         np.testing.assert_array_equal(two[k], np.asarray(one[k]), err_msg=k)
+
+
+def test_the_engine_is_chosen_explicitly_and_a_refusal_says_why():
+    p, _ = make_params({"u_switch_v": np.array([10.0, 12.0]), "horizon_s": 60.0})  # 600 periods at ts = 0.1 s
+    assert integrate.engine_for(p, n_periods=600) == "leap"
+    assert integrate.engine_for(p, n_periods=300) == "per-period"  # cut short: the leap runs to the horizon
+    assert integrate.engine_for(p, n_periods=600, method="rk4") == "per-period"
+    with pytest.raises(ValueError, match="engine='leap' cannot run this batch: n_periods is shorter"):
+        integrate.simulate(p, n_periods=300, engine="leap")
+    with pytest.raises(ValueError, match="engine='leap' cannot run this batch: the leap serves the VSC"):
+        integrate.simulate(p, n_periods=600, method="rk4", engine="leap")
+    with pytest.raises(ValueError, match="engine must be one of"):
+        integrate.simulate(p, n_periods=600, engine="fast")
+    a = integrate.simulate(p, n_periods=600, engine="leap")
+    b = integrate.simulate(p, n_periods=600, engine="auto")
+    assert all(np.array_equal(a[k], b[k], equal_nan=True) for k in a)

@@ -33,7 +33,7 @@ from vbmsweep.sweep import store
 print("loop_kernels", period.loop_kernels(), store.provenance()["xla_loop_kernels"])
 p, steps = random_runs(400, seed=31, horizon_s=600.0)
 for engine in ("leap", "per-period"):
-    out = integrate.simulate(p, n_periods=steps, leap=engine == "leap", chunk_size=256)
+    out = integrate.simulate(p, n_periods=steps, engine=engine, chunk_size=256)
     np.savez(f"{sys.argv[2]}-{engine}.npz", **{k: np.asarray(out[k]) for k in mx.METRIC_NAMES})
 """
 

@@ -39,6 +39,14 @@ def list_matrix(column) -> np.ndarray:
     """(N, W) float array from a list column (one sequence per row), each row NaN-padded to the
     longest.  Rows of 1-D sequences are packed without a Python loop over rows (a few times faster
     on a 10^6-row dataset); any other row shape is flattened row by row."""
+    import pyarrow as pa
+
+    if isinstance(column, (pa.Array, pa.ChunkedArray)) and pa.types.is_fixed_size_list(column.type):
+        width = column.type.list_size  # a fixed-size list column: the values are one block
+        column = column.combine_chunks() if isinstance(column, pa.ChunkedArray) else column
+        if column.null_count == 0:
+            values = column.flatten().to_numpy(zero_copy_only=False).astype(float)
+            return values.reshape(len(column), width)
     if hasattr(column, "to_numpy") and not hasattr(column, "to_pylist"):  # pandas, not pyarrow
         rows = column.to_numpy()
     else:

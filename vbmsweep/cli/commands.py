@@ -70,7 +70,7 @@ def cmd_simulate(args) -> int:
 
         batch = RunParams(*(np.asarray(x)[None] for x in params))
         out = simulate(batch, n_periods=n, substeps=static["substeps"], method=args.method, dtype=args.dtype,
-                       controller=controller, observer=bool(static["use_observer"]), leap=True)
+                       controller=controller, observer=bool(static["use_observer"]), engine="auto")
         metrics = {k: np.asarray(v)[0] for k, v in out.items()}
     if args.csv:
         import pandas as pd
@@ -113,7 +113,7 @@ def cmd_bench(args) -> int:
     )
     steps = n_periods(args.horizon_s, args.ts_s)
     kw = dict(n_periods=steps, method=args.method, dtype=args.dtype, chunk_size=args.chunk_size,
-              leap=not args.no_leap)
+              engine="per-period" if args.no_leap else "auto")
     # compile time: first call minus second call on one chunk-shaped batch (the program the run reuses)
     from ..engine.integrate import varying_leaves
     from ..engine.params import RunParams

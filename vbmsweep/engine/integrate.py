@@ -81,14 +81,7 @@ def _batched(in_axes: RunParams, axis_size: int, cfg: SimConfig, mesh):
     return jax.jit(fn, compiler_options=opts)
 
 
-def simulate_batch(p: RunParams, cfg: SimConfig, n_runs: int | None = None, mesh=None,
-                   lowered: bool = False):
-    """The batched engine: leaves with a leading axis N vary per run, the others (0-d, or the
-    per-run rank) are shared by the whole batch and enter the loop as constants.  With a ``mesh``
-    (see :func:`batch_sharding`) the batch is split over its devices with ``shard_map``, one local
-    batch per device.  One compilation per (shapes, which leaves vary, ``cfg``, mesh).
-    ``lowered``: instead of simulating, return the list of programs the batch runs, lowered for
-    its shapes (see :func:`compile_share`)."""
+def _batch_program(p: RunParams, cfg: SimConfig, n_runs: int | None, mesh):
     axes = RunParams(*(0 if jnp.ndim(x) > RUN_RANK[i] else None for i, x in enumerate(p)))
     sizes = {int(jnp.shape(x)[0]) for x, a in zip(p, axes) if a == 0}
     if n_runs is None:
@@ -97,10 +90,22 @@ def simulate_batch(p: RunParams, cfg: SimConfig, n_runs: int | None = None, mesh
         n_runs = sizes.pop()
     if mesh is not None and not any(a == 0 for a in axes):
         mesh = None  # nothing to split
-    program = _batched(axes, int(n_runs), cfg, mesh)
-    if lowered:
-        return [program.lower(abstract(p))]
-    return program(p)
+    return _batched(axes, int(n_runs), cfg, mesh)
+
+
+def simulate_batch(p: RunParams, cfg: SimConfig, n_runs: int | None = None, mesh=None):
+    """The per-period engine on a device batch: ``(metrics, trajectory_or_None)``.  Leaves with a
+    leading axis N vary per run, the others (0-d, or the per-run rank) are shared by the whole
+    batch and enter the loop as constants.  With a ``mesh`` (see :func:`batch_sharding`) the batch
+    is split over its devices with ``shard_map``, one local batch per device.  One compilation per
+    (shapes, which leaves vary, ``cfg``, mesh)."""
+    return _batch_program(p, cfg, n_runs, mesh)(p)
+
+
+def lower_batch(p: RunParams, cfg: SimConfig, n_runs: int | None = None, mesh=None) -> list:
+    """The program :func:`simulate_batch` runs for this batch, lowered for its shapes (nothing is
+    simulated), as a one-element list (see :func:`compile_share`)."""
+    return [_batch_program(p, cfg, n_runs, mesh).lower(abstract(p))]
 
 
 def compile_share(programs: list, rank: int = 0, count: int = 1) -> int:
@@ -179,84 +184,137 @@ def periods_needed(horizon_s, ts_s, dtype: str = "float64") -> int:
     return max(1, int(np.max(np.round(np.asarray(horizon_s, real) / np.asarray(ts_s, real)))))
 
 
-def simulate(p: RunParams, *, n_periods: int, substeps: int = 1, method: str = "exact",
-             controller: Controller = VSC, dtype: str = "float64", chunk_size: int = 16384,
-             terms: DisturbanceTerms | None = None, varying: RunParams | None = None,
-             n_devices: int | None = None, observer: bool = False,
-             sensor: tuple[bool, bool] | None = None, leap: bool = True,
-             lanes: int | None = None, pad_to: int | None = None,
-             lowered: bool = False) -> dict[str, np.ndarray] | list:
-    """Metrics of every run of a (numpy) batch, computed ``chunk_size`` runs at a time.
-
-    Memory is bounded by the chunk whatever the horizon (no trajectory is kept).  Every chunk is
-    padded to the same shape (a multiple of the device count), so one compiled program serves all
-    of them; ``terms`` and ``varying`` default to those of the whole batch for the same reason.
-
-    ``leap`` (default) serves the runs the exact period skipping applies to (:mod:`vbmsweep.engine.leap`:
-    VSC, exact stepping, exact state, constant or step disturbances) with the lane engine, the
-    others with the per-period engine; ``leap=False`` forces the per-period engine, and so does an
-    ``n_periods`` shorter than some run's horizon / ts (the per-period engine stops every run there;
-    the lane engine would not).  ``lanes``: lanes per device of the lane engine (default
-    :func:`vbmsweep.engine.leap.default_lanes`).  ``pad_to``: on the lane engine, a batch smaller than
-    this is padded up to it (padding is never simulated there), so a sweep's short last chunk reuses the
-    program compiled for the others instead of compiling its own.  ``lowered``: simulate nothing
-    and return the programs the batch runs, lowered (those of the first chunk and of a shorter
-    last one: every other chunk runs the first one's), for :func:`compile_share`; one device only."""
+ENGINES = ("auto", "leap", "per-period")
+"""The engines :func:`simulate` can be asked for: ``"leap"`` (exact period skipping,
+:mod:`vbmsweep.engine.leap`), ``"per-period"`` (``lax.scan`` over every control period), or
+``"auto"``, the leap wherever it applies (:func:`engine_for`) and the per-period engine elsewhere.
+Both give the same verdicts up to rounding (tests/test_leap.py, benchmarks/GRID_VERDICTS.md)."""
 
 
+def _config(p: RunParams, n_periods, substeps, method, controller, terms, observer, sensor) -> SimConfig:
+    noise, quant = sensor_flags(p) if sensor is None else sensor
+    return SimConfig(n_periods=int(n_periods), substeps=int(substeps), method=method, controller=controller,
+                     terms=DisturbanceTerms.of(p) if terms is None else terms, observer=bool(observer),
+                     noise=noise, quant=quant)
+
+
+def _leap_refusal(p: RunParams, cfg: SimConfig, dtype: str) -> str | None:
+    """Why the leap cannot run this batch, or None where it can."""
+    if not lp.applies(cfg):
+        return ("the leap serves the VSC with exact stepping, constant or step disturbances, no observer "
+                "and no sensor noise or quantisation")
+    if int(cfg.n_periods) < periods_needed(p.horizon_s, p.ts_s, dtype):
+        # the lane engine runs every run to its own horizon; the per-period engine stops at n_periods
+        return "n_periods is shorter than some run's horizon / ts, and the leap runs every run to its horizon"
+    return None
+
+
+def engine_for(p: RunParams, *, n_periods: int, substeps: int = 1, method: str = "exact",
+               controller: Controller = VSC, dtype: str = "float64", terms: DisturbanceTerms | None = None,
+               observer: bool = False, sensor: tuple[bool, bool] | None = None) -> str:
+    """``"leap"`` or ``"per-period"``: the engine ``engine="auto"`` runs this batch on (the
+    arguments as :func:`simulate` takes them)."""
+    cfg = _config(p, n_periods, substeps, method, controller, terms, observer, sensor)
+    return "per-period" if _leap_refusal(p, cfg, dtype) else "leap"
+
+
+def _chunks(p: RunParams, *, n_periods, substeps, method, controller, dtype, chunk_size, terms, varying,
+            n_devices, observer, sensor, engine, lanes, pad_to, lowering: bool):
+    """The chunks of a batch, each as ``(device_params, cfg, size, mesh, n_real, idx, real, leap)``:
+    the one layout :func:`simulate` and :func:`lower_programs` share (with ``lowering``, only the
+    first chunk and a shorter last one: every other chunk runs the first one's programs)."""
+    if engine not in ENGINES:
+        raise ValueError(f"engine must be one of {ENGINES}, got {engine!r}")
     terms = DisturbanceTerms.of(p) if terms is None else terms
     varying = varying_leaves(p) if varying is None else varying
     n = int(np.shape(p.K2)[0])
     sharding = batch_sharding(n_devices)
     n_dev = 1 if sharding is None else len(sharding.device_set)
+    if lowering and n_dev > 1:
+        raise ValueError("lower_programs lowers the programs of one device: run it with one JAX device or "
+                         "n_devices=1 (abstract shapes do not carry a sharded program's intermediate shardings)")
     size = max(1, min(int(chunk_size), n))
     size = -(-size // n_dev) * n_dev
-    noise, quant = sensor_flags(p) if sensor is None else sensor
-    cfg = SimConfig(n_periods=int(n_periods), substeps=int(substeps), method=method,
-                    controller=controller, terms=terms, observer=bool(observer), noise=noise, quant=quant)
-    # the lane engine runs every run to its own horizon: a batch cut short by n_periods goes to the
-    # per-period engine, which stops there
-    leap = leap and lp.applies(cfg) and int(n_periods) >= periods_needed(p.horizon_s, p.ts_s, dtype)
+    cfg = _config(p, n_periods, substeps, method, controller, terms, observer, sensor)
+    refusal = _leap_refusal(p, cfg, dtype) if engine != "per-period" else None
+    if engine == "leap" and refusal:
+        raise ValueError(f"engine='leap' cannot run this batch: {refusal}; use engine='auto' or 'per-period'")
+    leap = engine != "per-period" and refusal is None
     step = size  # runs per chunk; ``size``, the compiled chunk's slots, may hold padding as well
     if pad_to and leap:
         size = max(size, -(-min(int(pad_to), int(chunk_size)) // n_dev) * n_dev)
     if leap:  # at least lp.LANE_MULTIPLE slots per device (padding is never simulated): XLA compiles
         # a one-run chunk's programs differently, and its rows would differ in the last bits
         size = max(size, lp.LANE_MULTIPLE * n_dev)
-    if lowered and n_dev > 1:
-        raise ValueError("simulate(lowered=True) lowers the programs of one device: run it with one "
-                         "JAX device or n_devices=1 (abstract shapes do not carry a sharded "
-                         "program's intermediate shardings)")
-    parts: list[dict[str, np.ndarray]] = []
-    programs: list = []
     starts = range(0, n, step)
-    if lowered:  # every chunk but a short last one runs the first one's programs
+    if lowering:
         starts = sorted({0, starts[-1]})
+    mesh = None if sharding is None else sharding.mesh
     for start in starts:
         # the lane engine's cost varies from run to run and a design groups similar runs: dealt
         # round-robin, every device gets a like share of the expensive ones
         idx, real, n_real = chunk_slots(start, min(n, start + step), size, n_dev, interleave=leap)
         # a shared leaf keeps only its value at the chunk's first slot (as_device_params reads that)
         chunk = RunParams(*(np.asarray(x)[idx if v else idx[:1]] for x, v in zip(p, varying)))
-        mesh = None if sharding is None else sharding.mesh
-        dev = as_device_params(chunk, dtype, varying, sharding)
+        yield as_device_params(chunk, dtype, varying, sharding), cfg, size, mesh, n_real, idx, real, leap
+
+
+def simulate(p: RunParams, *, n_periods: int, substeps: int = 1, method: str = "exact",
+             controller: Controller = VSC, dtype: str = "float64", chunk_size: int = 16384,
+             terms: DisturbanceTerms | None = None, varying: RunParams | None = None,
+             n_devices: int | None = None, observer: bool = False,
+             sensor: tuple[bool, bool] | None = None, engine: str = "auto",
+             lanes: int | None = None, pad_to: int | None = None) -> dict[str, np.ndarray]:
+    """Metrics of every run of a (numpy) batch, computed ``chunk_size`` runs at a time: a dict of
+    arrays named :data:`vbmsweep.engine.metrics.METRIC_NAMES`, one row per run, in run order.
+
+    Memory is bounded by the chunk whatever the horizon (no trajectory is kept).  Every chunk is
+    padded to the same shape (a multiple of the device count), so one compiled program serves all
+    of them; ``terms`` and ``varying`` default to those of the whole batch for the same reason.
+
+    ``engine`` (:data:`ENGINES`): ``"auto"`` runs the leap where it applies and the per-period
+    engine elsewhere (:func:`engine_for` says which); ``"leap"`` refuses a batch the leap cannot
+    run with a ValueError that says why; ``"per-period"`` forces the per-period engine, which stops
+    every run after ``n_periods``.  ``lanes``: lanes per device of the lane engine (default
+    :func:`vbmsweep.engine.leap.default_lanes`).  ``pad_to``: on the lane engine, a batch smaller
+    than this is padded up to it (padding is never simulated there), so a sweep's short last chunk
+    reuses the program compiled for the others instead of compiling its own."""
+    parts: list[dict[str, np.ndarray]] = []
+    for dev, cfg, size, mesh, n_real, idx, real, leap in _chunks(
+            p, n_periods=n_periods, substeps=substeps, method=method, controller=controller, dtype=dtype,
+            chunk_size=chunk_size, terms=terms, varying=varying, n_devices=n_devices, observer=observer,
+            sensor=sensor, engine=engine, lanes=lanes, pad_to=pad_to, lowering=False):
         if leap:
-            out = lp.simulate_batch(dev, cfg, size, mesh, lanes=lanes, n_real=n_real,
-                                    lowered=lowered)
+            out = lp.simulate_batch(dev, cfg, size, mesh, lanes=lanes, n_real=n_real)
         else:
-            out = simulate_batch(dev, cfg, size, mesh, lowered=lowered)
-            out = out if lowered else out[0]
-        if lowered:
-            programs += out
-            continue
+            out = simulate_batch(dev, cfg, size, mesh)[0]
         slots = np.flatnonzero(real)[np.argsort(idx[real], kind="stable")]  # in run order
         host = jax.device_get([out[k] for k in mx.METRIC_NAMES])  # one transfer, not one per metric
         parts.append({k: v[slots] for k, v in zip(mx.METRIC_NAMES, host)})
-    if lowered:
-        return programs
     if len(parts) == 1:
         return parts[0]
     return {k: np.concatenate([q[k] for q in parts]) for k in mx.METRIC_NAMES}
+
+
+def lower_programs(p: RunParams, *, n_periods: int, substeps: int = 1, method: str = "exact",
+                   controller: Controller = VSC, dtype: str = "float64", chunk_size: int = 16384,
+                   terms: DisturbanceTerms | None = None, varying: RunParams | None = None,
+                   n_devices: int | None = None, observer: bool = False,
+                   sensor: tuple[bool, bool] | None = None, engine: str = "auto",
+                   lanes: int | None = None, pad_to: int | None = None) -> list:
+    """The programs :func:`simulate` would run for this batch (the same arguments), lowered and not
+    run: those of the first chunk and of a shorter last one (every other chunk runs the first
+    one's), for :func:`compile_share`.  One device only."""
+    programs: list = []
+    for dev, cfg, size, mesh, n_real, _, _, leap in _chunks(
+            p, n_periods=n_periods, substeps=substeps, method=method, controller=controller, dtype=dtype,
+            chunk_size=chunk_size, terms=terms, varying=varying, n_devices=n_devices, observer=observer,
+            sensor=sensor, engine=engine, lanes=lanes, pad_to=pad_to, lowering=True):
+        if leap:
+            programs += lp.lower_batch(dev, cfg, size, mesh, lanes=lanes, n_real=n_real)
+        else:
+            programs += lower_batch(dev, cfg, size, mesh)
+    return programs
 
 
 def chunk_slots(start: int, stop: int, size: int, n_dev: int, interleave: bool = False):

@@ -381,17 +381,8 @@ def _programs(in_axes: RunParams, axis_size: int, cfg: SimConfig, mesh, lanes: i
     return jax.jit(first, compiler_options=opts), later
 
 
-def simulate_batch(p: RunParams, cfg: SimConfig, n_runs: int, mesh=None, lanes: int | None = None,
-                   refill_every: int = DEFAULT_REFILL_EVERY, leap_on: bool = True,
-                   schedule: tuple | None = None, n_real=None, lowered: bool = False):
-    """The lane engine on a device batch (as :func:`vbmsweep.engine.integrate.simulate_batch`): the
-    metrics of every run.  From 512 lanes up, phases with 1/8 of the lanes serve the tail of long
-    runs (:func:`lane_schedule`; the CPU default of 128 lanes runs one phase).  ``n_real``: per device, how many of its runs
-    (a prefix of its share of the batch) are real; the others pad the chunk to the compiled shape,
-    are never simulated and come back as zeros (default: all are real).  ``lowered``: instead of
-    simulating, return the layout's programs lowered for their arguments' shapes, in the order
-    they run (see :func:`vbmsweep.engine.integrate.compile_share`).  ``schedule``: one lane iteration's
-    leap attempts and periods (default :data:`SCHEDULE`)."""
+def _layout(p: RunParams, cfg: SimConfig, n_runs: int, mesh, lanes, refill_every, leap_on, schedule, n_real):
+    """The compiled programs of a device batch's layout and its per-device real-run counts."""
     axes = RunParams(*(0 if jnp.ndim(x) > RUN_RANK[i] else None for i, x in enumerate(p)))
     if mesh is not None and not any(a == 0 for a in axes):
         mesh = None  # one device serves the batch: the per-device prefixes do not apply
@@ -402,14 +393,36 @@ def simulate_batch(p: RunParams, cfg: SimConfig, n_runs: int, mesh=None, lanes: 
     schedule = checked_schedule(schedule or SCHEDULE)
     first, later = _programs(axes, int(n_runs), cfg, mesh, int(lanes or default_lanes()), int(refill_every),
                              bool(leap_on), schedule)
-    if lowered:
-        return _lowered(first, later, abstract(p), abstract(jnp.asarray(n_real)))
+    return first, later, n_real
+
+
+def simulate_batch(p: RunParams, cfg: SimConfig, n_runs: int, mesh=None, lanes: int | None = None,
+                   refill_every: int = DEFAULT_REFILL_EVERY, leap_on: bool = True,
+                   schedule: tuple | None = None, n_real=None) -> dict:
+    """The lane engine on a device batch (as :func:`vbmsweep.engine.integrate.simulate_batch`): the
+    metrics of every run.  From 512 lanes up, phases with 1/8 of the lanes serve the tail of long
+    runs (:func:`lane_schedule`; the CPU default of 128 lanes runs one phase).  ``n_real``: per
+    device, how many of its runs (a prefix of its share of the batch) are real; the others pad the
+    chunk to the compiled shape, are never simulated and come back as zeros (default: all are
+    real).  ``schedule``: one lane iteration's leap attempts and periods (default :data:`SCHEDULE`).
+    ``leap_on=False`` runs the lane machinery without leaps (every lane advances by periods)."""
+    first, later, n_real = _layout(p, cfg, n_runs, mesh, lanes, refill_every, leap_on, schedule, n_real)
     if not later:
         return first(p, n_real)
     tabs, st = first(p, n_real)
     for shrink, adv in later:
         st = adv(shrink(st), p, *tabs)
     return st.out
+
+
+def lower_batch(p: RunParams, cfg: SimConfig, n_runs: int, mesh=None, lanes: int | None = None,
+                refill_every: int = DEFAULT_REFILL_EVERY, leap_on: bool = True,
+                schedule: tuple | None = None, n_real=None) -> list:
+    """The programs :func:`simulate_batch` runs for this batch, lowered for its arguments' shapes
+    (nothing is simulated), in the order they run; see
+    :func:`vbmsweep.engine.integrate.compile_share`."""
+    first, later, n_real = _layout(p, cfg, n_runs, mesh, lanes, refill_every, leap_on, schedule, n_real)
+    return _lowered(first, later, abstract(p), abstract(jnp.asarray(n_real)))
 
 
 def _lowered(first, later, p, n_real) -> list:

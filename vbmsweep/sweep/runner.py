@@ -86,12 +86,9 @@ def chunk_layout(exp: Experiment, index: int) -> tuple[int, int]:
     return len(rows["run_id"]), _n_periods(rows.get("horizon_s", base["horizon_s"]), rows.get("ts_s", base["ts_s"]))
 
 
-def simulate_chunk(exp: Experiment, index: int, varying: RunParams | None = None,
-                   terms: DisturbanceTerms | None = None, lowered: bool = False) -> dict[str, np.ndarray] | list:
-    """Input and metric columns of one chunk (pure function of the experiment and the index).
-    ``lowered``: simulate nothing and return the programs the chunk runs, lowered."""
-    from ..engine.integrate import simulate
-
+def _chunk_batch(exp: Experiment, index: int, varying: RunParams | None, terms: DisturbanceTerms | None):
+    """The chunk's rows, its parameter batch and the engine options :func:`simulate_chunk` and
+    :func:`lower_chunk` share."""
     rows = chunk_rows(exp, index)
     n = len(rows["run_id"])
     values = {k: rows.get(k, v) for k, v in exp.design.base.items()}
@@ -102,14 +99,31 @@ def simulate_chunk(exp: Experiment, index: int, varying: RunParams | None = None
         base_seed = np.asarray(values["noise_seed"], dtype=np.uint64)
         values["noise_seed"] = ((run_key(exp.seed, rows["run_id"], "noise") + base_seed) % np.uint64(1 << 24)).astype(float)
     params, _ = make_params({k: np.broadcast_to(np.asarray(v, float), (n,)) for k, v in values.items()})
-    out = simulate(params, n_periods=_n_periods(params.horizon_s, params.ts_s), substeps=exp.substeps, method=exp.method,
+    options = dict(n_periods=_n_periods(params.horizon_s, params.ts_s), substeps=exp.substeps, method=exp.method,
                    controller=controller_of(exp), dtype=exp.dtype, chunk_size=exp.chunk_size,
                    terms=terms or disturbance_terms_of(exp), varying=varying or _varying_mask(exp),
-                   observer=exp.use_observer, sensor=(noise, quant), leap=exp.leap,
-                   pad_to=exp.chunk_size if n_chunks(exp) > 1 else None,  # one program for every chunk
-                   lowered=lowered)
-    if lowered:
-        return out
+                   observer=exp.use_observer, sensor=(noise, quant), engine="auto" if exp.leap else "per-period",
+                   pad_to=exp.chunk_size if n_chunks(exp) > 1 else None)  # one program for every chunk
+    return rows, params, options
+
+
+def lower_chunk(exp: Experiment, index: int, varying: RunParams | None = None,
+                terms: DisturbanceTerms | None = None) -> list:
+    """The programs chunk ``index`` runs, lowered and not run (for a shared compile)."""
+    from ..engine.integrate import lower_programs
+
+    _, params, options = _chunk_batch(exp, index, varying, terms)
+    return lower_programs(params, **options)
+
+
+def simulate_chunk(exp: Experiment, index: int, varying: RunParams | None = None,
+                   terms: DisturbanceTerms | None = None) -> dict[str, np.ndarray]:
+    """Input and metric columns of one chunk (pure function of the experiment and the index)."""
+    from ..engine.integrate import simulate
+
+    rows, params, options = _chunk_batch(exp, index, varying, terms)
+    n = len(rows["run_id"])
+    out = simulate(params, **options)
     cols: dict[str, np.ndarray] = {k: rows[k] for k in ("run_id", "point", "scenario", "replicate")}
     cols.update(params_to_columns(params))
     cols["substeps"] = np.full(n, exp.substeps, dtype=np.int32)
@@ -208,7 +222,7 @@ def compile_chunks(exp: Experiment, rank: int = 0, count: int = 1) -> int:
     layouts: dict[tuple[int, int], int] = {}
     for i in range(n_chunks(exp)):
         layouts.setdefault(chunk_layout(exp, i), i)
-    programs = [prog for i in layouts.values() for prog in simulate_chunk(exp, i, lowered=True)]
+    programs = [prog for i in layouts.values() for prog in lower_chunk(exp, i)]
     return compile_share(programs, rank, count)
 
 

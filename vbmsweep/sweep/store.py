@@ -276,16 +276,16 @@ def clear(path: str | Path) -> None:
 
 
 def to_table(columns: dict[str, Any], metadata: dict[str, str]):
-    """A pyarrow Table from columns (2-D float arrays become list columns)."""
+    """A pyarrow Table from columns: an (N, W) float array becomes a fixed-size list column of W
+    values per row (the per-cycle lists, NaN-padded), so a reader gets it back by a reshape."""
     import pyarrow as pa
 
     arrays, names = [], []
     for k, v in columns.items():
         a = np.asarray(v)
         if a.ndim == 2:
-            flat = pa.array(a.ravel(), type=pa.float64())
-            offsets = pa.array(np.arange(0, a.size + 1, a.shape[1], dtype=np.int32))
-            arrays.append(pa.ListArray.from_arrays(offsets, flat))
+            flat = pa.array(np.ascontiguousarray(a, dtype=np.float64).ravel(), type=pa.float64())
+            arrays.append(pa.FixedSizeListArray.from_arrays(flat, a.shape[1]))
         elif a.dtype == object:
             arrays.append(pa.array(a.tolist(), type=pa.string()))
         else:
