@@ -307,7 +307,9 @@ def test_overview_figure_fits_every_design_kind(kind, tmp_path):
     out = run_experiment(exp, progress=False)
     rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     t0 = time.perf_counter()
-    fig = overview_figure(out, tmp_path / "overview.png")
+    from vbmsweep.analysis.compare import run_table
+
+    fig = overview_figure(run_table(vbmsweep.load(out)), tmp_path / "overview.png")
     assert time.perf_counter() - t0 < 60
     assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss0 < 1_000_000  # kB
     w, h = Image.open(fig).size
@@ -317,7 +319,10 @@ def test_overview_figure_fits_every_design_kind(kind, tmp_path):
     from vbmsweep.viz.maps import map_figure
 
     t0 = time.perf_counter()
-    m = map_figure(out, "u_switch_v", "e0_m", tmp_path / "map.png", facet="z_ref_m", metric="cycle_amplitude_m")
+    from vbmsweep.analysis.compare import run_table
+
+    m = map_figure(run_table(vbmsweep.load(out)), "u_switch_v", "e0_m", tmp_path / "map.png", facet="z_ref_m",
+                   metric="cycle_amplitude_m")
     assert time.perf_counter() - t0 < 60
     w, h = Image.open(m).size
     assert w <= 1900 and h <= 1300, (w, h)
@@ -326,22 +331,22 @@ def test_overview_figure_fits_every_design_kind(kind, tmp_path):
 @pytest.mark.slow
 def test_the_maps_bound_is_compares_bound_run_for_run(tmp_path):
     # compare decides admissibility per run at its own |E(alpha)| and deepest point; the maps draw the
-    # 0.5 contour of the cell mean of maps.admitted, which must be the same per-run verdict
-    from vbmsweep.analysis.compare import evaluate
-    from vbmsweep.viz.maps import admitted
+    # 0.5 contour of the cell mean of the run table's admitted_<variant>, which must be the same
+    # per-run verdict
+    from vbmsweep.analysis.compare import evaluate, run_table
 
     exp = parse('name = "bnd"\nhorizon_s = 300.0\nts_s = 0.1\n[design.axes]\nu_switch_v = { linspace = [1.0, 14.8, 12] }\n'
                 'e0_m = [-4.0, -2.0, 0.2, 2.0, 4.0]\nz_ref_m = [10.0, 60.0]\nb_n = [0.0175, 0.07]\n', output=tmp_path / "bnd")
     df = vbmsweep.load(run_experiment(exp, progress=False))
     ev = evaluate(df)
     for v in ("paper", "consistent"):
-        mine = admitted(df, v)
+        mine = run_table(df)[f"admitted_{v}"].to_numpy()
         theirs = ev[f"admissible_{v}"].fillna(0.0).to_numpy()
         np.testing.assert_array_equal(mine, theirs, err_msg=v)
         assert 0 < theirs.sum() < len(theirs) or v == "consistent"  # the paper's bound cuts through the grid
     # an explicit Z_max replaces each run's deepest point (the map's --z-max-m)
-    deeper = admitted(df, "paper", z_max_m=500.0)
-    assert deeper.sum() < admitted(df, "paper").sum()
+    deeper = run_table(df, z_max_m=500.0)["admitted_paper"]
+    assert deeper.sum() < run_table(df)["admitted_paper"].sum()
 
 
 def test_overview_facets_are_capped_and_chosen_evenly():

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from . import theorem
+from . import bounds, theorem
 from .classify import Thresholds, classify, list_matrix
 
 COUNTEREXAMPLES_FILE = "counterexamples.parquet"
@@ -27,10 +27,28 @@ def confusion(analytic: np.ndarray, empirical: np.ndarray) -> dict[str, float]:
     return c
 
 
+def run_table(df: pd.DataFrame, th: Thresholds | None = None, z_max_m: float | None = None) -> pd.DataFrame:
+    """The per-run table the figures and reports read, computed once: ``df``'s rows (inputs and
+    metrics) with the empirical classes of :func:`vbmsweep.analysis.classify.classify` (``th``),
+    and per run ``in_scope`` (the proof's assumptions hold: constant F_dist, exact F_net; VSC),
+    ``dead_band`` (|E0| <= a: the run never leaves the band and says nothing) and, per variant,
+    ``admitted_<variant>``: 1.0 where eqs. 95, 107 and 113 admit its U_switch at E_alpha =
+    |E(alpha)| and Z_max = its deepest point (or ``z_max_m``), 0.0 without a point alpha."""
+    out = classify(df, th or Thresholds())
+    dead = (np.abs(out["e0_m"].to_numpy(float)) <= theorem.column_or_default(out, "a_m")) if "e0_m" in out \
+        else np.zeros(len(out), bool)
+    at = out if z_max_m is None else out.assign(z_deepest_m=float(z_max_m))
+    extra = {"in_scope": theorem.in_scope(out), "dead_band": dead}
+    for v in bounds.VARIANTS:
+        extra[f"admitted_{v}"] = np.asarray(theorem.coverage(at, v)["admissible"], float)
+    return out.assign(**extra)
+
+
 def evaluate(df: pd.DataFrame, tol: theorem.Tolerances = theorem.Tolerances()) -> pd.DataFrame:
-    """VSC rows with the empirical classes, the run-level admissibility (at |E(alpha)|, Z_max =
-    z_deepest_m) and the theorem's verdicts (coverage, broken conclusions, counter-examples)."""
-    out = classify(theorem.vsc_only(df), Thresholds(max_amplitude_m=tol.max_amplitude_m, contract_tol_m=tol.tol_3a_m))
+    """The VSC rows' :func:`run_table` (with the tolerances' thresholds) joined with the theorem's
+    verdicts (:func:`vbmsweep.analysis.theorem.verdicts`: coverage, broken conclusions,
+    counter-examples)."""
+    out = run_table(theorem.vsc_only(df), Thresholds(max_amplitude_m=tol.max_amplitude_m, contract_tol_m=tol.tol_3a_m))
     return out.join(theorem.verdicts(out, tol))
 
 
@@ -118,13 +136,15 @@ def verdict_classes(ev: pd.DataFrame, cex: pd.DataFrame, variant: str = "paper")
 
 
 def analyse(dataset: str | Path, tol: theorem.Tolerances = theorem.Tolerances(), confirm: bool = True,
-            max_confirm: int | None = None, max_confirm_fine: int | None = None, df: pd.DataFrame | None = None):
+            max_confirm: int | None = None, max_confirm_fine: int | None = None, df: pd.DataFrame | None = None,
+            ev: pd.DataFrame | None = None):
     """``(ev, report, counterexamples)`` for a dataset (see :func:`vbmsweep.analysis.theorem.summary`);
-    ``df``: its rows if already loaded (every column)."""
+    ``df``: its rows if already loaded (every column); ``ev``: their :func:`evaluate` with ``tol``
+    if already computed."""
     from ..sweep.store import load
 
-    df = load(dataset) if df is None else df
-    ev = evaluate(df, tol)
+    if ev is None:
+        ev = evaluate(load(dataset) if df is None else df, tol)
     rep, cex = theorem.summary(ev, tol, confirm_runs=confirm, max_confirm=max_confirm,
                                max_confirm_fine=max_confirm_fine)
     rep["ts_s"] = sorted(float(t) for t in ev["ts_s"].unique()) if "ts_s" in ev else []

@@ -24,13 +24,18 @@ from .common import (
 
 
 def cmd_map(args) -> int:
-    from ..viz.maps import map_figure
+    from ..analysis.compare import run_table
+    from ..sweep.store import load
+    from ..viz.maps import check_map_request, map_figure
 
     check_dataset_folder(args.dataset, "map")
     check_writable_file(args.out, "--out")
     try:
-        out = map_figure(args.dataset, x=args.x, y=args.y, out=args.out, facet=args.facet, metric=args.metric,
-                         agg=args.agg, where=parse_where(args.where), th=thresholds_from_args(args), z_max_m=args.z_max_m)
+        check_map_request(args.metric, args.agg)
+        where = parse_where(args.where)
+        table = run_table(load(args.dataset), thresholds_from_args(args), z_max_m=args.z_max_m)
+        out = map_figure(table, x=args.x, y=args.y, out=args.out, facet=args.facet, metric=args.metric,
+                         agg=args.agg, where=where)
     except (ValueError, FileNotFoundError) as exc:
         raise CliError(str(exc)) from None
     print(out)

@@ -264,7 +264,9 @@ def cmd_run(args) -> int:
     kept = "" if computed == len(exp) else f", {len(exp) - computed} already on disk"
     print(f"dataset: {out} ({len(exp)} runs: {computed} computed in {dt:.1f} s{kept})")
     if not args.no_figure:
-        from ..viz.maps import overview_figure
+        from ..analysis.compare import run_table
+        from ..sweep.store import column_names, load
+        from ..viz.maps import OVERVIEW_COLUMNS, overview_figure
         from ..viz.report import AUTO_REPORT_MAX_RUNS, write_report
 
         if len(exp) <= AUTO_REPORT_MAX_RUNS:  # the report draws the stability figure too
@@ -272,7 +274,9 @@ def cmd_run(args) -> int:
             print(f"stability figure: {Path(out) / 'stability.png'}")
             print(f"report: {rep}")
         else:
-            fig = overview_figure(out, Path(out) / "stability.png")
+            names = set(column_names(out))
+            table = run_table(load(out, columns=[c for c in OVERVIEW_COLUMNS if c in names]))
+            fig = overview_figure(table, Path(out) / "stability.png")
             if fig is not None:
                 print(f"stability figure: {fig}")
             print(f"report: not written for {len(exp):,} runs (about 35 s per 10^6); write it with "

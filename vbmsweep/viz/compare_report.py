@@ -9,7 +9,6 @@ import numpy as np
 import pandas as pd
 
 from ..analysis import bounds, theorem
-from ..analysis.classify import Thresholds
 from ..analysis.compare import (
     COUNTEREXAMPLES_FILE,
     VERDICT_CLASSES,
@@ -80,16 +79,17 @@ def _fmt_rate(k: int, n: int, cp_hi: float) -> str:
 
 def report(dataset: str | Path, out_dir: str | Path | None = None, tol: theorem.Tolerances = theorem.Tolerances(),
            confirm: bool = True, max_confirm: int | None = None, max_confirm_fine: int | None = None,
-           df: pd.DataFrame | None = None):
+           df: pd.DataFrame | None = None, ev: pd.DataFrame | None = None):
     """Write ``compare.md`` and its figures (default ``DATASET/compare``) and
     ``DATASET/counterexamples.parquet``; returns ``(path, report, counterexamples)``.  ``df``: the
-    dataset's rows if already loaded (every column)."""
+    dataset's rows if already loaded (every column); ``ev``: their
+    :func:`vbmsweep.analysis.compare.evaluate` with ``tol`` if already computed."""
     from ..sweep import store
     from .maps import map_figure
 
     dataset = Path(dataset)
     out_dir = Path(out_dir) if out_dir is not None else dataset / "compare"
-    ev, rep, cex = analyse(dataset, tol, confirm, max_confirm, max_confirm_fine, df=df)
+    ev, rep, cex = analyse(dataset, tol, confirm, max_confirm, max_confirm_fine, df=df, ev=ev)
     out_dir.mkdir(parents=True, exist_ok=True)  # after the dataset is read: nothing made beside a non-dataset
     name = (store.read_manifest(dataset) or {}).get("experiment", dataset.name)
     ts = ", ".join(f"{t:g}" for t in rep["ts_s"])
@@ -103,7 +103,7 @@ def report(dataset: str | Path, out_dir: str | Path | None = None, tol: theorem.
              f"grow (tolerance {tol.tol_3b_n:g} N), **bounded** (not diverged, cycle amplitude ≤ "
              f"{tol.max_amplitude_m:g} m). A counter-example is *confirmed* when it is still covered and still broken "
              "when re-simulated with exact stepping at ts/10 and at ts/100; otherwise it is *sampled-only*.", ""]
-    inscope = ev.loc[theorem.in_scope(ev) & ev["has_alpha"].to_numpy(bool),
+    inscope = ev.loc[ev["in_scope"].to_numpy(bool) & ev["has_alpha"].to_numpy(bool),
                      ["broken_3a", "broken_3b", "broken_bounded"] + [f"covered_{v}" for v in bounds.VARIANTS]]
     for v in bounds.VARIANTS:
         r = rep[v]
@@ -172,8 +172,7 @@ def report(dataset: str | Path, out_dir: str | Path | None = None, tol: theorem.
             lines += [f"## Verdicts, {v} variant", "", f"![verdict map]({vm.name})", ""]
     try:
         facet = next((f for f in ("z_ref_m", "b_n") if f in ev and ev[f].nunique() > 1), None)
-        mp = map_figure(dataset, x="u_switch_v", y="e0_m", facet=facet, metric="bounded",
-                        out=out_dir / "bounded_map.png", df=ev, th=Thresholds(max_amplitude_m=tol.max_amplitude_m))
+        mp = map_figure(ev, x="u_switch_v", y="e0_m", facet=facet, metric="bounded", out=out_dir / "bounded_map.png")
         lines += ["## Bounded runs", "", f"![bounded map]({mp.name})", ""]
     except ValueError:
         pass

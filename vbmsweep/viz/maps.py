@@ -71,20 +71,26 @@ def _facet_groups(values: np.ndarray, k: int, name: str) -> list[tuple[str, np.n
     return [(f"{sym} in [{edges[g]:.3g}, {edges[g + 1]:.3g}]{unit}", idx == g) for g in range(len(edges) - 1)]
 
 
-def admitted(df, variant: str, z_max_m: float | None = None) -> np.ndarray:
-    """Per run, 1.0 where the theorem's ``variant`` admits its U_switch exactly as ``compare``
-    decides it (eqs. 95, 107, 113 at E_alpha = |E(alpha)|, Z_max = z_deepest_m or ``z_max_m``;
-    0.0 without a point alpha).  The bound line of every map is the 0.5 contour of its cell mean."""
-    from ..analysis import theorem
+def _column(df, name: str) -> np.ndarray:
+    """A column as floats, the parameter's default where the table lacks it."""
+    from ..engine.params import PARAMETERS
 
-    if z_max_m is not None:
-        df = df.assign(z_deepest_m=float(z_max_m))
-    return np.asarray(theorem.coverage(df, variant)["admissible"], float)
+    return df[name].to_numpy(float) if name in df else np.full(len(df), PARAMETERS[name].default, dtype=float)
+
+
+def _vsc_rows(df):
+    """The VSC rows of a table (``controller_id`` 0; a table without the column is all VSC)."""
+    return df if "controller_id" not in df else df[df["controller_id"].to_numpy(float) == 0]
 
 
 SCOPE_COLUMNS = tuple(f"step{i}_n" for i in range(4)) + ("sine_amp_n", "ramp_delta_n", "use_observer",
                                                          "depth_noise_m", "depth_quant_m")
 """Inputs that decide whether a run is inside the theorem's scope (:func:`vbmsweep.analysis.theorem.in_scope`)."""
+
+OVERVIEW_COLUMNS = ("u_switch_v", "e0_m", "z_ref_m", "b_n", "a_m", "diverged", "cycle_amplitude_m", "alpha_e_m",
+                    "growth_3a_m", "z_deepest_m", "controller_id", "A_m2", "K1", "K2", "kz_ku", "T2_s", "psi", "rho",
+                    "g") + SCOPE_COLUMNS
+"""The columns :func:`overview_figure`'s table needs from a dataset (its :func:`run_table` adds the rest)."""
 
 
 def _hatch(ax, x_edges, y_edges, cells) -> None:
@@ -98,13 +104,6 @@ def _outline():
     from matplotlib import patheffects
 
     return [patheffects.withStroke(linewidth=3.2, foreground="black")]
-
-
-def _dead_band(df) -> np.ndarray:
-    """Per run: starts in the dead band (|E0| <= a), so it never leaves it and says nothing."""
-    from ..analysis import theorem
-
-    return np.abs(df["e0_m"].to_numpy(float)) <= theorem.column_or_default(df, "a_m")
 
 
 def _cell_grid(g, shape, col: str, fill: float) -> np.ndarray:
@@ -129,7 +128,7 @@ def _scope_patch():
                  label="outside the theorem's scope (time-varying disturbance, observer or sensor)")
 
 
-def overview_figure(dataset: str | Path, path: str | Path, df=None):
+def overview_figure(table, path: str | Path):
     """The automatic figure of ``vbmsweep run``: cycle amplitude over (U_switch, E0) for the VSC
     runs, at most :data:`MAX_FACETS` panels over (b, Z_ref) wrapped in rows of
     :data:`FACET_COLUMNS`, each cell the worst run over the other inputs (largest amplitude;
@@ -138,31 +137,21 @@ def overview_figure(dataset: str | Path, path: str | Path, df=None):
     line bounds the cells where the paper's condition admits U_switch, computed per run as
     ``compare`` does (eqs. 95, 107, 113 at E_alpha = |E(alpha)|, Z_max = z_deepest_m; the 0.5
     contour of the admitted fraction).  Works on every design kind: continuous inputs are binned.
-    ``df``: the dataset's rows if already loaded (any superset of the columns it reads).
-    Returns the path, or None when the dataset does not vary both u_switch_v and e0_m."""
+    ``table``: the dataset's :func:`vbmsweep.analysis.compare.run_table` (of at least
+    :data:`OVERVIEW_COLUMNS`); the figure only reads it.  Returns the path, or None when the
+    dataset does not vary both u_switch_v and e0_m."""
     import matplotlib
     from matplotlib.colors import LogNorm, Normalize
     from matplotlib.lines import Line2D
     from matplotlib.patches import Patch
 
-    from ..analysis import theorem
-    from ..analysis.classify import PLANT_NAMES
-    from ..sweep.store import column_names, load
-
-    wanted = ["u_switch_v", "e0_m", "z_ref_m", "b_n", "a_m", "diverged", "cycle_amplitude_m", "alpha_e_m",
-              "z_deepest_m", "controller_id", *PLANT_NAMES, *SCOPE_COLUMNS]
-    if df is None:
-        names = set(column_names(dataset))
-        df = load(dataset, columns=[c for c in wanted if c in names])
-    else:
-        df = df[[c for c in wanted if c in df]]
-    df = theorem.vsc_only(df)
+    df = _vsc_rows(table)
     if len(df) == 0 or df["u_switch_v"].nunique() < 2 or df["e0_m"].nunique() < 2:
         return None
-    df = df.assign(_adm=admitted(df, "paper"), _out=~theorem.in_scope(df),
-                   _dead=_dead_band(df))
-    b_groups = _facet_groups(theorem.column_or_default(df, "b_n"), 3, "b_n")
-    z_groups = _facet_groups(theorem.column_or_default(df, "z_ref_m"), max(1, MAX_FACETS // len(b_groups)), "z_ref_m")
+    df = df[[c for c in ("u_switch_v", "e0_m", "z_ref_m", "b_n", "diverged", "cycle_amplitude_m") if c in df]].assign(
+        _adm=df["admitted_paper"].to_numpy(float), _out=~df["in_scope"].to_numpy(bool), _dead=df["dead_band"].to_numpy(bool))
+    b_groups = _facet_groups(_column(df, "b_n"), 3, "b_n")
+    z_groups = _facet_groups(_column(df, "z_ref_m"), max(1, MAX_FACETS // len(b_groups)), "z_ref_m")
     panels = [(f"{tb}, {tz}", mb & mz) for tb, mb in b_groups for tz, mz in z_groups]
     panels = [(t, m) for t, m in panels if m.any()][:MAX_FACETS]
     ncol = min(FACET_COLUMNS, int(np.ceil(np.sqrt(len(panels)))))
@@ -251,33 +240,35 @@ SCALAR_ALTERNATIVES = {
 """Scalar metrics that summarise each list metric (docs/MODEL.md, "The paper's result and the quantities we measure")."""
 
 
-def map_figure(dataset, x: str, y: str, out, facet: str | None = None, metric: str = "stable",
-               agg: str | None = None, where: dict[str, float] | None = None, df=None, th=None,
-               z_max_m: float | None = None):
-    """Heatmap of ``metric`` over inputs ``x`` and ``y`` (at most :data:`MAX_FACETS` panels over
-    ``facet``, an even choice of its values or quantile bins), other inputs reduced by ``agg``
-    (default: mean; for ``stable`` the fraction of stable runs) after keeping rows equal to
-    ``where``.  Cells where every run starts in the dead band (|E0| <= a) are grey; for metrics other
-    than the stability fractions, cells with a diverged run are red (a diverged run's metric is not
-    comparable).  Where ``x`` is ``u_switch_v``: the battery line and the bound of each variant
-    computed per run as ``compare`` does (eqs. 95, 107, 113 at E_alpha = |E(alpha)|, Z_max =
-    z_deepest_m, or ``z_max_m`` if given), drawn as the 0.5 contour of the admitted fraction; for
-    ``stable``/``bounded`` also the empirical boundary (the 0.5 contour of the stable fraction)."""
-    from matplotlib.lines import Line2D
-    from matplotlib.patches import Patch
-
-    from ..analysis import theorem
-    from ..analysis.classify import Thresholds, classify
+def check_map_request(metric: str, agg: str | None) -> None:
+    """A ValueError naming the problem where ``metric`` or ``agg`` cannot be mapped (before any
+    data is read)."""
     from ..engine.metrics import LIST_METRICS
-    from ..sweep.store import load
 
     if metric in LIST_METRICS:
         raise ValueError(f"metric '{metric}' is a list per run and has no one value to map; map a scalar "
                          f"instead: {SCALAR_ALTERNATIVES[metric]}")
     if agg is not None and agg not in AGGREGATES:
         raise ValueError(f"agg must be one of {', '.join(AGGREGATES)}")
-    if df is None:
-        df = load(dataset)
+
+
+def map_figure(table, x: str, y: str, out, facet: str | None = None, metric: str = "stable",
+               agg: str | None = None, where: dict[str, float] | None = None):
+    """Heatmap of ``metric`` over inputs ``x`` and ``y`` (at most :data:`MAX_FACETS` panels over
+    ``facet``, an even choice of its values or quantile bins), other inputs reduced by ``agg``
+    (default: mean; for ``stable`` the fraction of stable runs) after keeping rows equal to
+    ``where``.  Cells where every run starts in the dead band (|E0| <= a) are grey; for metrics other
+    than the stability fractions, cells with a diverged run are red (a diverged run's metric is not
+    comparable).  Where ``x`` is ``u_switch_v``: the battery line and the bound of each variant
+    computed per run as ``compare`` does (the table's ``admitted_<variant>``: eqs. 95, 107, 113 at
+    E_alpha = |E(alpha)| and the table's Z_max), drawn as the 0.5 contour of the admitted fraction;
+    for ``stable``/``bounded`` also the empirical boundary (the 0.5 contour of the stable fraction).
+    ``table``: the dataset's :func:`vbmsweep.analysis.compare.run_table`; the figure only reads it."""
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+
+    check_map_request(metric, agg)
+    df = table
     for k in [x, y] + ([facet] if facet else []) + list(where or {}):
         if k not in df:
             raise ValueError(f"'{k}' is not a column of the dataset")
@@ -287,19 +278,19 @@ def map_figure(dataset, x: str, y: str, out, facet: str | None = None, metric: s
         df = df[df["controller_id"] == 0]  # the VSC's map (energy maps may compare controllers)
     if len(df) == 0:
         raise ValueError("no rows left after the filters")
-    cl = classify(df, th or Thresholds())
+    cl = df
     if metric not in cl:
         raise ValueError(f"metric '{metric}' is not a column (try stable, bounded, contracting, diverged, "
                          "cycle_amplitude_m, on_time_s, ...)")
     agg = agg or "mean"
     fraction = metric in ("stable", "bounded", "contracting", "contracting_band", "diverged")
-    extra = {"_dead": _dead_band(cl) if "e0_m" in cl else np.zeros(len(cl), bool),
+    extra = {"_dead": cl["dead_band"].to_numpy(bool),
              "_div": cl["diverged"].astype(bool).to_numpy() if "diverged" in cl else np.zeros(len(cl), bool),
-             "_out": ~theorem.in_scope(cl)}
-    bound_rows = x == "u_switch_v" and theorem.vsc_rows(cl).all()
+             "_out": ~cl["in_scope"].to_numpy(bool)}
+    bound_rows = x == "u_switch_v" and len(_vsc_rows(cl)) == len(cl)
     if bound_rows:
         for v in ("paper", "consistent"):
-            extra[f"_adm_{v}"] = admitted(cl, v, z_max_m)
+            extra[f"_adm_{v}"] = cl[f"admitted_{v}"].to_numpy(float)
     cl = cl.assign(**extra)
     panels = _facet_groups(cl[facet].to_numpy(float), MAX_FACETS, facet) if facet else [(None, np.ones(len(cl), bool))]
     nrow = -(-len(panels) // FACET_COLUMNS)

@@ -49,13 +49,15 @@ def write_report(dataset: str | Path, confirm: bool = False, max_confirm: int | 
     """Write ``DATASET/report.md`` (and the figures it links: ``stability.png`` and ``compare/``).
     ``confirm`` re-simulates counter-examples at ts/10 and ts/100 (:func:`vbmsweep.viz.compare_report.report`);
     without it every counter-example is reported as seen at the dataset's ts."""
+    from ..analysis.compare import evaluate
     from ..sweep.store import load, read_manifest, read_metadata, write_text_atomic
     from . import compare_report
     from .maps import overview_figure
 
     dataset = Path(dataset)
     scalar = INPUTS + ("diverged", "energy_j", "on_time_s", "rms_error_m", "cycle_amplitude_m")
-    rows = load(dataset)  # every column, once: the figures and the comparison read it too
+    rows = load(dataset)  # every column, once
+    ev = evaluate(rows)  # the per-run table, once: the figures and the comparison only read it
     df = rows[[c for c in scalar if c in rows]]
     manifest = read_manifest(dataset) or {}
     meta = read_metadata(dataset)
@@ -66,11 +68,11 @@ def write_report(dataset: str | Path, confirm: bool = False, max_confirm: int | 
              "## What was swept", "", "| input | values | from | to |", "|---|---:|---:|---:|"]
     lines += [f"| {n} | {k} | {lo:g} | {hi:g} |" for n, k, lo, hi in swept_inputs(df)]
     lines += ["", f"Diverged: {int(df['diverged'].sum()):,} runs ({df['diverged'].mean():.1%}).", ""]
-    fig = overview_figure(dataset, dataset / "stability.png", df=rows)
+    fig = overview_figure(ev, dataset / "stability.png")
     if fig is not None:
         lines += ["![stability](stability.png)", ""]
     path_c, rep, cex = compare_report.report(dataset, dataset / "compare", confirm=confirm, max_confirm=max_confirm,
-                                      df=rows)
+                                             df=rows, ev=ev)
     lines += ["## The theorem against the runs", "",
               "A run is covered when the paper's conditions admit it (eqs. 95, 107, 113 at its own |E(α)| and deepest "
               "point, an admissible η at most the F_net rate it measured). "
