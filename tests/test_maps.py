@@ -300,29 +300,27 @@ def test_overview_figure_fits_every_design_kind(kind, tmp_path):
 
     from PIL import Image
 
-    from vbmsweep.viz.maps import MAX_FACETS, overview_figure
+    from vbmsweep.analysis.compare import run_table
+    from vbmsweep.viz.maps import MAX_FACETS, map_figure, overview_figure
+    from vbmsweep.viz.plots import save_figure
 
     exp = parse(f'name = "{kind}"\nseed = 3\nhorizon_s = 120.0\nts_s = 0.5\nchunk_size = 4096\n' + DESIGNS[kind],
                 output=tmp_path / kind)
     out = run_experiment(exp, progress=False)
     rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     t0 = time.perf_counter()
-    from vbmsweep.analysis.compare import run_table
-
-    fig = overview_figure(run_table(vbmsweep.load(out)), tmp_path / "overview.png")
+    fig = tmp_path / "overview.png"
+    save_figure(overview_figure(run_table(vbmsweep.load(out))), fig)
     assert time.perf_counter() - t0 < 60
     assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss0 < 1_000_000  # kB
     w, h = Image.open(fig).size
     assert w <= 1800 and h <= 1200, (w, h)
     assert MAX_FACETS <= 12
     # the map command on the same design, faceted over Z_ref: capped panels, bounded size, seconds
-    from vbmsweep.viz.maps import map_figure
-
     t0 = time.perf_counter()
-    from vbmsweep.analysis.compare import run_table
-
-    m = map_figure(run_table(vbmsweep.load(out)), "u_switch_v", "e0_m", tmp_path / "map.png", facet="z_ref_m",
-                   metric="cycle_amplitude_m")
+    m = tmp_path / "map.png"
+    save_figure(map_figure(run_table(vbmsweep.load(out)), "u_switch_v", "e0_m", facet="z_ref_m",
+                           metric="cycle_amplitude_m"), m)
     assert time.perf_counter() - t0 < 60
     w, h = Image.open(m).size
     assert w <= 1900 and h <= 1300, (w, h)

@@ -75,3 +75,16 @@ def load(path, filters=None, columns=None):
     from .sweep.store import load as _load
 
     return _load(path, filters=filters, columns=columns)
+
+
+_API = ("run", "open", "Dataset", "CompareResult")
+
+
+def __getattr__(name: str):
+    """``vbmsweep.run``, ``vbmsweep.open``, ``vbmsweep.Dataset`` (:mod:`vbmsweep.api`), imported on
+    first use so that ``import vbmsweep`` stays light."""
+    if name in _API:
+        from . import api
+
+        return getattr(api, name)
+    raise AttributeError(f"module 'vbmsweep' has no attribute {name!r}")

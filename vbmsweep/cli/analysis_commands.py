@@ -27,6 +27,7 @@ def cmd_map(args) -> int:
     from ..analysis.compare import run_table
     from ..sweep.store import load
     from ..viz.maps import check_map_request, map_figure
+    from ..viz.plots import save_figure
 
     check_dataset_folder(args.dataset, "map")
     check_writable_file(args.out, "--out")
@@ -34,8 +35,10 @@ def cmd_map(args) -> int:
         check_map_request(args.metric, args.agg)
         where = parse_where(args.where)
         table = run_table(load(args.dataset), thresholds_from_args(args), z_max_m=args.z_max_m)
-        out = map_figure(table, x=args.x, y=args.y, out=args.out, facet=args.facet, metric=args.metric,
-                         agg=args.agg, where=where)
+        fig = map_figure(table, x=args.x, y=args.y, facet=args.facet, metric=args.metric, agg=args.agg, where=where)
+        out = Path(args.out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        save_figure(fig, out)
     except (ValueError, FileNotFoundError) as exc:
         raise CliError(str(exc)) from None
     print(out)

@@ -77,9 +77,9 @@ def cmd_simulate(args) -> int:
 
         pd.DataFrame(traj._asdict()).to_csv(args.csv, index=False)
     if args.plot:
-        from ..viz.plots import plot_run
+        from ..viz.plots import plot_run, save_figure
 
-        plot_run(traj, merged, metrics, args.plot)
+        save_figure(plot_run(traj, merged, metrics), args.plot, dpi=110)
     emit({k: jsonable(v) for k, v in metrics.items()}, args.json)
     if args.plot and not args.json:
         print(f"plot written to {args.plot}")
@@ -267,6 +267,7 @@ def cmd_run(args) -> int:
         from ..analysis.compare import run_table
         from ..sweep.store import column_names, load
         from ..viz.maps import OVERVIEW_COLUMNS, overview_figure
+        from ..viz.plots import save_figure
         from ..viz.report import AUTO_REPORT_MAX_RUNS, write_report
 
         if len(exp) <= AUTO_REPORT_MAX_RUNS:  # the report draws the stability figure too
@@ -276,9 +277,10 @@ def cmd_run(args) -> int:
         else:
             names = set(column_names(out))
             table = run_table(load(out, columns=[c for c in OVERVIEW_COLUMNS if c in names]))
-            fig = overview_figure(table, Path(out) / "stability.png")
+            fig = overview_figure(table)
             if fig is not None:
-                print(f"stability figure: {fig}")
+                save_figure(fig, Path(out) / "stability.png")
+                print(f"stability figure: {Path(out) / 'stability.png'}")
             print(f"report: not written for {len(exp):,} runs (about 35 s per 10^6); write it with "
                   f"'vbmsweep report {out}'")
     return 0

@@ -128,9 +128,12 @@ def build_parser() -> argparse.ArgumentParser:
     mp.add_argument("--x", required=True, help="input column on the x axis, e.g. u_switch_v (required)")
     mp.add_argument("--y", required=True, help="input column on the y axis, e.g. e0_m (required)")
     mp.add_argument("--facet", help="input column with one panel per value (default: one panel)")
-    mp.add_argument("--metric", default="stable", help="stable, bounded, contracting, diverged or any metric column")
+    mp.add_argument("--metric", default="bounded",
+                    help="default bounded: not diverged and cycle amplitude <= --max-amplitude-m; contracting: "
+                         "no same-side turning point farther than the one before (eq. 3(a), on the sampled "
+                         "trajectory); stable: bounded and contracting; diverged; or any metric column")
     mp.add_argument("--agg", choices=("mean", "max", "min", "median", "any", "all"),
-                    help="how runs sharing an (x, y) cell combine (default mean: the stable fraction)")
+                    help="how runs sharing an (x, y) cell combine (default mean: for a verdict, the fraction of runs)")
     mp.add_argument("--where", action="append", metavar="NAME=VALUE", help="keep rows with this input value")
     mp.add_argument("--z-max-m", type=float, help="Z_max [m] for the bound overlay (default: each run's deepest point, z_deepest_m, as compare uses)")
     mp.add_argument("--out", required=True, help="output PNG (required)")

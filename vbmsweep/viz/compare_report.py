@@ -20,7 +20,7 @@ from ..analysis.compare import (
 from .plots import new_subplots, save_figure
 
 
-def return_map_figure(ev: pd.DataFrame, path: Path) -> Path:
+def return_map_figure(ev: pd.DataFrame):
     x, y = same_side_pairs(ev["peak_errors_m"])
     fig, ax = new_subplots(figsize=(6.2, 5.5), constrained_layout=True)
     hi = float(np.nanmax(np.r_[x, y, 1.0])) * 1.02
@@ -32,12 +32,10 @@ def return_map_figure(ev: pd.DataFrame, path: Path) -> Path:
     ax.set_ylabel("|E| at the next turning point on the same side [m]")
     ax.set_title("Return map of the same-side turning points (γ2, ε2, …)", fontsize=10)
     ax.legend(fontsize=8, loc="upper left")
-    save_figure(fig, path, dpi=100)
-    return path
+    return fig
 
 
-def verdict_map_figure(ev: pd.DataFrame, cex: pd.DataFrame, path: Path, variant: str = "paper",
-                       max_panels: int = 5) -> Path | None:
+def verdict_map_figure(ev: pd.DataFrame, cex: pd.DataFrame, variant: str = "paper", max_panels: int = 5):
     """Per run over (U_switch, E0), one panel per Z_ref (at most ``max_panels``, evenly chosen): the
     theorem's verdict class (:data:`VERDICT_CLASSES`).  None unless the dataset is a grid over both."""
     from matplotlib.colors import ListedColormap
@@ -67,8 +65,7 @@ def verdict_map_figure(ev: pd.DataFrame, cex: pd.DataFrame, path: Path, variant:
                fontsize=7, frameon=False)
     fig.suptitle(f"The theorem run by run ({variant} variant; confirmed = still broken at ts/10 and ts/100)",
                  fontsize=10)
-    save_figure(fig, path, dpi=100)
-    return path
+    return fig
 
 
 def _fmt_rate(k: int, n: int, cp_hi: float) -> str:
@@ -164,15 +161,19 @@ def report(dataset: str | Path, out_dir: str | Path | None = None, tol: theorem.
                   _table(low.groupby("z_ref_m")[["lowest_bounded_u_v", "lowest_admissible_paper_v",
                                                  "pressure_load_v"]].median().reset_index()), ""]
         low.to_csv(out_dir / "lowest_bounded.csv", index=False)
-    rm = return_map_figure(ev, out_dir / "return_map.png")
+    rm = out_dir / "return_map.png"
+    save_figure(return_map_figure(ev), rm)
     lines += ["## Return map", "", f"![return map]({rm.name})", ""]
     for v in bounds.VARIANTS:
-        vm = verdict_map_figure(ev, cex, out_dir / f"verdict_map_{v}.png", variant=v)
-        if vm is not None:
+        fig = verdict_map_figure(ev, cex, variant=v)
+        vm = out_dir / f"verdict_map_{v}.png"
+        if fig is not None:
+            save_figure(fig, vm)
             lines += [f"## Verdicts, {v} variant", "", f"![verdict map]({vm.name})", ""]
     try:
         facet = next((f for f in ("z_ref_m", "b_n") if f in ev and ev[f].nunique() > 1), None)
-        mp = map_figure(ev, x="u_switch_v", y="e0_m", facet=facet, metric="bounded", out=out_dir / "bounded_map.png")
+        mp = out_dir / "bounded_map.png"
+        save_figure(map_figure(ev, x="u_switch_v", y="e0_m", facet=facet, metric="bounded"), mp)
         lines += ["## Bounded runs", "", f"![bounded map]({mp.name})", ""]
     except ValueError:
         pass

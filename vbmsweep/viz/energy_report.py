@@ -20,7 +20,7 @@ from ..sweep import store
 from .plots import new_subplots, save_figure
 
 
-def pareto_figure(df: pd.DataFrame, pid_runs: pd.DataFrame, path: Path, drive: dict | None = None) -> Path:
+def pareto_figure(df: pd.DataFrame, pid_runs: pd.DataFrame, drive: dict | None = None):
     """Energy against RMS error per operating condition (one panel each): the VSC family's runs and
     the PID runs the tuning evaluated, with each family's Pareto front.  ``drive`` picks the drive
     assumptions shown (default: the middle efficiency, no brake energy)."""
@@ -63,8 +63,7 @@ def pareto_figure(df: pd.DataFrame, pid_runs: pd.DataFrame, path: Path, drive: d
     shown = ", ".join(f"{k} = {v:g}" for k, v in drive.items())
     fig.suptitle("Energy-tracking trade-off per operating condition: runs (dots) and Pareto fronts"
                  + (f" ({shown})" if shown else ""), fontsize=10)
-    save_figure(fig, path, dpi=100)
-    return path
+    return fig
 
 
 def _f(x, fmt=".1f"):
@@ -112,7 +111,8 @@ def report(dataset: str | Path, out_dir: str | Path | None = None, reference: di
     etas = sorted(df["drive_efficiency"].dropna().unique())
     drive = {"drive_efficiency": etas[len(etas) // 2]} if etas else {}
     drive["brake_release_j"] = float(df["brake_release_j"].min())
-    fig = pareto_figure(df, pid_runs, out_dir / "pareto.png", drive)
+    fig = out_dir / "pareto.png"
+    save_figure(pareto_figure(df, pid_runs, drive), fig)
     name = (read_manifest(dataset) or {}).get("experiment", dataset.name)
     lines = [f"# VSC against tuned PID-based controllers: `{name}`", "",
              f"Reference VSC: {', '.join(f'{k} = {v:g}' for k, v in reference.items())}. Per condition (scenario × drive "

@@ -16,8 +16,8 @@ PAPER_FIGURES = {8: 0.0175, 9: 0.035, 10: 0.07}
 E_ALPHA_CUTS_M = (0.25, 0.5, 1.0, 2.0, 5.0)
 
 
-def paper_figure(fig_no: int, b_n: float, variant: str, path: Path, p=None, a_m: float = 0.5,
-                 z_max_m: float = 100.0, eta_max: float = 0.6, e_alpha_max_m: float = 5.0) -> Path:
+def paper_figure(fig_no: int, b_n: float, variant: str, p=None, a_m: float = 0.5,
+                 z_max_m: float = 100.0, eta_max: float = 0.6, e_alpha_max_m: float = 5.0):
     """(a) the two upper surfaces (eqs. 95, 107) and the lower plane (eq. 113) over (eta, E_alpha);
     (b) cross-sections for several E_alpha with the battery line and, shaded green, the admissible
     (eta, U_switch) band for E_alpha = 1 m."""
@@ -64,13 +64,16 @@ def paper_figure(fig_no: int, b_n: float, variant: str, path: Path, p=None, a_m:
     ax.legend(fontsize=8, loc="upper left")
     fig.suptitle(f"Fig. {fig_no} reproduction: b = {b_n:g} N, a = {a_m:g} m, Z_max = {z_max_m:g} m, "
                  f"variant '{variant}'", fontsize=11)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    save_figure(fig, path, dpi=100)
-    return path
+    return fig
 
 
 def paper_figures(out_dir: str | Path = "results/figures", p=None) -> list[Path]:
-    """Figs. 8, 9, 10 for both variants."""
+    """Write Figs. 8, 9, 10 for both variants as ``fig<N>_<variant>.png`` in ``out_dir``; their paths."""
     out = Path(out_dir)
-    return [paper_figure(n, b, v, out / f"fig{n}_{v}.png", p) for n, b in PAPER_FIGURES.items()
-            for v in bounds.VARIANTS]
+    out.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for n, b in PAPER_FIGURES.items():
+        for v in bounds.VARIANTS:
+            paths.append(out / f"fig{n}_{v}.png")
+            save_figure(paper_figure(n, b, v, p), paths[-1])
+    return paths

@@ -3,12 +3,11 @@
 from __future__ import annotations
 
 import functools
-from pathlib import Path
 
 import numpy as np
 
 from ..engine.params import BATTERY_V
-from .plots import new_subplots, save_figure
+from .plots import new_subplots
 
 MAX_FACETS = 12
 """The automatic figure shows at most this many panels (an even choice of values, or bins)."""
@@ -128,7 +127,7 @@ def _scope_patch():
                  label="outside the theorem's scope (time-varying disturbance, observer or sensor)")
 
 
-def overview_figure(table, path: str | Path):
+def overview_figure(table):
     """The automatic figure of ``vbmsweep run``: cycle amplitude over (U_switch, E0) for the VSC
     runs, at most :data:`MAX_FACETS` panels over (b, Z_ref) wrapped in rows of
     :data:`FACET_COLUMNS`, each cell the worst run over the other inputs (largest amplitude;
@@ -138,8 +137,9 @@ def overview_figure(table, path: str | Path):
     ``compare`` does (eqs. 95, 107, 113 at E_alpha = |E(alpha)|, Z_max = z_deepest_m; the 0.5
     contour of the admitted fraction).  Works on every design kind: continuous inputs are binned.
     ``table``: the dataset's :func:`vbmsweep.analysis.compare.run_table` (of at least
-    :data:`OVERVIEW_COLUMNS`); the figure only reads it.  Returns the path, or None when the
-    dataset does not vary both u_switch_v and e0_m."""
+    :data:`OVERVIEW_COLUMNS`); the figure only reads it.  Returns the
+    :class:`matplotlib.figure.Figure` (the caller saves or shows it), or None when the dataset does
+    not vary both u_switch_v and e0_m."""
     import matplotlib
     from matplotlib.colors import LogNorm, Normalize
     from matplotlib.lines import Line2D
@@ -210,9 +210,7 @@ def overview_figure(table, path: str | Path):
     fig.legend(handles=handles, loc="outside lower center", ncol=min(4, len(handles), 2 * ncol - 1), fontsize=8,
                frameon=False)  # one column under a single panel: the entries are long
     fig.suptitle(f"Empirical stability of {len(df):,} VSC runs: cycle amplitude over (U_switch, E0)", fontsize=10)
-    path = Path(path)
-    save_figure(fig, path, dpi=100)
-    return path
+    return fig
 
 
 def _solid(colour):
@@ -252,18 +250,19 @@ def check_map_request(metric: str, agg: str | None) -> None:
         raise ValueError(f"agg must be one of {', '.join(AGGREGATES)}")
 
 
-def map_figure(table, x: str, y: str, out, facet: str | None = None, metric: str = "stable",
+def map_figure(table, x: str, y: str, facet: str | None = None, metric: str = "bounded",
                agg: str | None = None, where: dict[str, float] | None = None):
     """Heatmap of ``metric`` over inputs ``x`` and ``y`` (at most :data:`MAX_FACETS` panels over
     ``facet``, an even choice of its values or quantile bins), other inputs reduced by ``agg``
-    (default: mean; for ``stable`` the fraction of stable runs) after keeping rows equal to
+    (default: mean; for a verdict such as ``bounded``, the fraction of runs that meet it) after keeping rows equal to
     ``where``.  Cells where every run starts in the dead band (|E0| <= a) are grey; for metrics other
     than the stability fractions, cells with a diverged run are red (a diverged run's metric is not
     comparable).  Where ``x`` is ``u_switch_v``: the battery line and the bound of each variant
     computed per run as ``compare`` does (the table's ``admitted_<variant>``: eqs. 95, 107, 113 at
     E_alpha = |E(alpha)| and the table's Z_max), drawn as the 0.5 contour of the admitted fraction;
     for ``stable``/``bounded`` also the empirical boundary (the 0.5 contour of the stable fraction).
-    ``table``: the dataset's :func:`vbmsweep.analysis.compare.run_table`; the figure only reads it."""
+    ``table``: the dataset's :func:`vbmsweep.analysis.compare.run_table`; the figure only reads it.
+    Returns the :class:`matplotlib.figure.Figure` (the caller saves or shows it)."""
     from matplotlib.lines import Line2D
     from matplotlib.patches import Patch
 
@@ -387,7 +386,4 @@ def map_figure(table, x: str, y: str, out, facet: str | None = None, metric: str
                    frameon=False)
     filt = ", ".join(f"{axis_label(k)} = {v:g}" for k, v in (where or {}).items())
     fig.suptitle(f"{metric} over ({axis_label(x)}, {axis_label(y)})" + (f", {filt}" if filt else ""), fontsize=10)
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    save_figure(fig, out, dpi=100)
-    return out
+    return fig

@@ -32,9 +32,9 @@ def save_figure(fig, path, dpi: int = 100) -> None:
     write_atomic(Path(path), lambda tmp: fig.savefig(tmp, dpi=dpi, format="png"))  # never a half-written PNG
 
 
-def plot_run(traj, values: dict[str, Any], metrics: dict[str, Any], path: str) -> None:
-    """Write a PNG: Z with Z_ref +- a, F_net with +-b, U over time, and the E-F_net phase plane
-    with the region boundaries of Table 1 (regions 1a, 1b, 1c, 2a, 2b)."""
+def plot_run(traj, values: dict[str, Any], metrics: dict[str, Any]):
+    """One run's figure: Z with Z_ref +- a, F_net with +-b, U over time, and the E-F_net phase
+    plane with the region boundaries of Table 1 (regions 1a, 1b, 1c, 2a, 2b)."""
     a, b, zr = float(values["a_m"]), float(values["b_n"]), float(values["z_ref_m"])
     t = np.asarray(traj.t_s)
     fig = new_figure(figsize=(12, 7.5), layout="constrained")
@@ -95,4 +95,4 @@ def plot_run(traj, values: dict[str, Any], metrics: dict[str, Any], path: str) -
         f"E0 = {float(values['e0_m']):g} m — {verdict}, cycle amplitude {float(metrics['cycle_amplitude_m']):.3f} m",
         fontsize=10,
     )
-    save_figure(fig, path, dpi=110)
+    return fig

@@ -53,6 +53,7 @@ def write_report(dataset: str | Path, confirm: bool = False, max_confirm: int | 
     from ..sweep.store import load, read_manifest, read_metadata, write_text_atomic
     from . import compare_report
     from .maps import overview_figure
+    from .plots import save_figure
 
     dataset = Path(dataset)
     scalar = INPUTS + ("diverged", "energy_j", "on_time_s", "rms_error_m", "cycle_amplitude_m")
@@ -68,8 +69,9 @@ def write_report(dataset: str | Path, confirm: bool = False, max_confirm: int | 
              "## What was swept", "", "| input | values | from | to |", "|---|---:|---:|---:|"]
     lines += [f"| {n} | {k} | {lo:g} | {hi:g} |" for n, k, lo, hi in swept_inputs(df)]
     lines += ["", f"Diverged: {int(df['diverged'].sum()):,} runs ({df['diverged'].mean():.1%}).", ""]
-    fig = overview_figure(ev, dataset / "stability.png")
+    fig = overview_figure(ev)
     if fig is not None:
+        save_figure(fig, dataset / "stability.png")
         lines += ["![stability](stability.png)", ""]
     path_c, rep, cex = compare_report.report(dataset, dataset / "compare", confirm=confirm, max_confirm=max_confirm,
                                              df=rows, ev=ev)
