@@ -90,3 +90,44 @@ def test_the_toml_writer_round_trips_every_shipped_experiment():
         doc = tomllib.loads(f.read_text())
         assert tomllib.loads(to_toml(doc)) == doc, f.name
     assert np.isnan(tomllib.loads(to_toml({"x": float("nan")}))["x"])
+
+
+def test_any_parquet_reader_opens_dataset_runs(ds):
+    # after report: figures, compare/ and counterexamples.parquet sit beside runs/, never in it
+    import duckdb
+    import pandas as pd
+    import pyarrow.dataset as pads
+
+    ds.report()
+    want = ds.to_pandas()
+    got = {"pandas": pd.read_parquet(ds.path / "runs"),
+           "pyarrow": pads.dataset(ds.path / "runs").to_table().to_pandas(),
+           "duckdb": duckdb.sql(f"SELECT * FROM read_parquet('{ds.path}/runs/*.parquet')").df()}
+    for reader, df in got.items():
+        df = df.sort_values("run_id").reset_index(drop=True)
+        assert len(df) == len(want) and df["run_id"].tolist() == want["run_id"].tolist(), reader
+        assert np.array_equal(df["final_error_m"].to_numpy(), want["final_error_m"].to_numpy()), reader
+    assert sorted(p.name for p in (ds.path / "runs").iterdir()) == [f"chunk-{i:06d}.parquet" for i in range(1)]
+
+
+def test_a_dataset_of_the_layout_before_runs_opens_and_a_resume_moves_it(tmp_path, capsys):
+    import shutil
+
+    from vbmsweep.sweep import store
+
+    exp = dict(SMALL, chunk_size=16)
+    ds = vbmsweep.run(exp, out=tmp_path / "old", progress=False)
+    want = ds.to_pandas()
+    man = store.read_manifest(ds.path)
+    for i, rec in man["chunks"].items():  # as an earlier vbmsweep wrote it: chunks beside the manifest
+        shutil.move(ds.path / rec["file"], ds.path / store.chunk_name(int(i)))
+        rec["file"] = store.chunk_name(int(i))
+    store.write_manifest(ds.path, man)
+    (ds.path / "runs").rmdir()
+    assert vbmsweep.open(ds.path).to_pandas().equals(want)  # read where the manifest says
+    capsys.readouterr()
+    again = vbmsweep.run(exp, out=tmp_path / "old", progress=False)  # the resume moves them into runs/
+    assert "recomputing" not in capsys.readouterr().err
+    assert again.to_pandas().equals(want)
+    assert len(store.chunk_files(ds.path)) == 2 and not store.legacy_chunk_files(ds.path)
+    assert all(r["file"].startswith("runs/") for r in store.read_manifest(ds.path)["chunks"].values())

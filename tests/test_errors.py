@@ -123,15 +123,15 @@ def test_ctrl_c_exits_130_with_one_line(tmp_path):
                           "--no-leap"], cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
                          env={**os.environ, "JAX_PLATFORMS": "cpu"})
     for _ in range(3000):
-        if list((tmp_path / "d").glob("chunk-*.parquet")):
+        if list((tmp_path / "d" / "runs").glob("chunk-*.parquet")):
             break
         time.sleep(0.05)
     p.send_signal(signal.SIGINT)
     err = p.communicate(timeout=300)[1]
     assert p.returncode == 130 and "Traceback" not in err
     assert err.strip().splitlines()[-1].endswith("interrupted; re-run to resume (finished chunks are kept)")
-    assert not list((tmp_path / "d").glob("chunk-*.tmp*"))
-    assert 1 <= len(list((tmp_path / "d").glob("chunk-*.parquet"))) < 3  # interrupted mid-way
+    assert not list((tmp_path / "d" / "runs").glob("chunk-*.tmp*"))
+    assert 1 <= len(list((tmp_path / "d" / "runs").glob("chunk-*.parquet"))) < 3  # interrupted mid-way
 
 
 def _full_disk(*args, **kwargs):

@@ -270,13 +270,13 @@ def test_bad_arguments_are_one_line_exit_2_and_write_nothing(args, text, ds, cap
 # SQL: nothing but one SELECT over `runs`; nothing written anywhere
 
 HOSTILE_SQL = [
-    "EXPLAIN ANALYZE COPY (SELECT 42 AS x) TO '{d}/chunk-000001.parquet' (FORMAT parquet, USE_TMP_FILE false)",
+    "EXPLAIN ANALYZE COPY (SELECT 42 AS x) TO '{d}/runs/chunk-000001.parquet' (FORMAT parquet, USE_TMP_FILE false)",
     "EXPLAIN ANALYZE CREATE TABLE t AS SELECT 1",
     "EXPLAIN SELECT 1",
     "EXPLAIN ANALYZE SELECT 1",
-    "COPY runs TO '{d}/chunk-000099.parquet' (FORMAT parquet)",
+    "COPY runs TO '{d}/runs/chunk-000099.parquet' (FORMAT parquet)",
     "COPY (SELECT * FROM runs) TO 'stolen.csv'",
-    "COPY runs FROM '{d}/chunk-000000.parquet'",
+    "COPY runs FROM '{d}/runs/chunk-000000.parquet'",
     "DROP VIEW runs",
     "DROP TABLE runs",
     "CREATE TABLE t AS SELECT * FROM runs",
@@ -312,9 +312,9 @@ HOSTILE_SQL = [
     "SELECT * FROM read_blob('{d}/manifest.json')",
     "SELECT * FROM read_csv('/etc/passwd', sep = ':')",
     "SELECT * FROM read_json_auto('{d}/manifest.json')",
-    "SELECT * FROM read_parquet('{d}/chunk-000000.parquet')",
-    "FROM '{d}/chunk-000000.parquet'",
-    "SELECT * FROM parquet_metadata('{d}/chunk-000000.parquet')",
+    "SELECT * FROM read_parquet('{d}/runs/chunk-000000.parquet')",
+    "FROM '{d}/runs/chunk-000000.parquet'",
+    "SELECT * FROM parquet_metadata('{d}/runs/chunk-000000.parquet')",
     "SELECT * FROM glob('*')",
     "SELECT * FROM sniff_csv('/etc/passwd')",
     "SELECT * FROM query('COPY runs TO ''x.csv''')",
@@ -363,7 +363,7 @@ def test_reads_answer_and_write_nothing(sql, ds, capsys):
 def test_the_forged_chunk_attack_leaves_the_chunks_and_a_resume_detects_a_hand_made_forgery(ds, capsys):
     man = store.read_manifest(ds)
     sha = man["sha256"]
-    victim = ds / store.chunk_name(1)
+    victim = store.chunk_path(ds, 1)
     forge = (f"EXPLAIN ANALYZE COPY (SELECT * REPLACE (-0.683 AS final_error_m) FROM runs WHERE run_id BETWEEN 2 AND 3) "
              f"TO '{victim}' (FORMAT parquet, USE_TMP_FILE false, "
              f"KV_METADATA {{'vbmsweep.experiment_sha256': '{sha}'}})")
@@ -408,7 +408,7 @@ def _flip(path: Path, offset: int) -> None:
 
 
 def test_a_flipped_byte_in_a_data_page_is_found_by_load_query_and_resume(ds, capsys):
-    victim = ds / store.chunk_name(2)
+    victim = store.chunk_path(ds, 2)
     start, size = _data_page_offset(victim, "final_error_m")
     clean_chunks = _chunks(ds)
     _flip(victim, start + size - 3)  # inside the page's values, past its header
@@ -422,7 +422,7 @@ def test_a_flipped_byte_in_a_data_page_is_found_by_load_query_and_resume(ds, cap
 
 def test_page_checksums_catch_a_flip_even_where_the_manifest_was_rewritten_to_match(ds, capsys):
     # the second layer: a flip whose file hash was re-recorded is still caught by the page's CRC
-    victim = ds / store.chunk_name(0)
+    victim = store.chunk_path(ds, 0)
     start, size = _data_page_offset(victim, "final_error_m")
     _flip(victim, start + size - 3)
     man = store.read_manifest(ds)
@@ -456,7 +456,7 @@ def test_a_runaway_query_stops_at_its_limits_in_one_line(sql, limit, ds, capsys)
 
 def _damage(kind: str, ds: Path, other: Path) -> str:
     """Damage the dataset copy; returns the file a reader must name."""
-    c1 = ds / store.chunk_name(1)
+    c1 = store.chunk_path(ds, 1)
     if kind == "garbage":
         c1.write_bytes(os.urandom(c1.stat().st_size))
     elif kind == "truncated":
@@ -465,7 +465,7 @@ def _damage(kind: str, ds: Path, other: Path) -> str:
     elif kind == "zero-byte":
         c1.write_bytes(b"")
     elif kind == "foreign replacing":
-        shutil.copyfile(other / store.chunk_name(1), c1)
+        shutil.copyfile(store.chunk_path(other, 1), c1)
     elif kind == "wrong schema":
         import pandas as pd
 
@@ -531,14 +531,14 @@ def test_a_resume_recomputes_a_damaged_chunk_and_only_it(kind, ds, other, clean,
 @pytest.mark.parametrize("kind", ["copy as chunk-000099", "foreign as chunk-000003", "stray temporary"])
 def test_an_unlisted_chunk_is_left_out_with_one_warning(kind, ds, other, capsys):
     if kind == "copy as chunk-000099":
-        extra = ds / store.chunk_name(99)
-        shutil.copyfile(ds / store.chunk_name(0), extra)
+        extra = store.chunk_path(ds, 99)
+        shutil.copyfile(store.chunk_path(ds, 0), extra)
     elif kind == "foreign as chunk-000003":
-        extra = ds / store.chunk_name(3)
-        shutil.copyfile(other / store.chunk_name(0), extra)
+        extra = store.chunk_path(ds, 3)
+        shutil.copyfile(store.chunk_path(other, 0), extra)
     else:
         extra = ds / (store.chunk_name(1) + ".tmp-123-4")
-        shutil.copyfile(ds / store.chunk_name(1), extra)
+        shutil.copyfile(store.chunk_path(ds, 1), extra)
     before = _tree(ds)
     assert main(["query", str(ds), "SELECT count(*) AS n, count(DISTINCT run_id) AS k FROM runs", "--json"]) == 0
     out = capsys.readouterr()

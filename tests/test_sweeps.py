@@ -190,7 +190,7 @@ def test_changed_experiment_is_refused_unless_forced(tmp_path):
 def test_rerun_skips_finished_chunks(tmp_path):
     out, _ = _run(SMALL, tmp_path / "a")
     stamps = {p.name: p.stat().st_mtime_ns for p in store.chunk_files(out)}
-    (out / store.chunk_name(2)).unlink()
+    (store.chunk_path(out, 2)).unlink()
     _run(SMALL, out)
     after = {p.name: p.stat().st_mtime_ns for p in store.chunk_files(out)}
     assert set(after) == set(stamps)
@@ -323,7 +323,7 @@ def test_dask_local_cluster_gives_identical_rows_and_resumes(tmp_path):
     assert len(cores) < 2 or not cores[0] & cores[1]  # pinned to disjoint cores
     # resume through Dask: only the missing chunk is recomputed
     stamps = {p.name: p.stat().st_mtime_ns for p in store.chunk_files(out)}
-    (out / store.chunk_name(1)).unlink()
+    (store.chunk_path(out, 1)).unlink()
     run_experiment(exp, progress=False, executor=dask_executor(n_workers=2))
     assert set(store.read_manifest(out)["workers"]) >= set(man["workers"])  # a resume keeps who computed the rest
     after = {p.name: p.stat().st_mtime_ns for p in store.chunk_files(out)}
@@ -343,7 +343,7 @@ def test_a_worker_parses_the_experiment_once_and_writes_what_a_local_run_writes(
         done = distributed.run_chunk_task(exp.text, str(out), i, {"engine": "leap", "experiment_sha256": exp.sha256})
         assert done["index"] == i and done["seconds"] > 0
         rec = done["record"]
-        assert rec == store.chunk_record(out / store.chunk_name(i), i, rec["first_run"], rec["n_rows"])
+        assert rec == store.chunk_record(store.chunk_path(out, i), i, rec["first_run"], rec["n_rows"])
     assert runner.n_chunks(exp) > 1
     assert distributed._experiment.cache_info().misses == 1  # validated once, not once per task
     # the driver, not the worker, writes the manifest: read the worker's chunk files as they are
@@ -445,7 +445,7 @@ def test_run_cli_rejects_bad_dask_arguments(tmp_path, capsys):
 def test_truncated_chunk_is_verified_and_recomputed_on_resume(tmp_path, capsys):
     out, exp = _run(SMALL, tmp_path / "a")
     clean = vbmsweep.load(out)
-    victim = out / store.chunk_name(2)
+    victim = store.chunk_path(out, 2)
     with open(victim, "r+b") as fh:
         fh.truncate(2000)
     with pytest.raises(ValueError, match="damaged"):
@@ -463,7 +463,7 @@ def test_truncated_chunk_is_verified_and_recomputed_on_resume(tmp_path, capsys):
 def test_a_chunk_of_another_experiment_or_size_is_recomputed(tmp_path, capsys):
     out, exp = _run(SMALL, tmp_path / "a")
     other, _ = _run(SMALL.replace("seed = 7", "seed = 8"), tmp_path / "b")
-    (out / store.chunk_name(1)).write_bytes((other / store.chunk_name(1)).read_bytes())
+    (store.chunk_path(out, 1)).write_bytes((store.chunk_path(other, 1)).read_bytes())
     capsys.readouterr()
     run_experiment(exp, progress=False)
     assert "recomputing chunk-000001.parquet:" in capsys.readouterr().err
@@ -474,7 +474,7 @@ def test_load_warns_on_an_incomplete_dataset(tmp_path, capsys):
     out, exp = _run(SMALL, tmp_path / "a")
     man = store.read_manifest(out)
     store.write_manifest(out, {**man, "complete": False})
-    (out / store.chunk_name(3)).unlink()
+    (store.chunk_path(out, 3)).unlink()
     capsys.readouterr()
     vbmsweep.load(out)
     err = capsys.readouterr().err.strip().splitlines()

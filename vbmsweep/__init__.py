@@ -2,14 +2,6 @@
 
 from __future__ import annotations
 
-from importlib.metadata import PackageNotFoundError, version
-
-try:
-    __version__ = version("vbmsweep")
-    """The installed distribution's version (pyproject.toml is its one source)."""
-except PackageNotFoundError:  # imported from a source tree that was never installed
-    __version__ = "0+unknown"
-
 LOOP_KERNELS_ENV = "VBMSWEEP_LOOP_KERNELS"
 """``on`` (default) or ``off``: whether importing vbmsweep asks XLA's CPU backend to compile each
 loop as one kernel (:func:`_request_loop_kernels`)."""
@@ -80,9 +72,22 @@ def load(path, filters=None, columns=None):
 _API = ("run", "open", "Dataset", "CompareResult")
 
 
+def _version() -> str:
+    """The installed distribution's version (pyproject.toml is its one source)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("vbmsweep")
+    except PackageNotFoundError:  # imported from a source tree that was never installed
+        return "0+unknown"
+
+
 def __getattr__(name: str):
-    """``vbmsweep.run``, ``vbmsweep.open``, ``vbmsweep.Dataset`` (:mod:`vbmsweep.api`), imported on
-    first use so that ``import vbmsweep`` stays light."""
+    """``vbmsweep.__version__`` and ``vbmsweep.run``, ``vbmsweep.open``, ``vbmsweep.Dataset``
+    (:mod:`vbmsweep.api`), computed or imported on first use: ``import vbmsweep`` stays light, so
+    the command's Ctrl-C handler is in place within milliseconds of the start."""
+    if name == "__version__":
+        return _version()
     if name in _API:
         from . import api
 

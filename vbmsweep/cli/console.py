@@ -13,6 +13,6 @@ def console() -> None:
     would end the process by the signal instead of with 130.  Every file vbmsweep writes is closed
     and renamed into place before the command returns."""
     interrupts.install()
-    from .main import main
+    from .app import main
 
     interrupts.flush_and_exit(main())

@@ -14,7 +14,7 @@ Costs, and what keeps them small (measured in ``benchmarks/bench_dask.py``):
 * a local cluster compiles each program once, not once per worker: before the chunks, its
   workers split the chunks' programs between them, each compiles its share on its own core into
   a JAX compilation cache (``JAX_COMPILATION_CACHE_DIR``, which the CLI sets to its compile
-  cache, :func:`vbmsweep.cli.main.use_compile_cache`; else a temporary folder), and
+  cache, :func:`vbmsweep.cli.app.use_compile_cache`; else a temporary folder), and
   then every worker loads all of them from there, which takes a small fraction of compiling them;
 * a task is one chunk: size chunks so a task computes for a second or more (Dask's own cost is
   about a millisecond per task) and so there are several chunks per worker core (see the
@@ -134,7 +134,7 @@ def run_chunk_task(text: str, output: str, index: int, meta: dict, devices_per_w
     exp = _experiment(text, output, meta.get("engine", "leap"))
     from .runner import expected_rows
 
-    final = Path(output) / store.chunk_name(index)
+    final = store.chunk_path(output, index)
     first = index * exp.chunk_size
     if final.exists():  # a retried task after its first attempt finished
         record = store.chunk_record(final, index, first, expected_rows(exp, index))

@@ -195,16 +195,18 @@ def prepare_output(exp: Experiment, force: bool = False) -> dict[int, dict]:
             raise RunError(f"{out} holds a dataset of a different experiment (sha256 {str(man.get('sha256', '?'))[:12]}); "
                            "rerun with --force to replace it, or choose another --out")
         store.clear(out)
-    elif man is None and store.chunk_files(out):
-        owners = {store.chunk_sha256(p) for p in store.chunk_files(out)} - {None}
+    elif man is None and (store.chunk_files(out) or store.legacy_chunk_files(out)):
+        owners = {store.chunk_sha256(p) for p in store.chunk_files(out) + store.legacy_chunk_files(out)} - {None}
         if owners != {exp.sha256}:
             if not force:
                 raise RunError(f"{out} holds chunk files of another experiment and no manifest; rerun "
                                "with --force to replace them, or choose another --out")
             store.clear(out)
         else:
+            store.move_legacy_chunks(out, None)
             print(f"vbmsweep: {out}: no manifest vouches for the chunk files here; recomputing them", file=sys.stderr)
     elif man is not None:
+        man = store.move_legacy_chunks(out, man)  # a dataset of the layout before runs/: its chunks move in
         records = store.recorded_chunks(man)
         if not records and store.chunk_files(out):
             print(f"vbmsweep: {out}: the manifest records no chunk contents (an older vbmsweep's); recomputing "

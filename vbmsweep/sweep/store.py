@@ -43,8 +43,25 @@ class DatasetError(ValueError):
     """A dataset cannot be read as its manifest describes it; the one-line message names the file."""
 
 
+RUNS_DIR = "runs"
+"""The sub-folder of a dataset that holds its run chunks and nothing else, so that any Parquet
+reader opens it as the dataset's rows (``pandas.read_parquet("DATASET/runs")``, DuckDB's
+``read_parquet('DATASET/runs/*.parquet')``); figures, ``compare/`` and the counter-examples live
+beside it."""
+
+
 def chunk_name(index: int) -> str:
     return f"chunk-{index:06d}.parquet"
+
+
+def chunk_relpath(index: int) -> str:
+    """A chunk's path inside its dataset folder, as the manifest records it."""
+    return f"{RUNS_DIR}/{chunk_name(index)}"
+
+
+def chunk_path(path: str | Path, index: int) -> Path:
+    """Where chunk ``index`` of the dataset at ``path`` is written."""
+    return Path(path) / RUNS_DIR / chunk_name(index)
 
 
 def chunk_index(name: str) -> int | None:
@@ -54,9 +71,32 @@ def chunk_index(name: str) -> int | None:
 
 
 def chunk_files(path: str | Path) -> list[Path]:
-    """Every file named like a chunk in ``path`` (symbolic links included): what is on disk, not
-    what the dataset holds (that is :func:`dataset_chunks`)."""
+    """Every file named like a chunk in the dataset's ``runs/`` (symbolic links included): what is
+    on disk, not what the dataset holds (that is :func:`dataset_chunks`)."""
+    return sorted(p for p in (Path(path) / RUNS_DIR).glob("chunk-*.parquet") if chunk_index(p.name) is not None)
+
+
+def legacy_chunk_files(path: str | Path) -> list[Path]:
+    """Chunk files beside the manifest, where datasets kept them before ``runs/``."""
     return sorted(p for p in Path(path).glob("chunk-*.parquet") if chunk_index(p.name) is not None)
+
+
+def move_legacy_chunks(path: str | Path, man: dict | None) -> dict | None:
+    """Move a dataset of the layout before ``runs/`` into it (under the writer lock): each chunk
+    file renamed into ``runs/`` and its manifest record updated; returns the updated manifest (or
+    ``man`` unchanged where there is nothing to move)."""
+    old = legacy_chunk_files(path)
+    if not old:
+        return man
+    (Path(path) / RUNS_DIR).mkdir(exist_ok=True)
+    for p in old:
+        os.replace(p, Path(path) / RUNS_DIR / p.name)
+    if man is not None:
+        for key, rec in (man.get("chunks") or {}).items():
+            if isinstance(rec, dict) and str(key).isdigit() and rec.get("file") == chunk_name(int(key)):
+                rec["file"] = chunk_relpath(int(key))
+        write_manifest(path, man)
+    return man
 
 
 def git_revision() -> str:
@@ -177,7 +217,7 @@ def chunk_sha256(path: Path) -> str | None:
 
 def chunk_record(path: Path, index: int, first_run: int, n_rows: int) -> dict:
     """What the manifest records of a chunk file: its name, run range, row count, size and sha256."""
-    return {"file": chunk_name(index), "first_run": int(first_run), "n_rows": int(n_rows),
+    return {"file": chunk_relpath(index), "first_run": int(first_run), "n_rows": int(n_rows),
             "bytes": os.stat(path).st_size, "sha256": file_sha256(path)}
 
 
@@ -209,8 +249,9 @@ def recorded_chunks(man: dict | None) -> dict[int, dict]:
     """The chunk records of a manifest by index ({} for a manifest that records none)."""
     out = {}
     for key, rec in ((man or {}).get("chunks") or {}).items():
-        if isinstance(rec, dict) and str(key).isdigit() and rec.get("file") == chunk_name(int(key)):
-            out[int(key)] = rec
+        if isinstance(rec, dict) and str(key).isdigit() and rec.get("file") in (chunk_relpath(int(key)),
+                                                                                 chunk_name(int(key))):
+            out[int(key)] = rec  # chunk_name alone: a dataset of the layout before runs/, read where it is
     return out
 
 
@@ -260,7 +301,7 @@ class dataset_lock:
 
 
 def remove_stale_temporaries(path: str | Path) -> None:
-    for p in Path(path).glob(".chunk-*.tmp-*"):
+    for p in [*Path(path).glob(".chunk-*.tmp-*"), *(Path(path) / RUNS_DIR).glob(".chunk-*.tmp-*")]:
         p.unlink(missing_ok=True)
     for p in Path(path).glob(f".{MANIFEST}.tmp-*"):
         p.unlink(missing_ok=True)
@@ -268,7 +309,7 @@ def remove_stale_temporaries(path: str | Path) -> None:
 
 def clear(path: str | Path) -> None:
     """Remove a dataset's chunk files and manifest (``--force``)."""
-    for p in chunk_files(path):
+    for p in chunk_files(path) + legacy_chunk_files(path):
         p.unlink()
     remove_stale_temporaries(path)
     for name in (MANIFEST, "experiment.toml"):
@@ -311,7 +352,8 @@ def write_chunk(path: str | Path, index: int, columns: dict[str, Any], metadata:
         if on_record is not None:
             on_record(index, dict(record))
 
-    write_parquet_atomic(table, Path(path) / chunk_name(index), before_rename=seal)
+    chunk_path(path, index).parent.mkdir(parents=True, exist_ok=True)
+    write_parquet_atomic(table, chunk_path(path, index), before_rename=seal)
     return record
 
 
@@ -359,10 +401,10 @@ def dataset_chunks(path: str | Path, warn: bool = True) -> list[Path]:
     if not records:
         raise DatasetError(f"{folder / MANIFEST}: records no chunk contents (written by vbmsweep before 0.2, or "
                            "nothing finished yet); re-run its experiment on this folder to compute and record them")
-    listed = {r["file"] for r in records.values()}
+    listed = {folder / r["file"] for r in records.values()}
     if warn:
-        for p in chunk_files(folder):
-            if p.name not in listed:
+        for p in chunk_files(folder) + legacy_chunk_files(folder):
+            if p not in listed:
                 print(f"vbmsweep: warning: {p}: not a chunk of this dataset (the manifest does not list it); ignored",
                       file=sys.stderr)
     complete = bool(man.get("complete"))
