@@ -5,9 +5,9 @@ a test that runs it").
   parser, and every experiment file it names loads and validates.
 * The cheap ones run as written, in a scratch folder: ``bounds``, ``simulate``, ``figures``,
   ``audit``.
-* The headline query runs on a paper-fig9 dataset shortened to 300 s (the same grid), and must give
-  one row per depth with a lowest bounded U_switch that rises with depth (the old example returned
-  the grid minimum at every depth).
+* The tutorial runs as written (run, query, map, compare, report of experiments/tutorial.toml, the
+  file it shows), its query must answer its question (one row per depth, a lowest bounded U_switch
+  that rises with depth), and the Python examples run as written after it.
 * The sweeps themselves (``run`` of the shipped experiments, ``compare``, ``falsify``,
   ``energy-report``, ``map`` of their datasets) take minutes to hours; they are parsed and their
   inputs validated here, and the same code paths run on small experiments in test_sweeps.py,
@@ -85,8 +85,8 @@ COMMANDS = readme_commands()
 def test_the_readme_shows_the_commands_this_test_expects():
     names = {c[0] for c in COMMANDS if c}
     assert {"run", "query", "compare", "falsify", "audit", "bounds", "map", "energy-report", "figures",
-            "simulate"} <= names, names
-    assert len(COMMANDS) >= 20
+            "simulate", "refine", "report"} <= names, names
+    assert len(COMMANDS) >= 15
 
 
 @pytest.mark.parametrize("argv", COMMANDS, ids=[" ".join(c)[:60] for c in COMMANDS])
@@ -123,25 +123,63 @@ def test_the_cheap_readme_commands_run_as_written(argv, scratch):
     assert "Traceback" not in r.stderr
 
 
+def _section(title: str) -> str:
+    text = README.read_text()
+    start = text.index(title)
+    end = text.find("\n## ", start + len(title))
+    return text[start:end if end != -1 else len(text)]
+
+
+def _tutorial_commands() -> list[str]:
+    """The tutorial's command lines as written (bash blocks of its section, quoted lines joined)."""
+    lines = []
+    for block in re.findall(r"```bash\n(.*?)```", _section("## Tutorial"), flags=re.S):
+        pending = ""
+        for line in block.splitlines():
+            pending = f"{pending}\n{line}" if pending else line
+            try:
+                shlex.split(pending, comments=True)
+            except ValueError:
+                continue
+            lines.append(pending)
+            pending = ""
+    return lines
+
+
 @pytest.mark.slow
-def test_the_readme_query_answers_its_question(scratch):
-    import numpy as np
-
-    from vbmsweep.sweep.config import parse
-    from vbmsweep.sweep.runner import run_experiment
-
-    query = next(c for c in COMMANDS if c[0] == "query" and c[1] == "results/paper-fig9")
-    text = (REPO / "experiments" / "paper-fig9.toml").read_text()
-    exp = parse(re.sub(r"(?m)^horizon_s = .*$", "horizon_s = 300.0", text), output=scratch / "results" / "paper-fig9")
-    run_experiment(exp, progress=False)
-    r = subprocess.run([EXE, *query, "--json"], cwd=scratch, capture_output=True, text=True, timeout=600)
-    assert r.returncode == 0, r.stderr[-2000:]
+def test_the_readme_tutorial_and_python_example_run_as_written(scratch):
     import json
 
-    rows = json.loads(r.stdout)
-    rows = rows["rows"] if isinstance(rows, dict) else rows
-    depth = np.array([row["z_ref_m"] for row in rows])
-    lowest = np.array([row["lowest_bounded_v"] for row in rows])
-    assert np.array_equal(depth, np.linspace(10.0, 100.0, 10))  # one row per depth of the grid
-    assert lowest[-1] > lowest[0] >= 0.5 and lowest[-1] > 3.0  # not the grid minimum everywhere: deeper needs more
-    assert np.all(np.diff(lowest) >= 0)
+    import numpy as np
+
+    # the file the tutorial shows is the shipped one
+    shown = re.search(r"```toml\n(.*?)```", _section("## Tutorial"), flags=re.S).group(1)
+    import tomllib
+
+    assert tomllib.loads(shown) == tomllib.loads((REPO / "experiments" / "tutorial.toml").read_text())
+    commands = _tutorial_commands()
+    assert [shlex.split(c, comments=True)[1] for c in commands] == ["run", "query", "map", "compare", "report"]
+    for line in commands:
+        argv = shlex.split(line, comments=True)
+        r = subprocess.run([EXE, *argv[1:]], cwd=scratch, capture_output=True, text=True, timeout=900)
+        assert r.returncode == 0, (line, r.stderr[-2000:])
+        assert "Traceback" not in r.stderr
+        if argv[1] == "query":  # the question it asks: per depth, the lowest U_switch with no diverged run
+            q = subprocess.run([EXE, *argv[1:], "--json"], cwd=scratch, capture_output=True, text=True, timeout=600)
+            rows = json.loads(q.stdout)
+            rows = rows["rows"] if isinstance(rows, dict) else rows
+            depth = np.array([row["z_ref_m"] for row in rows])
+            lowest = np.array([row["lowest_bounded_v"] for row in rows])
+            assert np.array_equal(depth, [20.0, 40.0, 60.0, 80.0])
+            # deeper needs more: from the pressure load (kz/ku) Z_ref up (Table 2's kz/ku = 0.0331 V/m;
+            # the grid's step is 0.5 V), and the shallowest depth is bounded from the grid's lowest 2 V
+            assert np.all(np.diff(lowest) >= 0) and lowest[0] == 2.0
+            assert 0.0331 * 80.0 <= lowest[-1] <= 0.0331 * 80.0 + 1.0
+    ds = scratch / "results" / "tutorial"
+    assert (ds / "runs").is_dir() and (ds / "report.md").exists() and (ds / "compare" / "compare.md").exists()
+    assert (scratch / "results" / "tutorial-map.png").stat().st_size > 10_000
+    # the Python examples, as written, in the same folder
+    for code in re.findall(r"```python\n(.*?)```", _section("## The Python API"), flags=re.S):
+        r = subprocess.run([sys.executable, "-c", code], cwd=scratch, capture_output=True, text=True, timeout=900)
+        assert r.returncode == 0, (code, r.stderr[-2000:])
+    assert (scratch / "results" / "tutorial-map-api.png").stat().st_size > 10_000

@@ -45,6 +45,23 @@ def cmd_map(args) -> int:
     return 0
 
 
+def compare_line(variant: str, r: dict) -> str:
+    """One variant's summary as compare.md states it: sampled counter-examples at the dataset's ts,
+    confirmed ones (re-simulated at ts/10 and ts/100) apart, each rate with its one-sided 95 %
+    upper bound; "no covered runs" where there are none."""
+    if not r["covered"]:
+        return f"{variant}: no covered runs (the theorem says nothing about these runs)"
+    line = (f"{variant}: {r['covered']} covered; at the dataset's ts (sampled) 3(a) broken {r['counterexamples_3a']}, "
+            f"3(b) {r['counterexamples_3b']}, unbounded {r['unbounded']}: {r['counterexamples']} counter-examples, "
+            f"rate < {r['rate_upper95']:.3g}")
+    if "confirmed" in r:
+        line += (f"; confirmed at ts/10 and ts/100: 3(a) {r.get('confirmed_3a', 0)}, 3(b) {r.get('confirmed_3b', 0)}, "
+                 f"unbounded {r.get('confirmed_unbounded', 0)}: {r['confirmed']}, rate < {r['confirmed_rate_upper95']:.3g}")
+    else:
+        line += "; not re-simulated (--no-confirm)"
+    return line + " (one-sided 95 %)"
+
+
 def cmd_compare(args) -> int:
     from .. import use_cpu_devices
     from ..viz.compare_report import report
@@ -69,11 +86,7 @@ def cmd_compare(args) -> int:
         print(json.dumps(rep))
     else:
         for v in ("paper", "consistent"):
-            r = rep[v]
-            print(f"{v}: {r['covered']} covered, counter-examples 3(a) {r['counterexamples_3a']} "
-                  f"(confirmed {r.get('confirmed_3a', '-')}), 3(b) {r['counterexamples_3b']} "
-                  f"(confirmed {r.get('confirmed_3b', '-')}), unbounded {r['unbounded']}; "
-                  f"rate < {r['rate_upper95']:.3g} (95 %)")
+            print(compare_line(v, rep[v]))
         print(path)
     return 0
 
