@@ -77,6 +77,36 @@ METRIC_NAMES = (
     "eta_measured_n_per_s", "z_deepest_m", "limit_cycle_m",
 )
 
+METRIC_DOCS = {
+    # name: (unit, definition); docs/reference.md is generated from this table (module docstring: the why)
+    "diverged": ("bool", "the run left the envelope (deeper than div_depth_m, |E| above div_error_m, or above the surface where div_surface); it is frozen there"),
+    "diverged_at_s": ("s", "when it left the envelope; NaN if it never did"),
+    "final_error_m": ("m", "signed E = Z_ref - Z at the end, or at divergence"),
+    "max_abs_error_m": ("m", "the largest sampled |E|"),
+    "rms_error_m": ("m", "the RMS of E over the sample instants up to the end or divergence"),
+    "cycle_amplitude_m": ("m", "the largest sampled |E| over the last quarter of the horizon (the limit cycle a run settles into); for a run that diverged before that window, |E| at divergence"),
+    "alpha_errors_m": ("m", f"|E| at each exit from region 2 with |E| > a, the first {N_ALPHA} (NaN-padded; both sides alternate: not the alpha sequence of 3(a))"),
+    "on_time_s": ("s", "the time U was non-zero (the motor driven, the brake released)"),
+    "brake_releases": ("count", "how many times U went from 0 to non-zero (each releases the brake)"),
+    "switch_count": ("count", "how many times the commanded U changed"),
+    "volt_seconds": ("V s", "the integral of |U| dt"),
+    "energy_j": ("J", "electrical energy the driver draws over the whole horizon, the start transient included: the integral of max(P, 0) plus brake_release_j per release"),
+    "regen_j": ("J", "what a recovering driver could get back while the pressure back-drives the motor (not subtracted from energy_j)"),
+    "hydraulic_work_out_j": ("J", "the integral of rho g Z dV while water is pumped out against the pressure (Z dF with dF > 0)"),
+    "hydraulic_work_in_j": ("J", "the same while the pressure pushes water in (dF < 0)"),
+    "hydraulic_work_j": ("J", "hydraulic_work_out_j + hydraulic_work_in_j"),
+    "alpha_e_m": ("m", "signed E at alpha, the first sample where U returns to 0 from region 2 with |E| > a; NaN if there is none"),
+    "alpha_f_net_n": ("N", "signed F_net at alpha; NaN if there is none"),
+    "peak_errors_m": ("m", f"the signed peaks (sampled turning points) of the first {N_CYCLE} completed excursions outside the band (NaN-padded)"),
+    "growth_3a_m": ("m", "condition 3(a): the largest growth of |E| from one same-side turning point to the next, from |E(alpha)| on alpha's side; NaN where no pair"),
+    "exit_f_net_n": ("N", f"|F_net| at the first {N_CYCLE} band exits after alpha (NaN-padded)"),
+    "growth_3b_n": ("N", "condition 3(b): the largest growth of |F_net| between successive same-side band exits; NaN where no pair"),
+    "eta_measured_n_per_s": ("N/s", "condition 2 (eq. 12): the smallest rate of F_net in the commanded direction over the region-2 periods; NaN if U was never non-zero"),
+    "z_deepest_m": ("m", "the deepest sampled Z"),
+    "limit_cycle_m": ("m", "the mean |peak| of the last four completed excursions; NaN with fewer than four"),
+}
+"""Unit and definition of every metric column (:data:`METRIC_NAMES`)."""
+
 LIST_METRICS = ("alpha_errors_m", "peak_errors_m", "exit_f_net_n")
 """Metrics stored as NaN-padded list columns."""
 

@@ -28,6 +28,38 @@ from .design import DESIGN_KINDS, Axis, Design, Scenario
 
 TOP_KEYS = {"name", "description", "seed", "horizon_s", "ts_s", "method", "dtype", "substeps", "use_observer", "leap",
             "chunk_size", "output", "controller", "base", "design", "monte_carlo", "scenarios"}
+EXPERIMENT_KEYS = (
+    # (key, type, default, allowed, meaning): the reference docs/reference.md is generated from this
+    ("name", "string", "(required)", "1-100 letters, digits, '_', '-', '.'", "the sweep's name; the dataset folder is results/<name> by default"),
+    ("description", "string", '""', "any", "what question the sweep answers (shown in the report)"),
+    ("seed", "integer", "0", "[0, 2^63 - 1]", "seeds every random design, Monte Carlo draw and noise stream: same file and seed, same rows"),
+    ("horizon_s", "number [s]", "3600.0", "the parameter's range (vbmsweep simulate --help)", "how long each run lasts; an axis or [base] value too"),
+    ("ts_s", "number [s]", "0.1", "the parameter's range", "the controller's sample time; an axis or [base] value too"),
+    ("method", "string", '"exact"', "exact, rk4", "exact: the exact discretisation of each linear mode; rk4: fixed RK4 substeps"),
+    ("dtype", "string", '"float64"', "float64, float32", "the engine's precision"),
+    ("substeps", "integer", "1", "[1, 1000]", "RK4 steps per control period (method = rk4)"),
+    ("use_observer", "boolean", "false", "true, false", "every controller acts on the disturbance observer's estimate of F_net"),
+    ("leap", "boolean", "true", "true, false", "exact period skipping where it applies; false: the per-period engine (run --no-leap)"),
+    ("chunk_size", "integer", "4096", "[1, 4000000]", "runs per chunk file and per engine batch (memory is bounded by it)"),
+    ("output", "string", '"results/<name>"', "a folder path", "where the dataset goes (run --out overrides it)"),
+    ("controller", "string", '"vsc"', "vsc, pid", "the controller of every run, unless controller_id is an axis"),
+    ("base", "table", "{}", "parameter names (vbmsweep simulate --help)", "values every run shares; the prototype's (Table 2) for the rest"),
+    ("design", "table", 'kind = "grid"', "kind, n, axes, blocks", "the runs: an axis per swept parameter (design.axes) or a union of grids (design.blocks)"),
+    ("monte_carlo", "table", "replicates = 1", "replicates, relative_std", "replicates of every design point with plant parameters drawn around their values"),
+    ("scenarios", "array of tables", "none", "name and parameter values", "each design point run once per scenario (disturbance cases)"),
+)
+"""Every top-level key of an experiment file: (key, type, default, allowed, meaning)."""
+
+DESIGN_KEYS = (
+    ("design.kind", "string", '"grid"', "grid, random, lhs, sobol", "grid: every combination of the axes; random, lhs, sobol: design.n points"),
+    ("design.n", "integer", "(required but for grid)", "[1, 100000000]; a power of 2 for sobol", "the number of points of a random, lhs or sobol design"),
+    ("design.axes.NAME", "array, or table", "none", "[v1, v2, ...]; { linspace = [lo, hi, n] }; { low, high, dist = \"uniform\" | \"loguniform\" }; { dist = \"normal\", mean, std }", "one swept parameter (grid: values; random, lhs, sobol: a range or a distribution)"),
+    ("design.blocks", "array of tables", "none", "[[design.blocks]] with name and axes", "a union of grids (kind = grid, no design.axes)"),
+    ("monte_carlo.replicates", "integer", "1", "[1, 1000000]", "draws per design point"),
+    ("monte_carlo.relative_std", "table", "{}", "plant parameter names", "replicate 0 at the nominal value, the others at value x (1 + relative_std x N(0, 1))"),
+)
+"""The keys inside the design and Monte Carlo tables."""
+
 METHODS = ("exact", "rk4")
 DTYPES = ("float64", "float32")
 MAX_RUNS = 100_000_000

@@ -1,0 +1,40 @@
+"""docs/reference.md is what the code's tables generate, and the tables cover what the code has."""
+
+import tomllib
+from pathlib import Path
+
+from vbmsweep.engine.metrics import METRIC_DOCS, METRIC_NAMES
+from vbmsweep.engine.params import PARAMETERS
+from vbmsweep.sweep import config
+from vbmsweep.sweep.reference import ROW_COLUMNS, generate, input_columns
+
+DOCS = Path(__file__).resolve().parents[1] / "docs" / "reference.md"
+
+
+def test_the_reference_is_the_generated_one():
+    assert DOCS.read_text() == generate(), "regenerate: python -m vbmsweep.sweep.reference > docs/reference.md"
+
+
+def test_every_top_level_key_is_documented_with_the_default_the_parser_uses():
+    keys = {k: d for k, _, d, _, _ in config.EXPERIMENT_KEYS}
+    assert set(keys) == config.TOP_KEYS
+    exp = config.parse('name = "x"\n')
+    parsed = {"seed": exp.seed, "method": exp.method, "dtype": exp.dtype, "substeps": exp.substeps,
+              "use_observer": exp.use_observer, "leap": exp.leap, "chunk_size": exp.chunk_size,
+              "controller": exp.controller, "description": exp.description,
+              "horizon_s": exp.design.base["horizon_s"], "ts_s": exp.design.base["ts_s"]}
+    for k, v in parsed.items():
+        assert tomllib.loads(f"v = {keys[k]}")["v"] == v, k  # the documented default, read as TOML
+    assert str(exp.output) == str(Path("results") / "x") and keys["output"] == '"results/<name>"'
+
+
+def test_every_column_of_a_dataset_is_documented(tmp_path):
+    from vbmsweep.sweep.runner import run_experiment
+    from vbmsweep.sweep.store import column_names
+
+    out = run_experiment(config.parse('name = "cols"\nhorizon_s = 60.0\n[design.axes]\nu_switch_v = [10.0, 12.0]\n',
+                                      output=tmp_path / "d"), progress=False)
+    documented = {k for k, _, _ in ROW_COLUMNS} | set(input_columns()) | set(METRIC_DOCS)
+    assert set(input_columns()) <= set(PARAMETERS)
+    assert set(column_names(out)) == documented
+    assert list(METRIC_DOCS) == list(METRIC_NAMES)
