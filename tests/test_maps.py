@@ -183,6 +183,10 @@ def test_map_cli_errors(tmp_path, capsys):
     assert main(["map", str(out), "--x", "u_switch_v", "--y", "e0_m", "--where", "z_ref_m=7",
                  "--out", str(tmp_path / "m.png")]) == 2
     assert "no rows left" in capsys.readouterr().err
+    # paper-fig9 is at one b: an axis of one value would stretch one cell over an invented range
+    assert main(["map", str(out), "--x", "b_n", "--y", "e0_m", "--out", str(tmp_path / "m.png")]) == 2
+    err = capsys.readouterr().err
+    assert "--x b_n: one value (0.035)" in err and len(err.strip().splitlines()) == 1
 
 
 def _scan(settings, i, grid, criterion):

@@ -1,4 +1,5 @@
-"""docs/reference.md is what the code's tables generate, and the tables cover what the code has."""
+"""docs/experiments.md's tables and docs/metrics.md are what the code's tables generate, and the
+tables cover what the code has."""
 
 import tomllib
 from pathlib import Path
@@ -6,13 +7,18 @@ from pathlib import Path
 from vbmsweep.engine.metrics import METRIC_DOCS, METRIC_NAMES
 from vbmsweep.engine.params import PARAMETERS
 from vbmsweep.sweep import config
-from vbmsweep.sweep.reference import ROW_COLUMNS, generate, input_columns
+from vbmsweep.sweep.reference import ROW_COLUMNS, input_columns, metrics_reference, with_experiments_reference
 
-DOCS = Path(__file__).resolve().parents[1] / "docs" / "reference.md"
+DOCS = Path(__file__).resolve().parents[1] / "docs"
 
 
-def test_the_reference_is_the_generated_one():
-    assert DOCS.read_text() == generate(), "regenerate: python -m vbmsweep.sweep.reference > docs/reference.md"
+def test_the_references_are_the_generated_ones():
+    hint = "regenerate them: python -m vbmsweep.sweep.reference"
+    text = (DOCS / "experiments.md").read_text()
+    assert with_experiments_reference(text) == text, hint
+    assert (DOCS / "metrics.md").read_text() == metrics_reference(), hint
+    for name, spec in PARAMETERS.items():  # each parameter's row, with its default and range
+        assert f"| `{name}` | {spec.default:g} | {spec.range_text().replace('|', chr(92) + '|')} |" in text, name
 
 
 def test_every_top_level_key_is_documented_with_the_default_the_parser_uses():

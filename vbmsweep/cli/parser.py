@@ -41,8 +41,9 @@ def build_parser() -> argparse.ArgumentParser:
     from ..engine.params import PARAMETERS
 
     sim = sub.add_parser("simulate", help="simulate one run of the plant + VSC",
-                         description="Simulate one run. Parameters: " + ", ".join(
-                             f"{k} {s.range_text()}" for k, s in PARAMETERS.items()))
+                         description="Simulate one run. Parameters (NAME = default, range; every one with its "
+                                     "meaning: docs/reference.md): " + ", ".join(
+                             f"{k} = {s.default:g}, {s.range_text()}" for k, s in PARAMETERS.items()))
     sim.add_argument("--set", action="append", metavar="NAME=VALUE",
                      help="set a parameter (repeatable); see the list above")
     sim.add_argument("--json", action="store_true", help="print the metrics as one JSON object")

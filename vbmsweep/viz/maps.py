@@ -277,6 +277,11 @@ def map_figure(table, x: str, y: str, facet: str | None = None, metric: str = "b
         df = df[df["controller_id"] == 0]  # the VSC's map (energy maps may compare controllers)
     if len(df) == 0:
         raise ValueError("no rows left after the filters")
+    for flag, k in (("--x", x), ("--y", y)):
+        values = df[k].dropna().unique()
+        if len(values) < 2:
+            raise ValueError(f"{flag} {k}: {'no value' if not len(values) else f'one value ({float(values[0]):g})'} in "
+                             "the rows mapped; an axis of the map needs at least two (choose an input the sweep varies)")
     cl = df
     if metric not in cl:
         raise ValueError(f"metric '{metric}' is not a column (try stable, bounded, contracting, diverged, "
