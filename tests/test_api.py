@@ -65,9 +65,26 @@ def test_map_is_a_figure_and_no_backend_is_set(ds, tmp_path):
     assert (tmp_path / "m.png").stat().st_size > 10_000
 
 
-def test_report_writes_the_report(ds):
+def test_report_writes_the_report_opening_with_its_verdict(ds):
     path = ds.report()
-    assert path == ds.path / "report.md" and "stability and energy" in path.read_text()
+    text = path.read_text()
+    assert path == ds.path / "report.md" and "stability and energy" in text
+    assert text.index("## Verdict") < text.index("## What was swept")
+    summary = ds.compare().summary
+    for v in ("paper", "consistent"):
+        n = summary[v]["covered"]
+        assert (f"**{v} variant**: {n:,} runs covered".replace(",", "\u202f") in text if n else
+                f"**{v} variant**: no run is covered" in text), v
+    assert "sampled only, not re-simulated" in text  # report without --confirm says so where it counts
+
+
+def test_a_rerun_of_a_finished_dataset_keeps_its_figure_and_report(ds, capsys):
+    ds.report()
+    stamps = {p: p.stat().st_mtime_ns for p in (ds.path / "report.md", ds.path / "stability.png")}
+    assert main(["run", str(ds.path / "experiment.toml"), "--out", str(ds.path), "--no-progress"]) == 0
+    out = capsys.readouterr().out
+    assert "0 computed" in out and "unchanged" in out
+    assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
 
 
 def test_bad_input_is_one_clear_error(tmp_path):
@@ -98,7 +115,7 @@ def test_any_parquet_reader_opens_dataset_runs(ds):
     import pandas as pd
     import pyarrow.dataset as pads
 
-    ds.report()
+    ds.report()  # its figures, compare/ and counterexamples.parquet: beside runs/
     want = ds.to_pandas()
     got = {"pandas": pd.read_parquet(ds.path / "runs"),
            "pyarrow": pads.dataset(ds.path / "runs").to_table().to_pandas(),

@@ -270,7 +270,13 @@ def cmd_run(args) -> int:
         from ..viz.plots import save_figure
         from ..viz.report import AUTO_REPORT_MAX_RUNS, write_report
 
-        if len(exp) <= AUTO_REPORT_MAX_RUNS:  # the report draws the stability figure too
+        figure, report = Path(out) / "stability.png", Path(out) / "report.md"
+        if computed == 0 and figure.exists() and (report.exists() or len(exp) > AUTO_REPORT_MAX_RUNS):
+            # nothing new: the figure and the report (and a richer compare/ a 'vbmsweep compare' left) stay
+            print(f"stability figure: {figure} (unchanged: nothing was computed)")
+            print(f"report: {report if report.exists() else 'not written'} (unchanged; "
+                  f"'vbmsweep report {out}' redraws it)")
+        elif len(exp) <= AUTO_REPORT_MAX_RUNS:  # the report draws the stability figure too
             rep = write_report(out)
             print(f"stability figure: {Path(out) / 'stability.png'}")
             print(f"report: {rep}")

@@ -45,6 +45,53 @@ def _energy_lines(df: pd.DataFrame) -> list[str]:
     return lines + [""]
 
 
+def _n(x) -> str:
+    return f"{int(x):,}".replace(",", "\u202f")
+
+
+def verdict_lines(rep: dict, ev, confirmed: bool) -> list[str]:
+    """The report's opening: per variant of the bounds, in plain words, whether every admitted run
+    is bounded, how conservative the bound is (paper variant: the lowest admissible against the
+    lowest bounded U_switch per depth), and the 3(a) and 3(b) counts, confirmed ones apart from
+    sampled-only ones, each with its one-sided 95 % bound."""
+    from ..analysis.compare import lowest_bounded
+    from ..analysis.theorem import clopper_pearson
+
+    lines = ["## Verdict", ""]
+    for v in bounds.VARIANTS:
+        r = rep[v]
+        n = int(r["covered"])
+        if not n:
+            lines += [f"- **{v} variant**: no run is covered (no admitted U_switch at the runs' own |E(α)| and "
+                      "deepest point): the theorem says nothing about these runs.", ""]
+            continue
+        k = int(r["unbounded"])
+        up = clopper_pearson(k, n)["upper"]
+        head = (f"**boundedness holds on every covered run** (0 of {_n(n)} unbounded; rate < {up:.2g})" if k == 0 else
+                f"**{_n(k)} of {_n(n)} covered runs are unbounded** (rate < {up:.2g}): the bound admits runs that diverge")
+        lines.append(f"- **{v} variant**: {_n(n)} runs covered; {head}.")
+        if v == "paper":
+            low = lowest_bounded(ev)
+            if len(low) and low["lowest_bounded_u_v"].notna().any() and low["lowest_admissible_paper_v"].notna().any():
+                ratio = (low["lowest_admissible_paper_v"] / low["lowest_bounded_u_v"]).median()
+                per = low.groupby("z_ref_m")[["lowest_admissible_paper_v", "lowest_bounded_u_v"]].median()
+                depths = "; ".join(f"Z_ref {z:g} m: {a:.2f} V against {b:.2f} V" for z, (a, b) in per.iterrows()
+                                   if np.isfinite(a) and np.isfinite(b))
+                lines.append(f"  The bound is conservative by a median {ratio:.1f}× on U_switch: the lowest admissible "
+                             f"U_switch against the lowest from which every higher one stays bounded ({depths}).")
+        for c, label in (("3a", "3(a) (turning points do not grow)"), ("3b", "3(b) (band-exit forces do not grow)")):
+            sampled = int(r[f"counterexamples_{c}"])
+            if confirmed and f"confirmed_{c}" in r:
+                kc = int(r[f"confirmed_{c}"])
+                lines.append(f"  {label}: {_n(sampled)} covered runs break it at the dataset's ts; re-simulated at ts/10 "
+                             f"and ts/100, **{_n(kc)} confirmed** (rate < {clopper_pearson(kc, n)['upper']:.2g}).")
+            else:
+                lines.append(f"  {label}: {_n(sampled)} covered runs break it at the dataset's ts, **sampled only, not "
+                             f"re-simulated** (a 10 Hz controller's limit cycle wanders; `vbmsweep compare` confirms).")
+        lines.append("")
+    return lines + ["Rates are one-sided 95 % upper bounds (exact binomial).", ""]
+
+
 def write_report(dataset: str | Path, confirm: bool = False, max_confirm: int | None = None) -> Path:
     """Write ``DATASET/report.md`` (and the figures it links: ``stability.png`` and ``compare/``).
     ``confirm`` re-simulates counter-examples at ts/10 and ts/100 (:func:`vbmsweep.viz.compare_report.report`);
@@ -90,6 +137,8 @@ def write_report(dataset: str | Path, confirm: bool = False, max_confirm: int | 
         lines.append(f"| {v} | {r['covered']} | {r['counterexamples_3a']} | {r['counterexamples_3b']} | "
                      f"{r['unbounded']} | {r.get('confirmed', '–')} |")
     lines += ["", f"Details, confusion tables and maps: [compare/compare.md](compare/{path_c.name}).", ""]
+    at = lines.index("## What was swept")
+    lines[at:at] = verdict_lines(rep, ev, confirmed=confirm)
     if len(cex):
         worst = cex.sort_values("growth_3a_m", ascending=False, na_position="last").head(5)
         lines += ["Largest 3(a) growths, with the line that reproduces each:", "", "```bash",
