@@ -36,6 +36,13 @@ def cmd_map(args) -> int:
         where = parse_where(args.where)
         table = run_table(load(args.dataset), thresholds_from_args(args), z_max_m=args.z_max_m)
         fig = map_figure(table, x=args.x, y=args.y, facet=args.facet, metric=args.metric, agg=args.agg, where=where)
+        if args.facet and args.facet in table:
+            from ..viz.maps import MAX_FACETS, facet_left_out
+
+            left = facet_left_out(table[args.facet].to_numpy(float), MAX_FACETS)
+            if left:
+                print(f"vbmsweep: map: --facet {args.facet}: {len(left)} values not shown (at most {MAX_FACETS} panels): "
+                      + ", ".join(f"{v:g}" for v in left), file=sys.stderr)
         out = Path(args.out)
         out.parent.mkdir(parents=True, exist_ok=True)
         save_figure(fig, out)

@@ -70,6 +70,29 @@ def _facet_groups(values: np.ndarray, k: int, name: str) -> list[tuple[str, np.n
     return [(f"{sym} in [{edges[g]:.3g}, {edges[g + 1]:.3g}]{unit}", idx == g) for g in range(len(edges) - 1)]
 
 
+def facet_left_out(values: np.ndarray, k: int) -> list[float]:
+    """The values :func:`_facet_groups` with ``k`` panels shows in no panel (a grid axis with more
+    values than panels; quantile bins of a continuous input cover every value)."""
+    u = np.unique(values)
+    if len(u) <= k or len(u) * 4 > len(values):
+        return []
+    chosen = set(u[np.unique(np.round(np.linspace(0, len(u) - 1, k)).astype(int))])
+    return [float(v) for v in u if v not in chosen]
+
+
+def aggregated_inputs(table, shown) -> list[str]:
+    """The inputs that vary in ``table`` but are not among ``shown`` (the axes and facets): what
+    each cell of a map folds together."""
+    from ..engine.params import PARAMETERS
+
+    return [c for c in PARAMETERS if c in table and c not in shown and table[c].nunique(dropna=True) > 1]
+
+
+def _left_out_text(name: str, values: list[float]) -> str:
+    sym, unit = SYMBOLS.get(name, name), f" {_unit(name)}" if _unit(name) else ""
+    return f"{sym} = {', '.join(f'{v:.4g}' for v in values)}{unit} not shown"
+
+
 def _column(df, name: str) -> np.ndarray:
     """A column as floats, the parameter's default where the table lacks it."""
     from ..engine.params import PARAMETERS
@@ -209,7 +232,15 @@ def overview_figure(table):
         handles.append(_scope_patch())
     fig.legend(handles=handles, loc="outside lower center", ncol=min(4, len(handles), 2 * ncol - 1), fontsize=8,
                frameon=False)  # one column under a single panel: the entries are long
-    fig.suptitle(f"Empirical stability of {len(df):,} VSC runs: cycle amplitude over (U_switch, E0)", fontsize=10)
+    folded = aggregated_inputs(table, ("u_switch_v", "e0_m", "b_n", "z_ref_m"))
+    notes = [_left_out_text(n, lo) for n, k in (("b_n", 3), ("z_ref_m", max(1, MAX_FACETS // len(b_groups))))
+             if (lo := facet_left_out(_column(df, n), k))]
+    title = f"Empirical stability of {len(df):,} VSC runs: cycle amplitude over (U_switch, E0)"
+    if folded:
+        title += f"\neach cell: the worst run over {', '.join(axis_label(c) for c in folded)}"
+    if notes:
+        title += ("\n" if not folded else "; ") + "; ".join(notes)
+    fig.suptitle(title, fontsize=10)
     return fig
 
 
@@ -390,5 +421,12 @@ def map_figure(table, x: str, y: str, facet: str | None = None, metric: str = "b
         fig.legend(handles=handles, loc="outside lower center", ncol=min(3, len(handles), 2 * ncol - 1), fontsize=8,
                    frameon=False)
     filt = ", ".join(f"{axis_label(k)} = {v:g}" for k, v in (where or {}).items())
-    fig.suptitle(f"{metric} over ({axis_label(x)}, {axis_label(y)})" + (f", {filt}" if filt else ""), fontsize=10)
+    title = f"{metric} over ({axis_label(x)}, {axis_label(y)})" + (f", {filt}" if filt else "")
+    folded = aggregated_inputs(cl, (x, y, facet, *(where or {})))
+    if folded:
+        title += f"\neach cell: the {agg} over {', '.join(axis_label(c) for c in folded)}"
+    left = facet_left_out(cl[facet].to_numpy(float), MAX_FACETS) if facet else []
+    if left:
+        title += ("\n" if not folded else "; ") + _left_out_text(facet, left)
+    fig.suptitle(title, fontsize=10)
     return fig
