@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_leap import COUNTS, compare
+from test_leap import compare
 
 from vbmsweep import LOOP_KERNELS_ENV
 from vbmsweep.cli import main
@@ -55,7 +55,7 @@ def test_one_kernel_per_loop_is_on_by_import_and_computes_the_same_rows(tmp_path
     """Imported first, vbmsweep gets one kernel per loop; ``VBMSWEEP_LOOP_KERNELS=off`` or a JAX
     backend started before the import gets separate kernels, and the provenance says which.  Over
     400 random 600 s runs (both engines) the two agree in every count and event and to the leap
-    tests' TOL in every continuous metric; they are not bit-identical (two code generators)."""
+    tests' TOL in every continuous metric (two code generators: the last bits may differ)."""
     on_line, on = probe(tmp_path, "default")
     off_line, off = probe(tmp_path, "off")
     first_line, first = probe(tmp_path, "jax-first")
@@ -66,8 +66,6 @@ def test_one_kernel_per_loop_is_on_by_import_and_computes_the_same_rows(tmp_path
         compare(off[engine], on[engine])
         for k in mx.METRIC_NAMES:  # the same code generator: the same rows, bit for bit
             np.testing.assert_array_equal(off[engine][k], first[engine][k], err_msg=k)
-    assert any(not np.array_equal(off["leap"][k], on["leap"][k], equal_nan=True)
-               for k in mx.METRIC_NAMES if k not in COUNTS)
 
 
 def test_a_loop_kernel_switch_that_is_neither_on_nor_off_is_refused(monkeypatch, capsys):

@@ -88,7 +88,18 @@ def test_compare_json_confirms_the_small_e_alpha_counterexample(tmp_path, capsys
     for v in ("paper", "consistent"):
         assert {"covered", "counterexamples_3a", "confirmed_3a", "counterexamples_3b", "unbounded",
                 "rate_upper95"} <= set(rep[v])
-    assert rep["paper"]["covered"] == 4
+    # covered, derived from the bounds alone (hand-checked in test_bounds) and the runs' own alpha and
+    # deepest point: each run's U_switch above the paper's lowest admissible value there, and its
+    # measured F_net rate above the admissible eta interval's lower end
+    import vbmsweep
+
+    df = vbmsweep.load(out)
+    expected = 0
+    for _, r in df.iterrows():
+        if np.isfinite(r["alpha_e_m"]):
+            adm = bounds.admissible(r["u_switch_v"], abs(r["alpha_e_m"]), 0.035, 0.5, r["z_deepest_m"])
+            expected += bool(adm.admissible and adm.eta_min < r["eta_measured_n_per_s"])
+    assert expected == len(df) and rep["paper"]["covered"] == expected
     cex = {c["run_id"]: c for c in rep["counterexamples"]}
     # E0 = 0.6 m: below the ~0.79 m limit cycle, grows at ts, ts/10 and ts/100: confirmed
     small = [c for c in cex.values() if c["e0_m"] == 0.6]
