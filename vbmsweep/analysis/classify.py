@@ -6,7 +6,7 @@ checked in :mod:`vbmsweep.analysis.theorem`).
 - ``contracting``: the paper's condition 3(a) on the same-side turning points,
   ``growth_3a_m <= contract_tol_m`` (|E(eps2)| <= |E(alpha)| for every same-side pair; no pair:
   vacuously true).  At ts = 0.1 s the sampled limit cycle wanders by ~0.2 m from cycle to cycle,
-  so this sampled criterion fails on most runs that reach their limit cycle (see README);
+  so this sampled criterion fails on most runs that reach their limit cycle (docs/theorem.md);
 - ``stable`` = bounded and contracting;
 - ``contracting_band``: a *secondary* criterion, not the paper's, offered for comparison: |E| at
   successive exits from region 2 (``alpha_errors_m``, which alternate between the two sides of the

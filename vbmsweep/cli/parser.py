@@ -197,7 +197,7 @@ def build_parser() -> argparse.ArgumentParser:
     rf.add_argument("--tol-v", type=float, default=0.01, help="bisection stops at this width [V] (0.01)")
     rf.add_argument("--criterion", choices=("stable", "bounded"), default="bounded",
                     help="bounded (default): the divergence boundary; stable: bounded and 3(a) on the sampled "
-                         "turning points (fails on most runs at ts = 0.1 s, see README)")
+                         "turning points (fails on most runs at ts = 0.1 s, see docs/theorem.md)")
     rf.add_argument("--devices", type=int, default=None, help="CPU devices to shard over (default: all cores)")
     add_threshold_options(rf)
     rf.set_defaults(func=cmd_refine)

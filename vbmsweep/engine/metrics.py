@@ -43,7 +43,7 @@ to the last one before the run left the envelope count.
   alternate in it), the first ``N_ALPHA``.  It is *not* the alpha sequence of
   condition 3(a); use ``peak_errors_m`` and ``growth_3a_m``.
 
-Energy model (an assumption; README "Energy"): a DC motor (resistance R, no-load current i0) drives
+Energy model (an assumption; docs/energy.md): a DC motor (resistance R, no-load current i0) drives
 the pump through a gear of efficiency eta = ``drive_efficiency``.  The reduced model's piston speed
 K1 (U - (kz/ku) Z) fixes the motor: its back-EMF constant is D/(K1 A) (D: displaced volume per
 radian), and the pressure-load current p D/(eta k) must drop (kz/ku) Z across R, so

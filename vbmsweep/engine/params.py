@@ -98,7 +98,7 @@ _SPECS = [
     ParamSpec("vbm_volume_m3", 350e-6, 0.0, 1.0, "m^3",
               "VBM volume stroke each way about neutral (force limit rho*g*vbm_volume_m3)", lo_open=True),
     ParamSpec("battery_v", BATTERY_V, 0.0, 1000.0, "V", "battery voltage: |U| limit", lo_open=True),
-    # DC-motor drive (assumption, README "Energy"): i = i0*sign(U) + (kz/ku)*Z/R while moving, with
+    # DC-motor drive (assumption, docs/energy.md): i = i0*sign(U) + (kz/ku)*Z/R while moving, with
     # R = drive_efficiency*(kz/ku)/(rho g K1 A) so that no parameter set makes energy
     ParamSpec("drive_efficiency", 0.5, 0.0, 1.0, "",
               "pump-and-gear efficiency of the VBM drive; fixes the winding resistance "

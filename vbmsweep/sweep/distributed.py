@@ -17,8 +17,7 @@ Costs, and what keeps them small (measured in ``benchmarks/bench_dask.py``):
   cache, :func:`vbmsweep.cli.app.use_compile_cache`; else a temporary folder), and
   then every worker loads all of them from there, which takes a small fraction of compiling them;
 * a task is one chunk: size chunks so a task computes for a second or more (Dask's own cost is
-  about a millisecond per task) and so there are several chunks per worker core (see the
-  README, "Running on a cluster").
+  about a millisecond per task) and so there are several chunks per worker core (docs/cluster.md).
 
 Every chunk file records the provenance of the worker that computed it (its JAX device, host and
 worker name), and the manifest lists the workers' devices.

@@ -36,7 +36,7 @@ def _energy_lines(df: pd.DataFrame) -> list[str]:
         return []
     names = {0: "VSC", 1: "PID", 2: "PID + F_net feedback"}
     ctrl = df["controller_id"] if "controller_id" in df else pd.Series(0, index=df.index)
-    lines = ["## Energy", "", "Per controller, over the runs that did not diverge (the drive model of the README):", "",
+    lines = ["## Energy", "", "Per controller, over the runs that did not diverge (the drive model of docs/energy.md):", "",
              "| controller | runs | energy_j median | energy_j mean | on_time_s median | rms_error_m median |",
              "|---|---:|---:|---:|---:|---:|"]
     for cid, g in df[~df["diverged"].astype(bool)].groupby(ctrl):
