@@ -451,6 +451,28 @@ def test_a_runaway_query_stops_at_its_limits_in_one_line(sql, limit, ds, capsys)
     assert not list(Path.cwd().iterdir())
 
 
+def test_an_expression_duckdb_cannot_interrupt_still_ends_the_command_near_its_timeout(ds, tmp_path):
+    # a huge regexp_replace does not check for interrupts: the command gives up waiting for it a
+    # second after the limit and exits, which ends the query with the process
+    sql = "SELECT length(regexp_replace(repeat('ab', 250000000), 'a', 'c', 'g'))"
+    t0 = time.monotonic()
+    r = subprocess.run([sys.executable, "-c", ENTRY, "query", str(ds), sql, "--timeout-s", "1"], cwd=tmp_path,
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 1 and "time limit of 1 s (--timeout-s)" in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1 and time.monotonic() - t0 < 8
+
+
+def test_query_creates_no_cache_folder_and_writes_list_cells_of_any_type(ds, tmp_path):
+    home = tmp_path / "home"
+    home.mkdir()
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("XDG_", "JAX_COMPILATION_CACHE"))}
+    r = subprocess.run([sys.executable, "-c", ENTRY, "query", str(ds), "SELECT ['a', 'b'] AS s, [1.5, 'nan'::DOUBLE] AS f",
+                        "--csv"], cwd=tmp_path, capture_output=True, text=True, timeout=120, env={**env, "HOME": str(home)})
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.splitlines() == ["s,f", '"[""a"", ""b""]","[1.5, null]"']
+    assert not any(home.iterdir())  # query compiles nothing: no ~/.cache/vbmsweep/xla
+
+
 # ---------------------------------------------------------------------------------------------
 # damaged datasets: readers read what the manifest lists, verified
 

@@ -93,7 +93,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     interrupts.set_message(interrupted)
     try:
         check_loop_kernels_switch()
-        use_compile_cache()
+        if args.command != "query":  # query compiles nothing and writes nothing, not even a cache folder
+            use_compile_cache()
     except CliError as exc:
         print(f"vbmsweep {args.command}: error: {exc}", file=sys.stderr)
         return 2

@@ -132,7 +132,9 @@ def csv_text(df) -> str:
 
     def cell(x):
         if isinstance(x, (list, tuple, np.ndarray)):
-            return json.dumps([None if v != v else v for v in np.asarray(x, dtype=float).tolist()])  # NaN: null
+            values = np.asarray(x).tolist()
+            return json.dumps([None if isinstance(v, float) and v != v else v for v in values],  # NaN: null
+                              default=str)
         return x
 
     out = df.copy()

@@ -28,6 +28,11 @@ from pathlib import Path
 
 READ_STATEMENTS = ("SELECT",)
 DEFAULT_TIMEOUT_S = 60.0
+STOP_WAIT_S = 1.0
+"""After a timeout or Ctrl-C, how long :meth:`Query.wait` waits for DuckDB to stop the query before
+it returns anyway.  Some expressions (a huge regexp_replace) do not check for interrupts: the
+command then exits with its one line while the query's thread is still running, and the process's
+exit ends it; in Python the thread runs on in the background until the expression finishes."""
 DEFAULT_MEMORY_FRACTION = 0.25
 """``--memory-limit``'s default: this fraction of the machine's memory."""
 
@@ -161,12 +166,12 @@ class Query:
                 left = self.started + timeout_s - time.monotonic()
                 if left <= 0:
                     self.interrupt()
-                    self.thread.join(10.0)
+                    self.thread.join(STOP_WAIT_S)
                     raise QueryFailed(f"stopped after its time limit of {timeout_s:g} s (--timeout-s)", "timeout")
                 self.thread.join(min(poll_s, left))
         except KeyboardInterrupt:
             self.interrupt()
-            self.thread.join(10.0)
+            self.thread.join(STOP_WAIT_S)
             raise
         finally:
             if not self.thread.is_alive():
