@@ -12,6 +12,8 @@ from vbmsweep.cli import main
 from vbmsweep.sweep.config import ConfigError
 from vbmsweep.sweep.store import DatasetError
 
+pytestmark = pytest.mark.slow  # end-to-end through a real sweep: the full suite, not the fast tier
+
 SMALL = {"name": "api", "seed": 1, "horizon_s": 300.0, "chunk_size": 64,
          "base": {"a_m": 0.5},
          "design": {"axes": {"u_switch_v": {"linspace": [1.0, 14.0, 8]}, "e0_m": [-3.0, 3.0],

@@ -174,6 +174,7 @@ def test_metrics_against_the_trajectory():
     assert len(alpha) >= 4
 
 
+@pytest.mark.slow
 def test_batch_equals_single_runs_and_compiles_once():
     rng = np.random.default_rng(1)
     vals = dict(u_switch_v=rng.uniform(4, 14.8, 6), e0_m=rng.uniform(-2, 2, 6), horizon_s=300.0)

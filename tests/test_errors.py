@@ -97,6 +97,7 @@ def test_a_manifest_that_is_not_vbmsweeps_is_never_replaced(workdir, damage):
         (out / "manifest.json").write_bytes(before)
 
 
+@pytest.mark.slow
 def test_a_lost_manifest_means_the_chunks_are_recomputed(tmp_path):
     import vbmsweep
 
@@ -138,6 +139,7 @@ def _full_disk(*args, **kwargs):
     raise OSError("Error writing bytes to file. Detail: [errno 28] No space left on device")
 
 
+@pytest.mark.slow
 def test_a_full_disk_is_one_line_naming_the_chunk_and_leaves_no_partial_file(tmp_path, monkeypatch, capsys):
     # the real thing (a 60 kB tmpfs, as root) printed the same line; pyarrow's error carries no errno
     # attribute and no file name, only the text

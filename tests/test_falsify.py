@@ -3,6 +3,7 @@
 import json
 
 import numpy as np
+import pytest
 
 from vbmsweep.analysis import bounds, theorem
 from vbmsweep.analysis.falsify import Search, falsify, score
@@ -19,6 +20,7 @@ SEARCH = Search(box={"u_switch_v": (0.5, 4.0), "z_ref_m": (60.0, 95.0)},
                 base={"a_m": 0.5, "b_n": 0.035, "e0_m": 3.0, "ts_s": 0.1, "horizon_s": 300.0})
 
 
+@pytest.mark.slow
 def test_falsify_finds_a_planted_violation_the_true_bound_excludes(monkeypatch):
     # below the pressure load (kz/ku) Z the vehicle sinks away: with the loosened bound such runs
     # are "covered", and the falsifier must find one; the true bound excludes it

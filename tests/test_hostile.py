@@ -451,6 +451,7 @@ def test_a_runaway_query_stops_at_its_limits_in_one_line(sql, limit, ds, capsys)
     assert not list(Path.cwd().iterdir())
 
 
+@pytest.mark.slow
 def test_an_expression_duckdb_cannot_interrupt_still_ends_the_command_near_its_timeout(ds, tmp_path):
     # a huge regexp_replace does not check for interrupts: the command gives up waiting for it a
     # second after the limit and exits, which ends the query with the process

@@ -4,6 +4,8 @@ tables cover what the code has."""
 import tomllib
 from pathlib import Path
 
+import pytest
+
 from vbmsweep.engine.metrics import METRIC_DOCS, METRIC_NAMES
 from vbmsweep.engine.params import PARAMETERS
 from vbmsweep.sweep import config
@@ -34,6 +36,7 @@ def test_every_top_level_key_is_documented_with_the_default_the_parser_uses():
     assert str(exp.output) == str(Path("results") / "x") and keys["output"] == '"results/<name>"'
 
 
+@pytest.mark.slow
 def test_every_column_of_a_dataset_is_documented(tmp_path):
     from vbmsweep.sweep.runner import run_experiment
     from vbmsweep.sweep.store import column_names

@@ -177,6 +177,7 @@ def test_dataset_rows_metadata_and_reproducibility(tmp_path):
     assert_same_rows(df, df2)
 
 
+@pytest.mark.slow
 def test_changed_experiment_is_refused_unless_forced(tmp_path):
     out, _ = _run(SMALL, tmp_path / "a")
     changed = SMALL.replace("seed = 7", "seed = 8")
@@ -481,6 +482,7 @@ def test_load_warns_on_an_incomplete_dataset(tmp_path, capsys):
     assert len(err) == 1 and "incomplete (3 of 4 chunks)" in err[0]
 
 
+@pytest.mark.slow
 def test_a_second_writer_is_refused_with_the_holders_pid(tmp_path):
     slow = SMALL.replace("horizon_s = 120.0", "horizon_s = 3000.0").replace("chunk_size = 8", "chunk_size = 2")
     f = tmp_path / "slow.toml"
