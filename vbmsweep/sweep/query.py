@@ -88,14 +88,6 @@ def one_line(exc: BaseException) -> str:
     return " ".join(str(exc).split())
 
 
-def connect(dataset: str | Path, memory_limit: str | None = None):
-    """An in-memory DuckDB connection that sees the dataset as the table ``runs`` and nothing else."""
-
-    from .store import dataset_chunks
-
-    return _connect(dataset_chunks(dataset), memory_limit)
-
-
 def _connect(files, memory_limit: str | None):
     import duckdb
 

@@ -54,6 +54,15 @@ def _cells(values: np.ndarray, n_bins: int = MAX_CELLS):
     return 0.5 * (edges[1:] + edges[:-1]), edges, idx
 
 
+def _even_choice(values: np.ndarray, k: int):
+    """The facet values a grid axis shows in ``k`` panels (an even choice of its distinct values), or
+    None where every value fits or the input is continuous (then quantile bins cover every value)."""
+    u = np.unique(values)
+    if len(u) <= k or len(u) * 4 > len(values):
+        return None
+    return u[np.unique(np.round(np.linspace(0, len(u) - 1, k)).astype(int))]
+
+
 def _facet_groups(values: np.ndarray, k: int, name: str) -> list[tuple[str, np.ndarray]]:
     """At most ``k`` panels of one input: ``(title, row mask)`` each.  Every value when there are
     at most k; an even choice of k values on a grid (rows repeat each value); k quantile bins when
@@ -62,8 +71,8 @@ def _facet_groups(values: np.ndarray, k: int, name: str) -> list[tuple[str, np.n
     sym, unit = SYMBOLS.get(name, name), f" {_unit(name)}" if _unit(name) else ""
     if len(u) <= k:
         return [(f"{sym} = {v:.4g}{unit}", values == v) for v in u]
-    if len(u) * 4 <= len(values):
-        chosen = u[np.unique(np.round(np.linspace(0, len(u) - 1, k)).astype(int))]
+    chosen = _even_choice(values, k)
+    if chosen is not None:
         return [(f"{sym} = {v:.3g}{unit} ({len(chosen)} of {len(u)})", values == v) for v in chosen]
     edges = np.unique(np.quantile(values, np.linspace(0.0, 1.0, k + 1)))
     idx = np.clip(np.searchsorted(edges, values, side="right") - 1, 0, len(edges) - 2)
@@ -73,11 +82,8 @@ def _facet_groups(values: np.ndarray, k: int, name: str) -> list[tuple[str, np.n
 def facet_left_out(values: np.ndarray, k: int) -> list[float]:
     """The values :func:`_facet_groups` with ``k`` panels shows in no panel (a grid axis with more
     values than panels; quantile bins of a continuous input cover every value)."""
-    u = np.unique(values)
-    if len(u) <= k or len(u) * 4 > len(values):
-        return []
-    chosen = set(u[np.unique(np.round(np.linspace(0, len(u) - 1, k)).astype(int))])
-    return [float(v) for v in u if v not in chosen]
+    chosen = _even_choice(values, k)
+    return [] if chosen is None else [float(v) for v in np.setdiff1d(np.unique(values), chosen)]
 
 
 def aggregated_inputs(table, shown) -> list[str]:
@@ -91,18 +97,6 @@ def aggregated_inputs(table, shown) -> list[str]:
 def _left_out_text(name: str, values: list[float]) -> str:
     sym, unit = SYMBOLS.get(name, name), f" {_unit(name)}" if _unit(name) else ""
     return f"{sym} = {', '.join(f'{v:.4g}' for v in values)}{unit} not shown"
-
-
-def _column(df, name: str) -> np.ndarray:
-    """A column as floats, the parameter's default where the table lacks it."""
-    from ..engine.params import PARAMETERS
-
-    return df[name].to_numpy(float) if name in df else np.full(len(df), PARAMETERS[name].default, dtype=float)
-
-
-def _vsc_rows(df):
-    """The VSC rows of a table (``controller_id`` 0; a table without the column is all VSC)."""
-    return df if "controller_id" not in df else df[df["controller_id"].to_numpy(float) == 0]
 
 
 SCOPE_COLUMNS = tuple(f"step{i}_n" for i in range(4)) + ("sine_amp_n", "ramp_delta_n", "use_observer",
@@ -168,13 +162,15 @@ def overview_figure(table):
     from matplotlib.lines import Line2D
     from matplotlib.patches import Patch
 
-    df = _vsc_rows(table)
+    from ..analysis import theorem
+
+    df = theorem.vsc_only(table)
     if len(df) == 0 or df["u_switch_v"].nunique() < 2 or df["e0_m"].nunique() < 2:
         return None
     df = df[[c for c in ("u_switch_v", "e0_m", "z_ref_m", "b_n", "diverged", "cycle_amplitude_m") if c in df]].assign(
         _adm=df["admitted_paper"].to_numpy(float), _out=~df["in_scope"].to_numpy(bool), _dead=df["dead_band"].to_numpy(bool))
-    b_groups = _facet_groups(_column(df, "b_n"), 3, "b_n")
-    z_groups = _facet_groups(_column(df, "z_ref_m"), max(1, MAX_FACETS // len(b_groups)), "z_ref_m")
+    b_groups = _facet_groups(theorem.column_or_default(df, "b_n"), 3, "b_n")
+    z_groups = _facet_groups(theorem.column_or_default(df, "z_ref_m"), max(1, MAX_FACETS // len(b_groups)), "z_ref_m")
     panels = [(f"{tb}, {tz}", mb & mz) for tb, mb in b_groups for tz, mz in z_groups]
     panels = [(t, m) for t, m in panels if m.any()][:MAX_FACETS]
     ncol = min(FACET_COLUMNS, int(np.ceil(np.sqrt(len(panels)))))
@@ -234,7 +230,7 @@ def overview_figure(table):
                frameon=False)  # one column under a single panel: the entries are long
     folded = aggregated_inputs(table, ("u_switch_v", "e0_m", "b_n", "z_ref_m"))
     notes = [_left_out_text(n, lo) for n, k in (("b_n", 3), ("z_ref_m", max(1, MAX_FACETS // len(b_groups))))
-             if (lo := facet_left_out(_column(df, n), k))]
+             if (lo := facet_left_out(theorem.column_or_default(df, n), k))]
     title = f"Empirical stability of {len(df):,} VSC runs: cycle amplitude over (U_switch, E0)"
     if folded:
         title += f"\neach cell: the worst run over {', '.join(axis_label(c) for c in folded)}"
@@ -297,6 +293,8 @@ def map_figure(table, x: str, y: str, facet: str | None = None, metric: str = "b
     from matplotlib.lines import Line2D
     from matplotlib.patches import Patch
 
+    from ..analysis import theorem
+
     check_map_request(metric, agg)
     df = table
     for k in [x, y] + ([facet] if facet else []) + list(where or {}):
@@ -322,7 +320,7 @@ def map_figure(table, x: str, y: str, facet: str | None = None, metric: str = "b
     extra = {"_dead": cl["dead_band"].to_numpy(bool),
              "_div": cl["diverged"].astype(bool).to_numpy() if "diverged" in cl else np.zeros(len(cl), bool),
              "_out": ~cl["in_scope"].to_numpy(bool)}
-    bound_rows = x == "u_switch_v" and len(_vsc_rows(cl)) == len(cl)
+    bound_rows = x == "u_switch_v" and theorem.vsc_rows(cl).all()
     if bound_rows:
         for v in ("paper", "consistent"):
             extra[f"_adm_{v}"] = cl[f"admitted_{v}"].to_numpy(float)
