@@ -19,7 +19,7 @@ def vsc_u(e, f_net, u_switch, a, b):
 
 
 def reference_run(u_switch=14.0, a=0.5, b=0.035, z_ref=50.0, e0=1.0, f_dist=0.0, ts=0.1, horizon=600.0,
-                  rtol=1e-10, atol=1e-12, method="DOP853", controller=None, **plant):
+                  rtol=1e-10, atol=1e-12, method="DOP853", controller=None, start="trimmed", **plant):
     p = {**TABLE2, **plant}
     rg = p["rho"] * p["g"]
 
@@ -31,7 +31,8 @@ def reference_run(u_switch=14.0, a=0.5, b=0.035, z_ref=50.0, e0=1.0, f_dist=0.0,
         return [v, dv, df]
 
     z0 = z_ref - e0
-    x = np.array([z0, 0.0, p["psi"] * rg * z0 - f_dist])
+    # trimmed: F_net(0) = 0 with the disturbance; neutral: F(0) = psi rho g Z(0), F_net(0) = F_dist
+    x = np.array([z0, 0.0, p["psi"] * rg * z0 - (f_dist if start == "trimmed" else 0.0)])
     n = int(round(horizon / ts))
     us, zs = [], [x[0]]
     for k in range(n):

@@ -11,10 +11,10 @@ from vbmsweep.engine.controllers import Controller
 from vbmsweep.engine.params import ParameterError, make_params, n_periods
 
 
-def run_traj(method="exact", substeps=1, controller=None, **values):
+def run_traj(method="exact", substeps=1, controller=None, start="trimmed", **values):
     p, st = make_params(values)
     n = n_periods(values.get("horizon_s", 3600.0), values.get("ts_s", 0.1))
-    kw = {} if controller is None else {"controller": controller}
+    kw = {"start": start} if controller is None else {"controller": controller, "start": start}
     return integrate.simulate_trajectory(p, n_periods=n, substeps=substeps or st["substeps"], method=method, **kw)
 
 
@@ -251,6 +251,34 @@ def test_a_constant_disturbance_is_absorbed_by_the_trimmed_start(f_dist_n):
     for k in a:
         x, y = np.asarray(a[k], float), np.asarray(b[k], float)
         np.testing.assert_allclose(y, x, rtol=1e-12, atol=1e-12, equal_nan=True, err_msg=k)
+
+
+@pytest.mark.parametrize("f_dist_n", [0.1, -0.1])
+def test_a_neutral_start_lets_a_constant_disturbance_act_as_scipy_says(f_dist_n):
+    # start = "neutral": F(0) = psi rho g Z(0), so F_net(0) = F_dist and the load acts from t = 0;
+    # against DOP853 with the same start, and visibly different from the trimmed start
+    case = dict(STABLE, horizon_s=300.0, f_dist_n=f_dist_n)
+    m, tr = run_traj(start="neutral", **case)
+    us, zs, _ = reference_run(u_switch=case["u_switch_v"], a=case["a_m"], b=case["b_n"], z_ref=case["z_ref_m"],
+                              e0=case["e0_m"], f_dist=f_dist_n, horizon=case["horizon_s"], start="neutral")
+    assert tr.f_net_n[0] == pytest.approx(f_dist_n, abs=1e-12)
+    assert np.array_equal(tr.u_v[:-1], us), "switching sequence differs"
+    assert np.max(np.abs(tr.z_m - zs)) < 1e-9
+    trimmed, _ = run_traj(**case)
+    assert trimmed["energy_j"] != pytest.approx(m["energy_j"], rel=1e-3)
+    # the leap serves a neutral start and agrees with the per-period engine
+    p, _ = make_params({k: np.full(2, v) for k, v in case.items()})
+    n = n_periods(case["horizon_s"], 0.1)
+    leap = integrate.simulate(p, n_periods=n, engine="leap", start="neutral")
+    per = integrate.simulate(p, n_periods=n, engine="per-period", start="neutral")
+    for k in ("energy_j", "final_error_m", "switch_count", "cycle_amplitude_m"):
+        np.testing.assert_allclose(leap[k][0], m[k], rtol=1e-9, atol=1e-9, err_msg=k)
+        np.testing.assert_allclose(per[k][0], m[k], rtol=1e-12, atol=1e-12, err_msg=k)
+
+
+def test_an_unknown_start_is_refused():
+    with pytest.raises(ValueError, match="start must be one of"):
+        period.SimConfig(n_periods=1, start="zero")
 
 
 @pytest.mark.slow

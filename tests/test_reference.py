@@ -41,9 +41,11 @@ def test_every_column_of_a_dataset_is_documented(tmp_path):
     from vbmsweep.sweep.runner import run_experiment
     from vbmsweep.sweep.store import column_names
 
-    out = run_experiment(config.parse('name = "cols"\nhorizon_s = 60.0\n[design.axes]\nu_switch_v = [10.0, 12.0]\n',
-                                      output=tmp_path / "d"), progress=False)
+    text = 'name = "cols"\nhorizon_s = 60.0\n[design.axes]\nu_switch_v = [10.0, 12.0]\n'
+    out = run_experiment(config.parse(text, output=tmp_path / "d"), progress=False)
     documented = {k for k, _, _ in ROW_COLUMNS} | set(input_columns()) | set(METRIC_DOCS)
     assert set(input_columns()) <= set(PARAMETERS)
-    assert set(column_names(out)) == documented
+    assert set(column_names(out)) == documented - {"start"}  # a trimmed start writes no start column
+    neutral = run_experiment(config.parse('start = "neutral"\n' + text, output=tmp_path / "n"), progress=False)
+    assert set(column_names(neutral)) == documented
     assert list(METRIC_DOCS) == list(METRIC_NAMES)

@@ -116,6 +116,7 @@ BAD = [
     ('[base]\na_m=1.0', "name: required"),
     ('name="x"\n[monte_carlo]\nreplicates=3\nrelative_std={K1=0.9}', "(0, 0.5]"),
     ('name="x"\nmethod="euler"', "method = 'euler' is not one of exact, rk4"),
+    ('name="x"\nstart="level"', "start = 'level' is not one of trimmed, neutral"),
     ('name="x"\n[[scenarios]]\nname="a"\n[[scenarios]]\nname="a"', "unique"),
 ]
 
@@ -290,6 +291,53 @@ def test_load_filters_and_columns(tmp_path):
     df = vbmsweep.load(out, filters=[("u_switch_v", ">", 10.0)], columns=["u_switch_v", "diverged"])
     assert list(df.columns) == ["u_switch_v", "diverged"]
     assert len(df) == 8 and np.all(df["u_switch_v"] > 10)
+
+
+def test_every_disturbance_scenario_differs_from_calm():
+    # the shipped disturbances.toml, each scenario on the same points (a short horizon and a few
+    # points keep it quick): no scenario may give calm's rows, the constant offset included
+    import tomllib
+
+    from vbmsweep.api import experiment_of
+
+    doc = tomllib.loads((REPO / "experiments" / "disturbances.toml").read_text())
+    doc["horizon_s"] = 2400.0  # past the load steps (600 s, 1800 s) and into the ramp (900-2100 s)
+    doc["design"]["axes"] = {"u_switch_v": [6.0, 14.8], "z_ref_m": [50.0], "e0_m": [-3.0, 3.0]}
+    doc["chunk_size"] = 64
+    exp = experiment_of(doc)
+    assert exp.start == "neutral"
+    cols = pd.DataFrame({k: v for k, v in runner.simulate_chunk(exp, 0).items() if np.ndim(v) == 1})
+    metrics = ["energy_j", "final_error_m", "switch_count", "rms_error_m", "max_abs_error_m"]
+    calm = cols[cols["scenario"] == "calm"].set_index("point")[metrics]
+    assert len(calm) == 4
+    for name, g in cols.groupby("scenario"):
+        if name != "calm":
+            assert not np.allclose(g.set_index("point")[metrics].to_numpy(float), calm.to_numpy(float),
+                                   rtol=1e-6, atol=1e-9), f"scenario {name!r} gives calm's rows"
+    assert runner.absorbed_disturbance(exp) is None
+    assert "f_dist_n" in runner.absorbed_disturbance(experiment_of({**doc, "start": "trimmed"}))
+
+
+def test_run_warns_once_when_the_trimmed_start_absorbs_a_constant_disturbance(tmp_path, capsys):
+    text = ('name = "fd"\nhorizon_s = 60.0\nchunk_size = 8\n[design.axes]\nf_dist_n = [-0.1, 0.0, 0.1]\n')
+    f = tmp_path / "fd.toml"
+    f.write_text(text)
+    assert main(["run", str(f), "--out", str(tmp_path / "a"), "--no-progress", "--no-figure"]) == 0
+    warn = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("warning")]
+    assert len(warn) == 1 and "f_dist_n" in warn[0] and 'start = "neutral"' in warn[0]
+    trimmed = vbmsweep.open(tmp_path / "a").to_pandas()
+    assert trimmed["final_error_m"].nunique() == 1 and "start" not in trimmed  # absorbed: the same run thrice
+    f.write_text(text.replace("chunk_size = 8", 'chunk_size = 8\nstart = "neutral"'))
+    assert main(["run", str(f), "--out", str(tmp_path / "b"), "--no-progress", "--no-figure"]) == 0
+    assert not [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("warning")]
+    neutral = vbmsweep.open(tmp_path / "b").to_pandas()
+    assert neutral["final_error_m"].nunique() == 3 and set(neutral["start"]) == {"neutral"}
+    # the calm run is the same under both starts
+    calm = neutral.f_dist_n == 0
+    assert neutral.loc[calm, "final_error_m"].item() == trimmed.loc[trimmed.f_dist_n == 0, "final_error_m"].item()
+    # a re-simulation (compare's confirmation, refine) keeps the dataset's start
+    again = runner.simulate_table(neutral[["f_dist_n", "horizon_s", "start"]])
+    np.testing.assert_array_equal(again["final_error_m"].to_numpy(), neutral["final_error_m"].to_numpy())
 
 
 def test_shipped_experiments_validate():

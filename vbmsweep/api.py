@@ -219,9 +219,14 @@ def run(experiment: str | Path | dict = "experiments/quickstart.toml", out: str 
     experiment's ``output``, else ``results/<name>``); ``overrides``: experiment keys or parameter
     names (see :func:`experiment_of`).  Finished chunks are verified and kept, as with ``vbmsweep
     run``; ``force`` replaces a dataset of a different experiment."""
+    import warnings
+
     from . import use_cpu_devices
-    from .sweep.runner import run_experiment
+    from .sweep.runner import absorbed_disturbance, run_experiment
 
     exp = experiment_of(experiment, out, **overrides)
+    absorbed = absorbed_disturbance(exp)
+    if absorbed:
+        warnings.warn(absorbed.removeprefix("warning: "), stacklevel=2)
     use_cpu_devices()
     return Dataset(run_experiment(exp, force=force, progress=progress))

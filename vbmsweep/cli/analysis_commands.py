@@ -154,8 +154,11 @@ def cmd_audit(args) -> int:
         markdown_table,
     )
 
-    base = {"b_n": 0.035, "a_m": 0.5, "z_ref_m": 50.0, "ts_s": args.ts_s, "horizon_s": args.horizon_s,
-            **parse_sets(args.set or [])}
+    sets, start = parse_sets(args.set or [])
+    if start != "trimmed":
+        raise CliError("audit --set start: the proof's trajectory starts at rest with F_net(0) = 0 (trimmed); "
+                       "audit takes no other start")
+    base = {"b_n": 0.035, "a_m": 0.5, "z_ref_m": 50.0, "ts_s": args.ts_s, "horizon_s": args.horizon_s, **sets}
     runs = [{**base, "u_switch_v": u, "e0_m": e} for u in parse_floats(args.u_switch_v, "--u-switch-v")
             for e in parse_floats(args.e0_m, "--e0-m")]
     for r in runs:

@@ -38,7 +38,7 @@ def cmd_simulate(args) -> int:
     use_cpu_devices(1)
     from ..engine.integrate import simulate_trajectory
 
-    values = parse_sets(args.set or [])
+    values, start = parse_sets(args.set or [])
     params, static = make_params(values)
     merged = {**{k: s.default for k, s in PARAMETERS.items()}, **values}
     n = n_periods(merged["horizon_s"], merged["ts_s"])
@@ -59,7 +59,7 @@ def cmd_simulate(args) -> int:
         try:
             metrics, traj = simulate_trajectory(params, n_periods=n, substeps=static["substeps"],
                                                 method=args.method, dtype=args.dtype, controller=controller,
-                                                observer=bool(static["use_observer"]), record=record,
+                                                observer=bool(static["use_observer"]), record=record, start=start,
                                                 progress=None if bar.disable else (lambda k: bar.update(k - bar.n)))
             bar.update(n - bar.n)
         finally:
@@ -70,7 +70,7 @@ def cmd_simulate(args) -> int:
 
         batch = RunParams(*(np.asarray(x)[None] for x in params))
         out = simulate(batch, n_periods=n, substeps=static["substeps"], method=args.method, dtype=args.dtype,
-                       controller=controller, observer=bool(static["use_observer"]), engine="auto")
+                       controller=controller, observer=bool(static["use_observer"]), engine="auto", start=start)
         metrics = {k: np.asarray(v)[0] for k, v in out.items()}
     if args.csv:
         import pandas as pd
@@ -224,6 +224,11 @@ def cmd_run(args) -> int:
         raise CliError(str(exc)) from None
     check_writable_dir(exp.output, "--out" if args.out is not None else "output")
     parse_devices(args.devices)
+    from ..sweep.runner import absorbed_disturbance
+
+    absorbed = absorbed_disturbance(exp)
+    if absorbed:
+        print(absorbed, file=sys.stderr)
     executor = None
     if args.scheduler is not None or args.workers is not None:
         if args.workers is not None and args.workers < 1:

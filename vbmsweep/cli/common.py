@@ -13,17 +13,25 @@ class CliError(Exception):
     """A user error: printed as one line, exit code 2."""
 
 
-def parse_sets(items: Sequence[str]) -> dict[str, float]:
+def parse_sets(items: Sequence[str]) -> tuple[dict[str, float], str]:
+    """``--set`` items as (parameter values, start): ``start`` is the one non-numeric name."""
     from ..engine.params import validate_value
+    from ..engine.period import STARTS
 
     values: dict[str, float] = {}
+    start = "trimmed"
     for item in items:
         if "=" not in item:
             raise CliError(f"--set expects name=value, got {item!r}")
         name, raw = item.split("=", 1)
         name = name.strip()
+        if name == "start":
+            if raw.strip() not in STARTS:
+                raise CliError(f"--set start={raw.strip()!r}: start is one of {', '.join(STARTS)}")
+            start = raw.strip()
+            continue
         values[name] = validate_value(name, raw.strip())
-    return values
+    return values, start
 
 
 def jsonable(x):

@@ -42,8 +42,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     sim = sub.add_parser("simulate", help="simulate one run of the plant + VSC",
                          description="Simulate one run. Parameters (NAME = default, range; every one with its "
-                                     "meaning: docs/reference.md): " + ", ".join(
-                             f"{k} = {s.default:g}, {s.range_text()}" for k, s in PARAMETERS.items()))
+                                     "meaning: docs/experiments.md): " + ", ".join(
+                             f"{k} = {s.default:g}, {s.range_text()}" for k, s in PARAMETERS.items())
+                         + "; start = trimmed (F_net(0) = 0, the disturbance at t = 0 absorbed) or neutral "
+                           "(F(0) = psi rho g Z(0), a constant f_dist_n acts from t = 0)")
     sim.add_argument("--set", action="append", metavar="NAME=VALUE",
                      help="set a parameter (repeatable); see the list above")
     sim.add_argument("--json", action="store_true", help="print the metrics as one JSON object")

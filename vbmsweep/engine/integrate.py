@@ -191,11 +191,11 @@ ENGINES = ("auto", "leap", "per-period")
 Both give the same verdicts up to rounding (tests/test_leap.py, benchmarks/GRID_VERDICTS.md)."""
 
 
-def _config(p: RunParams, n_periods, substeps, method, controller, terms, observer, sensor) -> SimConfig:
+def _config(p: RunParams, n_periods, substeps, method, controller, terms, observer, sensor, start) -> SimConfig:
     noise, quant = sensor_flags(p) if sensor is None else sensor
     return SimConfig(n_periods=int(n_periods), substeps=int(substeps), method=method, controller=controller,
                      terms=DisturbanceTerms.of(p) if terms is None else terms, observer=bool(observer),
-                     noise=noise, quant=quant)
+                     noise=noise, quant=quant, start=start)
 
 
 def _leap_refusal(p: RunParams, cfg: SimConfig, dtype: str) -> str | None:
@@ -211,15 +211,15 @@ def _leap_refusal(p: RunParams, cfg: SimConfig, dtype: str) -> str | None:
 
 def engine_for(p: RunParams, *, n_periods: int, substeps: int = 1, method: str = "exact",
                controller: Controller = VSC, dtype: str = "float64", terms: DisturbanceTerms | None = None,
-               observer: bool = False, sensor: tuple[bool, bool] | None = None) -> str:
+               observer: bool = False, sensor: tuple[bool, bool] | None = None, start: str = "trimmed") -> str:
     """``"leap"`` or ``"per-period"``: the engine ``engine="auto"`` runs this batch on (the
     arguments as :func:`simulate` takes them)."""
-    cfg = _config(p, n_periods, substeps, method, controller, terms, observer, sensor)
+    cfg = _config(p, n_periods, substeps, method, controller, terms, observer, sensor, start)
     return "per-period" if _leap_refusal(p, cfg, dtype) else "leap"
 
 
 def _chunks(p: RunParams, *, n_periods, substeps, method, controller, dtype, chunk_size, terms, varying,
-            n_devices, observer, sensor, engine, lanes, pad_to, lowering: bool):
+            n_devices, observer, sensor, engine, lanes, pad_to, start, lowering: bool):
     """The chunks of a batch, each as ``(device_params, cfg, size, mesh, n_real, idx, real, leap)``:
     the one layout :func:`simulate` and :func:`lower_programs` share (with ``lowering``, only the
     first chunk and a shorter last one: every other chunk runs the first one's programs)."""
@@ -235,7 +235,7 @@ def _chunks(p: RunParams, *, n_periods, substeps, method, controller, dtype, chu
                          "n_devices=1 (abstract shapes do not carry a sharded program's intermediate shardings)")
     size = max(1, min(int(chunk_size), n))
     size = -(-size // n_dev) * n_dev
-    cfg = _config(p, n_periods, substeps, method, controller, terms, observer, sensor)
+    cfg = _config(p, n_periods, substeps, method, controller, terms, observer, sensor, start)
     refusal = _leap_refusal(p, cfg, dtype) if engine != "per-period" else None
     if engine == "leap" and refusal:
         raise ValueError(f"engine='leap' cannot run this batch: {refusal}; use engine='auto' or 'per-period'")
@@ -246,14 +246,14 @@ def _chunks(p: RunParams, *, n_periods, substeps, method, controller, dtype, chu
     if leap:  # at least lp.LANE_MULTIPLE slots per device (padding is never simulated): XLA compiles
         # a one-run chunk's programs differently, and its rows would differ in the last bits
         size = max(size, lp.LANE_MULTIPLE * n_dev)
-    starts = range(0, n, step)
+    firsts = range(0, n, step)
     if lowering:
-        starts = sorted({0, starts[-1]})
+        firsts = sorted({0, firsts[-1]})
     mesh = None if sharding is None else sharding.mesh
-    for start in starts:
+    for first in firsts:
         # the lane engine's cost varies from run to run and a design groups similar runs: dealt
         # round-robin, every device gets a like share of the expensive ones
-        idx, real, n_real = chunk_slots(start, min(n, start + step), size, n_dev, interleave=leap)
+        idx, real, n_real = chunk_slots(first, min(n, first + step), size, n_dev, interleave=leap)
         # a shared leaf keeps only its value at the chunk's first slot (as_device_params reads that)
         chunk = RunParams(*(np.asarray(x)[idx if v else idx[:1]] for x, v in zip(p, varying)))
         yield as_device_params(chunk, dtype, varying, sharding), cfg, size, mesh, n_real, idx, real, leap
@@ -264,7 +264,7 @@ def simulate(p: RunParams, *, n_periods: int, substeps: int = 1, method: str = "
              terms: DisturbanceTerms | None = None, varying: RunParams | None = None,
              n_devices: int | None = None, observer: bool = False,
              sensor: tuple[bool, bool] | None = None, engine: str = "auto",
-             lanes: int | None = None, pad_to: int | None = None) -> dict[str, np.ndarray]:
+             lanes: int | None = None, pad_to: int | None = None, start: str = "trimmed") -> dict[str, np.ndarray]:
     """Metrics of every run of a (numpy) batch, computed ``chunk_size`` runs at a time: a dict of
     arrays named :data:`vbmsweep.engine.metrics.METRIC_NAMES`, one row per run, in run order.
 
@@ -278,12 +278,14 @@ def simulate(p: RunParams, *, n_periods: int, substeps: int = 1, method: str = "
     every run after ``n_periods``.  ``lanes``: lanes per device of the lane engine (default
     :func:`vbmsweep.engine.leap.default_lanes`).  ``pad_to``: on the lane engine, a batch smaller
     than this is padded up to it (padding is never simulated there), so a sweep's short last chunk
-    reuses the program compiled for the others instead of compiling its own."""
+    reuses the program compiled for the others instead of compiling its own.  ``start``
+    (:data:`vbmsweep.engine.period.STARTS`): the initial VBM force, trimmed (F_net(0) = 0, the
+    default) or neutral (F(0) = psi rho g Z(0), so a constant disturbance acts from t = 0)."""
     parts: list[dict[str, np.ndarray]] = []
     for dev, cfg, size, mesh, n_real, idx, real, leap in _chunks(
             p, n_periods=n_periods, substeps=substeps, method=method, controller=controller, dtype=dtype,
             chunk_size=chunk_size, terms=terms, varying=varying, n_devices=n_devices, observer=observer,
-            sensor=sensor, engine=engine, lanes=lanes, pad_to=pad_to, lowering=False):
+            sensor=sensor, engine=engine, lanes=lanes, pad_to=pad_to, start=start, lowering=False):
         if leap:
             out = lp.simulate_batch(dev, cfg, size, mesh, lanes=lanes, n_real=n_real)
         else:
@@ -301,7 +303,7 @@ def lower_programs(p: RunParams, *, n_periods: int, substeps: int = 1, method: s
                    terms: DisturbanceTerms | None = None, varying: RunParams | None = None,
                    n_devices: int | None = None, observer: bool = False,
                    sensor: tuple[bool, bool] | None = None, engine: str = "auto",
-                   lanes: int | None = None, pad_to: int | None = None) -> list:
+                   lanes: int | None = None, pad_to: int | None = None, start: str = "trimmed") -> list:
     """The programs :func:`simulate` would run for this batch (the same arguments), lowered and not
     run: those of the first chunk and of a shorter last one (every other chunk runs the first
     one's), for :func:`compile_share`.  One device only."""
@@ -309,7 +311,7 @@ def lower_programs(p: RunParams, *, n_periods: int, substeps: int = 1, method: s
     for dev, cfg, size, mesh, n_real, _, _, leap in _chunks(
             p, n_periods=n_periods, substeps=substeps, method=method, controller=controller, dtype=dtype,
             chunk_size=chunk_size, terms=terms, varying=varying, n_devices=n_devices, observer=observer,
-            sensor=sensor, engine=engine, lanes=lanes, pad_to=pad_to, lowering=True):
+            sensor=sensor, engine=engine, lanes=lanes, pad_to=pad_to, start=start, lowering=True):
         if leap:
             programs += lp.lower_batch(dev, cfg, size, mesh, lanes=lanes, n_real=n_real)
         else:
@@ -350,7 +352,7 @@ PROGRESS_TICKS = 100
 
 def simulate_trajectory(p: RunParams, *, n_periods: int, substeps: int = 1, method: str = "exact",
                         controller: Controller = VSC, dtype: str = "float64", observer: bool = False,
-                        record: bool = True, progress=None):
+                        record: bool = True, progress=None, start: str = "trimmed"):
     """One run (scalar leaves) on the per-period engine with its trajectory: ``(metrics,
     Trajectory)`` as numpy (``record=False``: ``(metrics, None)``, memory independent of the
     horizon).  ``progress``, a callable, receives the period index about ``PROGRESS_TICKS``
@@ -360,7 +362,7 @@ def simulate_trajectory(p: RunParams, *, n_periods: int, substeps: int = 1, meth
     every = max(1, int(n_periods) // PROGRESS_TICKS) if progress is not None else 0
     cfg = SimConfig(n_periods=int(n_periods), substeps=int(substeps), method=method,
                     controller=controller, terms=terms, record=record, observer=bool(observer), noise=noise,
-                    quant=quant, progress_every=every)
+                    quant=quant, progress_every=every, start=start)
     batch = RunParams(*(np.asarray(x)[None] for x in p))
     ones = RunParams(*(True for _ in p))
     _PROGRESS[0] = progress

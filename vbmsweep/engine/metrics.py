@@ -78,7 +78,7 @@ METRIC_NAMES = (
 )
 
 METRIC_DOCS = {
-    # name: (unit, definition); docs/reference.md is generated from this table (module docstring: the why)
+    # name: (unit, definition); docs/metrics.md is generated from this table (module docstring: the why)
     "diverged": ("bool", "the run left the envelope (deeper than div_depth_m, |E| above div_error_m, or above the surface where div_surface); it is frozen there"),
     "diverged_at_s": ("s", "when it left the envelope; NaN if it never did"),
     "final_error_m": ("m", "signed E = Z_ref - Z at the end, or at divergence"),

@@ -75,7 +75,7 @@ _SPECS = [
     # mission
     ParamSpec("z_ref_m", 50.0, 0.0, 1000.0, "m", "depth reference Z_ref (positive down)"),
     ParamSpec("e0_m", 1.0, -1000.0, 1000.0, "m",
-              "initial depth error E0 = Z_ref - Z(0); the run starts at rest with F_net = 0"),
+              "initial depth error E0 = Z_ref - Z(0); the run starts at rest (F_net(0) = 0 unless start = neutral)"),
     # constant external disturbance
     ParamSpec("f_dist_n", 0.0, -100.0, 100.0, "N", "constant external disturbance force F_dist (upward +)"),
     # sampling and horizon

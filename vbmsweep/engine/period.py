@@ -40,6 +40,11 @@ from .params import PlantState, RunParams, initial_depth_m, rho_g
 
 METHODS = ("rk4", "exact")
 DTYPES = ("float64", "float32")
+STARTS = ("trimmed", "neutral")
+"""How a run starts (at rest at Z(0) = Z_ref - E0 either way): ``"trimmed"``, F_net(0) = 0 with the
+disturbance included, F(0) = psi rho g Z(0) - F_dist(0), so a constant disturbance is absorbed and
+only its changes act; ``"neutral"``, F(0) = psi rho g Z(0) (the piston where it would be without a
+disturbance), so F_net(0) = F_dist(0) and a constant disturbance acts from t = 0 (docs/experiments.md)."""
 
 @dataclass(frozen=True)
 class SimConfig:
@@ -55,6 +60,7 @@ class SimConfig:
     noise: bool = False  # depth-sensor noise present in the batch
     quant: bool = False  # depth-sensor quantisation present in the batch
     progress_every: int = 0  # > 0: report the period index every so many periods (single runs)
+    start: str = "trimmed"  # STARTS: the initial VBM force (initial_state)
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -63,6 +69,8 @@ class SimConfig:
             raise ValueError(f"substeps must be an integer >= 1, got {self.substeps!r}")
         if int(self.n_periods) < 1:
             raise ValueError(f"n_periods must be >= 1, got {self.n_periods!r}")
+        if self.start not in STARTS:
+            raise ValueError(f"start must be one of {STARTS}, got {self.start!r}")
 
 
 class Trajectory(NamedTuple):
@@ -83,11 +91,15 @@ class Trajectory(NamedTuple):
     f_net_hat_n: Any
 
 
-def initial_state(p: RunParams, terms: DisturbanceTerms) -> PlantState:
-    """At rest at Z(0) = Z_ref - E0 with F_net(0) = 0, i.e. F(0) = psi*rho*g*Z(0) - F_dist(0)."""
+def initial_state(p: RunParams, terms: DisturbanceTerms, start: str = "trimmed") -> PlantState:
+    """At rest at Z(0) = Z_ref - E0.  ``start`` (:data:`STARTS`):
+    ``"trimmed"``, F_net(0) = 0, i.e. F(0) = psi*rho*g*Z(0) - F_dist(0); ``"neutral"``,
+    F(0) = psi*rho*g*Z(0), so F_net(0) = F_dist(0) (eq. 1)."""
     z0 = initial_depth_m(p)
-    fd0 = f_dist_n(jnp.zeros_like(z0), p, terms)
-    return PlantState(z0, jnp.zeros_like(z0), p.psi * rho_g(p) * z0 - fd0)
+    f0 = p.psi * rho_g(p) * z0
+    if start == "trimmed":
+        f0 = f0 - f_dist_n(jnp.zeros_like(z0), p, terms)
+    return PlantState(z0, jnp.zeros_like(z0), f0)
 
 
 def _rk4_period(x: PlantState, u, released, t0, p: RunParams, cfg: SimConfig) -> PlantState:
@@ -161,7 +173,7 @@ class Carry(NamedTuple):
 
 def init_carry(p: RunParams, cfg: SimConfig):
     """Carry at t = 0 for one run (observer: at the start depth, at rest, F_dist unknown = 0)."""
-    x0 = initial_state(p, cfg.terms)
+    x0 = initial_state(p, cfg.terms, cfg.start)
     zero = jnp.zeros_like(p.K2)
     pred = obsv.ObserverState(x0.z_m, jnp.zeros_like(x0.z_m), jnp.zeros_like(x0.z_m)) if cfg.observer else None
     f_net0 = net_force_n(x0, f_dist_n(jnp.zeros_like(x0.z_m), p, cfg.terms), p)

@@ -24,12 +24,13 @@ from ..engine.params import (
     check_consistency,
     defaults,
 )
+from ..engine.period import STARTS
 from .design import DESIGN_KINDS, Axis, Design, Scenario
 
-TOP_KEYS = {"name", "description", "seed", "horizon_s", "ts_s", "method", "dtype", "substeps", "use_observer", "leap",
+TOP_KEYS = {"name", "description", "seed", "horizon_s", "ts_s", "method", "dtype", "substeps", "use_observer", "leap", "start",
             "chunk_size", "output", "controller", "base", "design", "monte_carlo", "scenarios"}
 EXPERIMENT_KEYS = (
-    # (key, type, default, allowed, meaning): the reference docs/reference.md is generated from this
+    # (key, type, default, allowed, meaning): docs/experiments.md is generated from this
     ("name", "string", "(required)", "1-100 letters, digits, '_', '-', '.'", "the sweep's name; the dataset folder is results/<name> by default"),
     ("description", "string", '""', "any", "what question the sweep answers (shown in the report)"),
     ("seed", "integer", "0", "[0, 2^63 - 1]", "seeds every random design, Monte Carlo draw and noise stream: same file and seed, same rows"),
@@ -39,6 +40,7 @@ EXPERIMENT_KEYS = (
     ("dtype", "string", '"float64"', "float64, float32", "the engine's precision"),
     ("substeps", "integer", "1", "[1, 1000]", "RK4 steps per control period (method = rk4)"),
     ("use_observer", "boolean", "false", "true, false", "every controller acts on the disturbance observer's estimate of F_net"),
+    ("start", "string", '"trimmed"', "trimmed, neutral", "trimmed: every run starts at rest with F_net(0) = 0, the disturbance at t = 0 included (the paper's start), so a constant F_dist is absorbed; neutral: F(0) = psi rho g Z(0), so a constant F_dist acts from t = 0"),
     ("leap", "boolean", "true", "true, false", "exact period skipping where it applies; false: the per-period engine (run --no-leap)"),
     ("chunk_size", "integer", "4096", "[1, 4000000]", "runs per chunk file and per engine batch (memory is bounded by it)"),
     ("output", "string", '"results/<name>"', "a folder path", "where the dataset goes (run --out overrides it)"),
@@ -89,6 +91,7 @@ class Experiment:
     controller: str
     design: Design
     leap: bool = True  # exact period skipping where it applies (vbmsweep.engine.leap); false: per-period engine
+    start: str = "trimmed"  # vbmsweep.engine.period.STARTS: the initial VBM force of every run
 
     def __len__(self) -> int:
         return len(self.design)
@@ -256,6 +259,7 @@ def _parse_doc(doc: dict, text: str, source: str, output: str | Path | None) -> 
     if not isinstance(leap, bool):
         raise ConfigError(f"leap: expected true or false, got {leap!r}")
     chunk_size = _int("chunk_size", doc.get("chunk_size", 4096), 1, 4_000_000)
+    start = _choice("start", doc.get("start", "trimmed"), STARTS)
     controller = _choice("controller", doc.get("controller", "vsc"), tuple(CONTROLLER_IDS))
 
     base: dict[str, float] = {}
@@ -368,7 +372,7 @@ def _parse_doc(doc: dict, text: str, source: str, output: str | Path | None) -> 
     return Experiment(name=name, description=description, text=text, sha256=canonical_sha256(doc),
                       seed=seed, method=method, dtype=dtype, substeps=substeps, use_observer=uo,
                       chunk_size=chunk_size, output=out,
-                      controller=controller, design=design, leap=leap)
+                      controller=controller, design=design, leap=leap, start=start)
 
 
 def _check_memory(chunk_size: int) -> None:

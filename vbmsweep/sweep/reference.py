@@ -18,6 +18,8 @@ ROW_COLUMNS = (
     ("scenario", "string", "the scenario's name (\"nominal\" without [[scenarios]])"),
     ("replicate", "integer", "the Monte Carlo replicate (0: the nominal plant)"),
     ("substeps", "integer", "RK4 steps per period the run used"),
+    ("start", "string", "\"neutral\" in a dataset whose experiment sets start = \"neutral\" (the column is absent "
+                        "where runs start trimmed, F_net(0) = 0; experiments.md)"),
 )
 """The columns that identify a run, before its inputs and metrics."""
 

@@ -44,6 +44,30 @@ def _any_nonzero(exp: Experiment, *names: str) -> bool:
     return False
 
 
+def absorbed_disturbance(exp: Experiment) -> str | None:
+    """One line saying which disturbance a trimmed start absorbs, or None: with F_net(0) = 0 the
+    initial VBM force cancels F_dist(0), so a constant ``f_dist_n`` and a load step at t = 0 do not
+    move the vehicle (the rows differ only through the volume stops)."""
+    if exp.start != "trimmed":
+        return None
+    d = exp.design
+    what = []
+    if _any_nonzero(exp, "f_dist_n"):
+        what.append("f_dist_n")
+    for i in range(N_STEPS_MAX):
+        t, a = f"step{i}_time_s", f"step{i}_n"
+        cases = [d.base] + [{**d.base, **s.values} for s in d.scenarios]
+        at_zero = any(float(c.get(t, 0.0)) == 0 and float(c.get(a, 0.0)) != 0 for c in cases) or (
+            d.axis_values(a).any() and (0.0 in d.axis_values(t) or float(d.base.get(t, 0.0)) == 0))
+        if at_zero:
+            what.append(f"{a} at {t} = 0")
+    if not what:
+        return None
+    return (f"warning: {', '.join(what)}: absorbed by the trimmed start (F_net(0) = 0 includes the disturbance "
+            "at t = 0, so a constant one does not move the vehicle); set start = \"neutral\" in the experiment "
+            "to have it act from t = 0 (docs/experiments.md)")
+
+
 def disturbance_terms_of(exp: Experiment) -> DisturbanceTerms:
     """The disturbance terms of the whole design (one compiled program for every chunk)."""
     return DisturbanceTerms(steps=_any_nonzero(exp, *(f"step{i}_n" for i in range(N_STEPS_MAX))),
@@ -103,6 +127,7 @@ def _chunk_batch(exp: Experiment, index: int, varying: RunParams | None, terms: 
                    controller=controller_of(exp), dtype=exp.dtype, chunk_size=exp.chunk_size,
                    terms=terms or disturbance_terms_of(exp), varying=varying or _varying_mask(exp),
                    observer=exp.use_observer, sensor=(noise, quant), engine="auto" if exp.leap else "per-period",
+                   start=exp.start,
                    pad_to=exp.chunk_size if n_chunks(exp) > 1 else None)  # one program for every chunk
     return rows, params, options
 
@@ -127,6 +152,8 @@ def simulate_chunk(exp: Experiment, index: int, varying: RunParams | None = None
     cols: dict[str, np.ndarray] = {k: rows[k] for k in ("run_id", "point", "scenario", "replicate")}
     cols.update(params_to_columns(params))
     cols["substeps"] = np.full(n, exp.substeps, dtype=np.int32)
+    if exp.start != "trimmed":  # (a trimmed dataset keeps the columns it has always had)
+        cols["start"] = np.full(n, exp.start, dtype=object)
     for k in METRIC_NAMES:
         cols[k] = out[k]
     return cols
@@ -134,6 +161,18 @@ def simulate_chunk(exp: Experiment, index: int, varying: RunParams | None = None
 
 def simulate_table(rows, ts_factor: int = 1, controller=None, chunk_size: int = 4096, observer: bool = False,
                    pad_to: int | None = None, vary: tuple[str, ...] = ()):
+    """Simulate the runs a table describes: :func:`_simulate_table` per value of its ``start``
+    column (a neutral-start dataset's rows carry one; a table without it starts trimmed)."""
+    import pandas as pd
+
+    if "start" not in rows.columns or rows.empty:
+        return _simulate_table(rows, ts_factor, controller, chunk_size, observer, pad_to, vary, "trimmed")
+    parts = [_simulate_table(g.drop(columns="start"), ts_factor, controller, chunk_size, observer, pad_to, vary,
+                             str(start)).assign(start=start) for start, g in rows.groupby("start", sort=False)]
+    return pd.concat(parts).loc[rows.index]
+
+
+def _simulate_table(rows, ts_factor, controller, chunk_size, observer, pad_to, vary, start):
     """Simulate the runs a table describes (one row per run, columns named as the simulator's
     inputs; missing inputs take their defaults) with ts divided by ``ts_factor`` (exact stepping,
     float64): a DataFrame of the given inputs and every metric, on the table's index.  The
@@ -164,7 +203,7 @@ def simulate_table(rows, ts_factor: int = 1, controller=None, chunk_size: int = 
     varying = varying._replace(**{k: True for k in vary if len(rows) > 1})
     steps = int(np.max(np.round(np.asarray(params.horizon_s) / np.asarray(params.ts_s))))
     m = simulate(params, n_periods=max(1, steps), method="exact", dtype="float64", chunk_size=chunk_size,
-                 controller=controller, observer=observer, varying=varying)
+                 controller=controller, observer=observer, varying=varying, start=start)
     out = rows[names].iloc[:n].copy()
     out["ts_s"] = values["ts_s"][:n]
     for k in METRIC_NAMES:
