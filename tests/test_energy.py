@@ -325,3 +325,27 @@ def test_a_padded_table_gives_the_same_rows():
     for k in METRIC_NAMES:
         x, y = np.asarray(plain[k].tolist(), float), np.asarray(padded[k].tolist(), float)
         np.testing.assert_allclose(y, x, rtol=1e-9, atol=1e-12, err_msg=k)
+
+
+def test_energy_per_hour_is_the_settled_windows_energy_per_hour():
+    # energy_per_hour_j: energy over the periods ending in [0.75 H, H], per hour. Checked against
+    # two runs of the same setting: energy_j(H) - energy_j(0.75 H - ts) is that window's energy.
+    from vbmsweep.engine.integrate import simulate
+    from vbmsweep.engine.params import make_params
+
+    n, h = 4, 1200.0
+    common = dict(u_switch_v=np.linspace(5.0, 14.0, n), e0_m=np.full(n, 3.0), brake_release_j=np.full(n, 0.5))
+    out = {}
+    for hz in (h, 0.75 * h - 0.1):
+        p, _ = make_params(horizon_s=np.full(n, hz), **common)
+        out[hz] = simulate(p, n_periods=int(round(hz / 0.1)))
+    window_s = 0.25 * h + 0.1
+    np.testing.assert_allclose(out[h]["energy_per_hour_j"] * window_s / 3600.0,
+                               out[h]["energy_j"] - out[0.75 * h - 0.1]["energy_j"], rtol=1e-9)
+    assert np.all(out[h]["energy_per_hour_j"] > 0)
+    # a run that diverges has no settled cost
+    p, _ = make_params(u_switch_v=2.0, z_ref_m=90.0, e0_m=3.0, horizon_s=600.0, div_depth_m=95.0)
+    from vbmsweep.engine.params import RunParams
+
+    m = simulate(RunParams(*(np.asarray(x)[None] for x in p)), n_periods=6000)
+    assert m["diverged"][0] and np.isnan(m["energy_per_hour_j"][0])

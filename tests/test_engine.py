@@ -132,7 +132,8 @@ def test_diverged_runs_are_frozen_and_finite():
     assert np.all(tr.z_m[k:] == tr.z_m[k])
     # NaN where what they measure did not happen (docs/MODEL.md); every other metric is finite
     nan_when_absent = {"diverged_at_s", "alpha_e_m", "alpha_f_net_n", "growth_3a_m", "growth_3b_n",
-                       "eta_measured_n_per_s", "limit_cycle_m", "alpha_errors_m", "peak_errors_m", "exit_f_net_n"}
+                       "eta_measured_n_per_s", "limit_cycle_m", "alpha_errors_m", "peak_errors_m", "exit_f_net_n",
+                       "energy_per_hour_j"}
     for name, v in m.items():
         if name not in nan_when_absent:
             assert np.all(np.isfinite(v)), name

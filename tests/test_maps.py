@@ -372,7 +372,9 @@ def test_report_links_existing_images_and_names_the_sweep(tmp_path, capsys, monk
     out = run_experiment(exp, progress=False)
     assert main(["report", str(out)]) == 0
     path = Path(out) / "report.md"
-    assert str(path) in capsys.readouterr().out
+    said = capsys.readouterr()
+    assert str(path) in said.out
+    assert "report" in said.err and "steps" in said.err  # its progress bar, on stderr
     text = path.read_text()
     links = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", text) + re.findall(r"\]\(([^)]+\.md)\)", text)
     assert links and all((Path(out) / l).exists() for l in links), links
@@ -390,5 +392,11 @@ def test_report_links_existing_images_and_names_the_sweep(tmp_path, capsys, monk
     hint = re.search(r"`(vbmsweep compare [^`]*--max-confirm[^`]*)`", (Path(out) / "report.md").read_text())
     args = build_parser().parse_args(shlex.split(hint.group(1))[1:])
     assert (args.dataset, args.max_confirm, args.max_confirm_fine) == (str(out), 5000, 1000)
+    capsys.readouterr()
+    assert main(["report", str(out), "--no-progress"]) == 0
+    assert capsys.readouterr().err == ""
+    assert main(["compare", str(out)]) == 0  # the confirmation's bars, one per stage
+    err = capsys.readouterr().err
+    assert "confirm at ts/10" in err and "confirm at ts/100" in err
     assert main(["report", str(tmp_path / "nothing")]) == 2
     assert "not a dataset folder" in capsys.readouterr().err

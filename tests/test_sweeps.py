@@ -594,3 +594,23 @@ def test_a_bad_combination_is_found_at_the_grid_corners():
     with pytest.raises(ConfigError, match="corner of the grid.*e0_m"):
         parse(text)
     parse(text.replace("10.0, 300", "4.0, 300"))
+
+
+def test_a_chunk_of_another_versions_columns_is_recomputed_on_resume(tmp_path, capsys):
+    # a dataset written before a metric existed: its chunk verifies (the manifest vouches for its
+    # bytes), but a resume must not mix two schemas in one dataset
+    import pyarrow.parquet as pq
+
+    text = 'name = "old"\nhorizon_s = 60.0\nchunk_size = 4\n[design.axes]\nu_switch_v = [4.0, 6.0, 8.0, 10.0, 12.0, 14.0]\n'
+    out, _ = _run(text, tmp_path / "d")
+    f = Path(out) / "runs" / "chunk-000000.parquet"
+    pq.write_table(pq.read_table(f).drop(["energy_per_hour_j"]), f)
+    man = json.loads((Path(out) / "manifest.json").read_text())
+    man["chunks"]["0"].update(bytes=f.stat().st_size, sha256=store.file_sha256(f))
+    (Path(out) / "manifest.json").write_text(json.dumps(man))
+    capsys.readouterr()
+    _run(text, tmp_path / "d")
+    assert "chunk-000000.parquet: written by another version" in capsys.readouterr().err
+    df = vbmsweep.load(out)
+    assert len(df) == 6 and df["energy_per_hour_j"].notna().all()
+    assert set(store.chunk_columns(f)) == set(runner.expected_columns(parse(text)))

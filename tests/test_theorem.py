@@ -145,7 +145,8 @@ def test_reproduce_lines_name_every_non_default_input_with_its_exact_value():
         for (_, row), line in zip(df.iterrows(), lines):
             words = shlex.split(line)
             assert words[:2] == ["vbmsweep", "simulate"] and words[-1] == "--json"
-            sets = _parse_sets([w for prev, w in pairwise(words) if prev == "--set"])
+            sets, start = _parse_sets([w for prev, w in pairwise(words) if prev == "--set"])
+            assert start == "trimmed"
             want = {k: row[k] / (factor if k == "ts_s" else 1) for k in
                     ("u_switch_v", "a_m", "b_n", "z_ref_m", "e0_m", "ts_s", "horizon_s")}
             if row["K2"] != PARAMETERS["K2"].default:
@@ -154,6 +155,10 @@ def test_reproduce_lines_name_every_non_default_input_with_its_exact_value():
             for k, v in want.items():  # the same float64, sign of zero included
                 assert np.float64(sets[k]).tobytes() == np.float64(v).tobytes(), (k, sets[k], v)
         assert theorem.reproduce_line(df.iloc[7], ts_factor=factor) == lines[7]
+    # a neutral-start dataset's run is reproduced with its start
+    neutral = theorem.reproduce_lines(df.assign(start="neutral").head(2))
+    assert all(_parse_sets([w for prev, w in pairwise(shlex.split(x)) if prev == "--set"])[1] == "neutral"
+               for x in neutral)
 
 
 def test_same_side_pairs_pair_successive_turning_points_on_each_side():

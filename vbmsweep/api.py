@@ -183,7 +183,7 @@ class Dataset:
         return overview_figure(self.table())
 
     def compare(self, tol=None, confirm: bool = False, max_confirm: int | None = None,
-                max_confirm_fine: int | None = None) -> CompareResult:
+                max_confirm_fine: int | None = None, progress: bool = True) -> CompareResult:
         """The theorem against the runs (``vbmsweep compare``): with ``confirm`` each counter-example
         is re-simulated at ts/10 and ts/100 (``max_confirm`` and ``max_confirm_fine`` cap how many,
         by a seeded sample); ``tol`` a :class:`vbmsweep.analysis.theorem.Tolerances`."""
@@ -194,17 +194,17 @@ class Dataset:
 
         tol = tol or theorem.Tolerances()
         ev, rep, cex = analyse(self.path, tol, confirm=confirm, max_confirm=max_confirm,
-                               max_confirm_fine=max_confirm_fine, df=self.to_pandas())
+                               max_confirm_fine=max_confirm_fine, df=self.to_pandas(), progress=progress)
         rows = [{"variant": v, **{k: val for k, val in rep[v].items() if not isinstance(val, (list, tuple, dict))}}
                 for v in bounds.VARIANTS]
         return CompareResult(summary=rep, table=pd.DataFrame(rows).set_index("variant"), verdicts=ev,
                              counterexamples=cex)
 
-    def report(self, confirm: bool = False, max_confirm: int | None = None) -> Path:
+    def report(self, confirm: bool = False, max_confirm: int | None = None, progress: bool = True) -> Path:
         """Write ``DATASET/report.md`` with its figures (``vbmsweep report``); its path."""
         from .viz.report import write_report
 
-        return write_report(self.path, confirm=confirm, max_confirm=max_confirm)
+        return write_report(self.path, confirm=confirm, max_confirm=max_confirm, progress=progress)
 
 
 def open(path: str | Path) -> Dataset:  # noqa: A001 (vbmsweep.open, as the users asked)

@@ -137,15 +137,15 @@ def verdict_classes(ev: pd.DataFrame, cex: pd.DataFrame, variant: str = "paper")
 
 def analyse(dataset: str | Path, tol: theorem.Tolerances = theorem.Tolerances(), confirm: bool = True,
             max_confirm: int | None = None, max_confirm_fine: int | None = None, df: pd.DataFrame | None = None,
-            ev: pd.DataFrame | None = None):
+            ev: pd.DataFrame | None = None, progress: bool = False):
     """``(ev, report, counterexamples)`` for a dataset (see :func:`vbmsweep.analysis.theorem.summary`);
     ``df``: its rows if already loaded (every column); ``ev``: their :func:`evaluate` with ``tol``
-    if already computed."""
+    if already computed; ``progress``: bars on stderr for the confirmation."""
     from ..sweep.store import load
 
     if ev is None:
         ev = evaluate(load(dataset) if df is None else df, tol)
     rep, cex = theorem.summary(ev, tol, confirm_runs=confirm, max_confirm=max_confirm,
-                               max_confirm_fine=max_confirm_fine)
+                               max_confirm_fine=max_confirm_fine, progress=progress)
     rep["ts_s"] = sorted(float(t) for t in ev["ts_s"].unique()) if "ts_s" in ev else []
     return ev, rep, cex

@@ -78,14 +78,17 @@ def _threshold(conclusion: str, tol: theorem.Tolerances) -> float:
 
 
 def falsify(search: Search = Search(), variant: str = "paper", budget: int = 3000, seed: int = 0,
-            conclusions=theorem.CONCLUSIONS, confirm_top: int = 10, progress=None):
+            conclusions=theorem.CONCLUSIONS, confirm_top: int = 10, progress: bool = False):
     """Run the search: ``(evaluated, worst)``.  ``evaluated`` holds every simulated run (inputs,
     metrics, verdicts, the conclusion searched, the generation); ``worst`` per conclusion the worst
     case found and confirmed (a dict with the inputs, the growths at ts, ts/10, ts/100, and a
     reproduce line), or the worst unconfirmed one with ``confirmed = False``, or None where no
     covered point broke it.  ``budget`` is the number of simulations, split over the conclusions
-    (confirmation not counted)."""
+    (confirmation not counted).  ``progress``: a bar of the simulations on stderr, with the
+    conclusion searched and the worst violation found so far."""
     from scipy.optimize import differential_evolution
+
+    from ..sweep.progress import bar
 
     if variant not in bounds.VARIANTS:
         raise ValueError(f"variant must be one of {bounds.VARIANTS}, got {variant!r}")
@@ -100,6 +103,7 @@ def falsify(search: Search = Search(), variant: str = "paper", budget: int = 300
     maxiter = max(0, per // pop - 1)
     evaluated: list[pd.DataFrame] = []
     worst: dict[str, dict | None] = {}
+    b = bar(len(conclusions) * pop * (maxiter + 1), "falsify", progress)
     for ci, conclusion in enumerate(conclusions):
         gen = [0]
 
@@ -115,13 +119,14 @@ def falsify(search: Search = Search(), variant: str = "paper", budget: int = 300
             sim["violation"] = s
             evaluated.append(sim)
             gen[0] += 1
-            if progress:
-                progress(conclusion, gen[0], float(np.max(s)))
+            b.update(x.shape[1])
+            b.set_postfix_str(f"{conclusion}: generation {gen[0]}, worst violation {float(np.max(s)):.4g}")
             return -s
 
         differential_evolution(f, lims, vectorized=True, updating="deferred", init="sobol", popsize=popsize,
                                maxiter=maxiter, seed=seed + ci, polish=False, tol=0.0, atol=0.0)
         worst[conclusion] = None
+    b.close()
     df = pd.concat(evaluated, ignore_index=True)
     df.insert(0, "run_id", np.arange(len(df)))
     for conclusion in conclusions:

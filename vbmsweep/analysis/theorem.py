@@ -137,25 +137,28 @@ theorem leaves them at their defaults (datasets written before the energy-conser
 motor_r_ohm that is refused today)."""
 
 
-def resimulate(rows: pd.DataFrame, factor: int = 1, chunk_size: int = 4096) -> pd.DataFrame:
+def resimulate(rows: pd.DataFrame, factor: int = 1, chunk_size: int = 4096, progress=None) -> pd.DataFrame:
     """The rows' (VSC) runs again with ts/``factor`` (exact stepping, float64): inputs and metrics
-    (the energy model's inputs at their defaults: they do not change the trajectory)."""
+    (the energy model's inputs at their defaults: they do not change the trajectory).
+    ``progress``: a callable given the runs of each finished chunk."""
     from ..sweep.runner import simulate_table
 
     return simulate_table(rows.drop(columns=[c for c in ENERGY_INPUTS if c in rows]), ts_factor=factor,
-                          chunk_size=chunk_size)
+                          chunk_size=chunk_size, progress=progress)
 
 
 def confirm(df: pd.DataFrame, ver: pd.DataFrame, tol: Tolerances = Tolerances(),
             factors=CONFIRM_FACTORS, max_runs: int | None = None,
-            max_final: int | None = None) -> pd.DataFrame:
+            max_final: int | None = None, progress: bool = False) -> pd.DataFrame:
     """Re-simulate the counter-examples at ts/factor for each factor in turn; a run goes on to the
     next factor only while it still breaks something there.  Returns, per counter-example row
     (index of ``df``), ``confirmed_<conclusion>_<variant>`` and, per factor, the growths seen
     (``growth_3a_m_ts<f>``, ``growth_3b_n_ts<f>``, ``diverged_ts<f>``).  ``max_runs`` caps the
     number re-simulated at the first factor and ``max_final`` at the last (the costly ts/100 stage):
     each a seeded uniform random sample of that stage's candidates, so the confirmed fraction among
-    them estimates the whole's; the runs left out get ``confirmed`` = NaN."""
+    them estimates the whole's; the runs left out get ``confirmed`` = NaN.  ``progress``: a bar
+    per stage on stderr."""
+    from ..sweep.progress import bar
     cex_cols = [f"counterexample_{c}_{v}" for c in CONCLUSIONS for v in bounds.VARIANTS]
     any_cex = ver[cex_cols].any(axis=1).to_numpy()
     idx = df.index[any_cex]
@@ -188,7 +191,8 @@ def confirm(df: pd.DataFrame, ver: pd.DataFrame, tol: Tolerances = Tolerances(),
             checked[idx.get_indexer(todo)] = True
         if len(todo) == 0:
             continue
-        fine = resimulate(df.loc[todo], f)
+        with bar(len(todo), f"confirm at ts/{f}", progress) as b:
+            fine = resimulate(df.loc[todo], f, progress=b.update)
         fine.index = todo
         fv = verdicts(fine, tol)
         for k in ("growth_3a_m", "growth_3b_n", "diverged", "alpha_e_m", "z_deepest_m"):
@@ -223,8 +227,8 @@ ALWAYS_SET = ("u_switch_v", "a_m", "b_n", "z_ref_m", "e0_m", "ts_s", "horizon_s"
 def reproduce_lines(df: pd.DataFrame, ts_factor: int = 1) -> list[str]:
     """For each row of ``df``, a ``vbmsweep simulate`` command that re-runs it: the inputs that
     differ from the defaults (and :data:`ALWAYS_SET`), each value written so that it parses back to
-    the same float64 (``repr``), ``ts_s`` divided by ``ts_factor``; the energy model's inputs left
-    out.  Each column's distinct values are formatted once (a 10^6-row grid has a few hundred)."""
+    the same float64 (``repr``), ``ts_s`` divided by ``ts_factor``, ``start`` where the run starts
+    neutral; the energy model's inputs left out.  Each column's distinct values are formatted once (a 10^6-row grid has a few hundred)."""
     pieces = []
     for k in INPUT_NAMES:
         if k not in df or k in ENERGY_INPUTS:
@@ -235,6 +239,8 @@ def reproduce_lines(df: pd.DataFrame, ts_factor: int = 1) -> list[str]:
         text = np.array([f" --set {k}={u!r}" if (k in ALWAYS_SET or u != default) else ""
                          for u in bits.view(np.float64).tolist()], dtype=object)
         pieces.append(text[inverse.reshape(-1)])
+    if "start" in df:  # a neutral-start dataset's runs (vbmsweep.engine.period.STARTS)
+        pieces.append(np.where(df["start"].to_numpy(object) == "neutral", " --set start=neutral", ""))
     return ["vbmsweep simulate" + "".join(t) + " --json" for t in zip(*pieces)] if pieces else \
         ["vbmsweep simulate --json"] * len(df)
 
@@ -245,7 +251,8 @@ def reproduce_line(row: pd.Series, ts_factor: int = 1) -> str:
 
 
 def summary(df: pd.DataFrame, tol: Tolerances = Tolerances(), confirm_runs: bool = True,
-            max_confirm: int | None = None, max_confirm_fine: int | None = None) -> tuple[dict, pd.DataFrame]:
+            max_confirm: int | None = None, max_confirm_fine: int | None = None,
+            progress: bool = False) -> tuple[dict, pd.DataFrame]:
     """The theorem against a dataset: ``(report, counterexamples)``.
 
     ``report`` has, per variant, ``covered``, ``counterexamples_3a``, ``confirmed_3a``,
@@ -257,7 +264,8 @@ def summary(df: pd.DataFrame, tol: Tolerances = Tolerances(), confirm_runs: bool
     reproduce line."""
     df = vsc_only(df)
     ver = verdicts(df, tol)
-    conf = confirm(df, ver, tol, max_runs=max_confirm, max_final=max_confirm_fine) if confirm_runs else None
+    conf = confirm(df, ver, tol, max_runs=max_confirm, max_final=max_confirm_fine,
+                   progress=progress) if confirm_runs else None
     scope = in_scope(df)
     rep: dict = {"vsc_runs": int(len(df)), "out_of_scope": int((~scope).sum()),
                  "with_alpha": int(np.isfinite(column_or_default(df, "alpha_e_m", np.nan)).sum()),

@@ -80,7 +80,8 @@ def cmd_compare(args) -> int:
     use_cpu_devices(args.devices)
     try:
         path, rep, cex = report(args.dataset, args.out_dir, tolerances_from_args(args), confirm=not args.no_confirm,
-                                max_confirm=args.max_confirm, max_confirm_fine=args.max_confirm_fine)
+                                max_confirm=args.max_confirm, max_confirm_fine=args.max_confirm_fine,
+                                progress=not args.no_progress)
     except (FileNotFoundError, ValueError) as exc:
         raise CliError(str(exc)) from None
     if args.json:
@@ -114,12 +115,8 @@ def cmd_falsify(args) -> int:
     except (ConfigError, ValueError) as exc:
         raise CliError(str(exc)) from None
 
-    def progress(conclusion, gen, best):
-        if not args.json:
-            print(f"  {conclusion}: generation {gen}, worst violation in it {best:.4g}", file=sys.stderr)
-
     evaluated, worst = falsify(search, variant=args.variant, budget=args.budget, seed=args.seed,
-                               progress=None if args.no_progress else progress)
+                               progress=not args.no_progress)
     out = Path(args.out or f"results/falsify-{args.variant}")
     meta = {"variant": args.variant, "budget": str(args.budget), "seed": str(args.seed),
             "search_box": json.dumps(search.box), "search_base": json.dumps(search.base),
@@ -192,7 +189,8 @@ def cmd_refine(args) -> int:
         raise CliError(str(exc)) from None
     check_writable_dir(args.out or f"{exp.output}-critical", "--out")
     try:
-        out = refine_experiment(exp, out=args.out, tol_v=args.tol_v, th=thresholds_from_args(args), criterion=args.criterion)
+        out = refine_experiment(exp, out=args.out, tol_v=args.tol_v, th=thresholds_from_args(args),
+                                criterion=args.criterion, progress=not args.no_progress)
     except (ConfigError, ValueError) as exc:
         raise CliError(str(exc)) from None
     print(f"critical U_switch dataset: {out}")
@@ -216,7 +214,8 @@ def cmd_energy_report(args) -> int:
             raise CliError(f"--reference {k}: one of {', '.join(ref)}")
         ref[k] = v
     try:
-        print(report(args.dataset, args.out_dir, ref, tune=args.tune, budget=args.budget, seed=args.seed))
+        print(report(args.dataset, args.out_dir, ref, tune=args.tune, budget=args.budget, seed=args.seed,
+                     progress=not args.no_progress))
     except (ValueError, FileNotFoundError) as exc:
         raise CliError(str(exc)) from None
     return 0

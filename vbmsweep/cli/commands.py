@@ -305,7 +305,9 @@ def cmd_report(args) -> int:
     check_dataset_folder(args.dataset, "report")
     try:
         dataset_chunks(args.dataset, warn=False)
-        print(f"report: {write_report(args.dataset, confirm=args.confirm, max_confirm=args.max_confirm)}")
+        path = write_report(args.dataset, confirm=args.confirm, max_confirm=args.max_confirm,
+                            progress=not args.no_progress)
+        print(f"report: {path}")
     except (FileNotFoundError, ValueError) as exc:
         raise CliError(str(exc)) from None
     return 0

@@ -160,6 +160,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="... and at most this many of the survivors at ts/100, the costly stage (default: all); "
                          "a sample gives the confirmed fraction with its exact 95 %% interval")
     cp.add_argument("--devices", type=int, default=None, help="CPU devices to shard over (default: all cores)")
+    cp.add_argument("--no-progress", action="store_true", help="no progress bars on stderr")
     cp.set_defaults(func=cmd_compare)
 
     fz = sub.add_parser("falsify", help="search the covered set for the worst violation of 3(a), 3(b), "
@@ -177,7 +178,7 @@ def build_parser() -> argparse.ArgumentParser:
     fz.add_argument("--tol-3a-m", type=float, default=0.01, help="3(a) tolerance [m] (0.01)")
     fz.add_argument("--tol-3b-n", type=float, default=1e-3, help="3(b) tolerance [N] (0.001)")
     fz.add_argument("--max-amplitude-m", type=float, default=5.0, help="bounded: cycle amplitude at most this [m] (5)")
-    fz.add_argument("--no-progress", action="store_true", help="no per-generation lines on stderr")
+    fz.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     fz.add_argument("--devices", type=int, default=None, help="CPU devices to shard over (default: all cores)")
     fz.set_defaults(func=cmd_falsify)
 
@@ -202,6 +203,7 @@ def build_parser() -> argparse.ArgumentParser:
                          "turning points (fails on most runs at ts = 0.1 s, see docs/theorem.md)")
     rf.add_argument("--devices", type=int, default=None, help="CPU devices to shard over (default: all cores)")
     add_threshold_options(rf)
+    rf.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     rf.set_defaults(func=cmd_refine)
 
     rp = sub.add_parser("report", help="write DATASET/report.md: what was swept, the theorem per variant, the worst "
@@ -211,6 +213,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="re-simulate counter-examples at ts/10 and ts/100 (default: report them as seen at ts)")
     rp.add_argument("--max-confirm", type=int, default=None,
                     help="with --confirm, re-simulate at most this many, a seeded random sample (default: all)")
+    rp.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     rp.set_defaults(func=cmd_report)
 
     er = sub.add_parser("energy-report", help="VSC against tuned PID baselines (needs both in one dataset)")
@@ -224,6 +227,7 @@ def build_parser() -> argparse.ArgumentParser:
     er.add_argument("--budget", type=int, default=400, help="simulations per PID tuning with --tune de (400)")
     er.add_argument("--seed", type=int, default=0, help="optimiser seed (0)")
     er.add_argument("--devices", type=int, default=None, help="CPU devices to shard over (default: all cores)")
+    er.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     er.set_defaults(func=cmd_energy_report)
     return ap
 

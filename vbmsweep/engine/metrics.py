@@ -73,7 +73,7 @@ METRIC_NAMES = (
     "diverged", "diverged_at_s", "final_error_m", "max_abs_error_m", "rms_error_m",
     "cycle_amplitude_m", "alpha_errors_m", "on_time_s", "brake_releases", "switch_count",
     "volt_seconds", "energy_j", "regen_j", "hydraulic_work_out_j", "hydraulic_work_in_j", "hydraulic_work_j",
-    "alpha_e_m", "alpha_f_net_n", "peak_errors_m", "growth_3a_m", "exit_f_net_n", "growth_3b_n",
+    "energy_per_hour_j", "alpha_e_m", "alpha_f_net_n", "peak_errors_m", "growth_3a_m", "exit_f_net_n", "growth_3b_n",
     "eta_measured_n_per_s", "z_deepest_m", "limit_cycle_m",
 )
 
@@ -95,6 +95,7 @@ METRIC_DOCS = {
     "hydraulic_work_out_j": ("J", "the integral of rho g Z dV while water is pumped out against the pressure (Z dF with dF > 0)"),
     "hydraulic_work_in_j": ("J", "the same while the pressure pushes water in (dF < 0)"),
     "hydraulic_work_j": ("J", "hydraulic_work_out_j + hydraulic_work_in_j"),
+    "energy_per_hour_j": ("J/h", "the settled cost: energy_j drawn over the last quarter of the horizon (cycle_amplitude_m's window, after the start transient), per hour; NaN for a run that diverged"),
     "alpha_e_m": ("m", "signed E at alpha, the first sample where U returns to 0 from region 2 with |E| > a; NaN if there is none"),
     "alpha_f_net_n": ("N", "signed F_net at alpha; NaN if there is none"),
     "peak_errors_m": ("m", f"the signed peaks (sampled turning points) of the first {N_CYCLE} completed excursions outside the band (NaN-padded)"),
@@ -126,6 +127,7 @@ class MetricsCarry(NamedTuple):
     regen_j: Any
     hydraulic_work_out_j: Any
     hydraulic_work_in_j: Any
+    cycle_energy_j: Any  # energy_j over the periods ending in the cycle window (last quarter)
     cy: Any  # CycleCarry
 
 
@@ -173,7 +175,7 @@ def init(e0_m, z0_m, a_m) -> MetricsCarry:
         sum_e2=z, max_abs_e=jnp.abs(e0_m), cycle_max_abs_e=z,
         alpha=jnp.full(jnp.shape(e0_m) + (N_ALPHA,), jnp.nan, dtype=z.dtype), n_alpha=i,
         on_time_s=z, brake_releases=i, switch_count=i, volt_seconds=z, energy_j=z, regen_j=z,
-        hydraulic_work_out_j=z, hydraulic_work_in_j=z, cy=init_cycle(e0_m, z0_m, a_m),
+        hydraulic_work_out_j=z, hydraulic_work_in_j=z, cycle_energy_j=z, cy=init_cycle(e0_m, z0_m, a_m),
     )
 
 
@@ -314,6 +316,7 @@ def update(m: MetricsCarry, *, live, ts_s, u_prev_v, u_v, e_next_m, t_next_s,
     on = (u_v != 0)
     release = live & (u_prev_v == 0) & on
     regen = jnp.maximum(jnp.minimum(jnp.maximum(-power_w, 0.0) * ts_s, eta * work_in_j), 0.0)
+    energy = jnp.where(live, jnp.maximum(power_w, 0.0) * ts_s, 0.0) + jnp.where(release, brake_release_j, 0.0)
     return MetricsCarry(
         diverged_at_s=jnp.where(live & diverged_now, t_next_s, m.diverged_at_s),
         sum_e2=m.sum_e2 + jnp.where(live, e_next_m * e_next_m, 0.0),
@@ -326,11 +329,11 @@ def update(m: MetricsCarry, *, live, ts_s, u_prev_v, u_v, e_next_m, t_next_s,
         brake_releases=m.brake_releases + release.astype(jnp.int32),
         switch_count=m.switch_count + (live & (u_prev_v != u_v)).astype(jnp.int32),
         volt_seconds=m.volt_seconds + jnp.where(live, jnp.abs(u_v) * ts_s, 0.0),
-        energy_j=m.energy_j + jnp.where(live, jnp.maximum(power_w, 0.0) * ts_s, 0.0)
-        + jnp.where(release, brake_release_j, 0.0),
+        energy_j=m.energy_j + energy,
         regen_j=m.regen_j + jnp.where(live, regen, 0.0),
         hydraulic_work_out_j=m.hydraulic_work_out_j + jnp.where(live, work_out_j, 0.0),
         hydraulic_work_in_j=m.hydraulic_work_in_j + jnp.where(live, work_in_j, 0.0),
+        cycle_energy_j=m.cycle_energy_j + jnp.where(in_cycle_window, energy, 0.0),
         cy=m.cy,
     )
 
@@ -367,6 +370,10 @@ def finalize(m: MetricsCarry, final_e_m, horizon_s, ts_s) -> dict[str, Any]:
     n = jnp.round(jnp.where(div, m.diverged_at_s, horizon_s) / ts_s)
     n = jnp.maximum(n, 1.0).astype(m.sum_e2.dtype)
     cycle = jnp.where(div, jnp.maximum(m.cycle_max_abs_e, jnp.abs(final_e_m)), m.cycle_max_abs_e)
+    # the window's periods: those ending at k ts with 0.75 horizon <= k ts <= horizon (in_cycle_window)
+    n_run = jnp.round(horizon_s / ts_s)
+    k0 = jnp.ceil((0.75 * horizon_s - 1e-9 * horizon_s) / ts_s)
+    window_s = jnp.maximum(n_run - k0 + 1.0, 1.0) * ts_s
     return {
         "diverged": div,
         "diverged_at_s": jnp.where(div, m.diverged_at_s, jnp.nan),
@@ -384,5 +391,6 @@ def finalize(m: MetricsCarry, final_e_m, horizon_s, ts_s) -> dict[str, Any]:
         "hydraulic_work_out_j": m.hydraulic_work_out_j,
         "hydraulic_work_in_j": m.hydraulic_work_in_j,
         "hydraulic_work_j": m.hydraulic_work_out_j + m.hydraulic_work_in_j,
+        "energy_per_hour_j": jnp.where(div, jnp.nan, m.cycle_energy_j * (3600.0 / window_s)),
         **finalize_cycle(m.cy),
     }

@@ -160,19 +160,21 @@ def simulate_chunk(exp: Experiment, index: int, varying: RunParams | None = None
 
 
 def simulate_table(rows, ts_factor: int = 1, controller=None, chunk_size: int = 4096, observer: bool = False,
-                   pad_to: int | None = None, vary: tuple[str, ...] = ()):
+                   pad_to: int | None = None, vary: tuple[str, ...] = (), progress=None):
     """Simulate the runs a table describes: :func:`_simulate_table` per value of its ``start``
-    column (a neutral-start dataset's rows carry one; a table without it starts trimmed)."""
+    column (a neutral-start dataset's rows carry one; a table without it starts trimmed).
+    ``progress``: a callable given the runs of each finished chunk."""
     import pandas as pd
 
+    args = (ts_factor, controller, chunk_size, observer, pad_to, vary)
     if "start" not in rows.columns or rows.empty:
-        return _simulate_table(rows, ts_factor, controller, chunk_size, observer, pad_to, vary, "trimmed")
-    parts = [_simulate_table(g.drop(columns="start"), ts_factor, controller, chunk_size, observer, pad_to, vary,
-                             str(start)).assign(start=start) for start, g in rows.groupby("start", sort=False)]
+        return _simulate_table(rows, *args, "trimmed", progress)
+    parts = [_simulate_table(g.drop(columns="start"), *args, str(start), progress).assign(start=start)
+             for start, g in rows.groupby("start", sort=False)]
     return pd.concat(parts).loc[rows.index]
 
 
-def _simulate_table(rows, ts_factor, controller, chunk_size, observer, pad_to, vary, start):
+def _simulate_table(rows, ts_factor, controller, chunk_size, observer, pad_to, vary, start, progress):
     """Simulate the runs a table describes (one row per run, columns named as the simulator's
     inputs; missing inputs take their defaults) with ts divided by ``ts_factor`` (exact stepping,
     float64): a DataFrame of the given inputs and every metric, on the table's index.  The
@@ -203,7 +205,7 @@ def _simulate_table(rows, ts_factor, controller, chunk_size, observer, pad_to, v
     varying = varying._replace(**{k: True for k in vary if len(rows) > 1})
     steps = int(np.max(np.round(np.asarray(params.horizon_s) / np.asarray(params.ts_s))))
     m = simulate(params, n_periods=max(1, steps), method="exact", dtype="float64", chunk_size=chunk_size,
-                 controller=controller, observer=observer, varying=varying, start=start)
+                 controller=controller, observer=observer, varying=varying, start=start, progress=progress)
     out = rows[names].iloc[:n].copy()
     out["ts_s"] = values["ts_s"][:n]
     for k in METRIC_NAMES:
@@ -288,6 +290,12 @@ def run_experiment(exp: Experiment, *, force: bool = False, progress: bool = Tru
         raise RunError(str(exc)) from None
 
 
+def expected_columns(exp: Experiment) -> list[str]:
+    """The columns :func:`simulate_chunk` writes for ``exp`` (in its order)."""
+    names = ["run_id", "point", "scenario", "replicate", *params_to_columns(make_params({})[0]), "substeps"]
+    return names + (["start"] if exp.start != "trimmed" else []) + list(METRIC_NAMES)
+
+
 def verify_chunks(exp: Experiment, records: dict[int, dict]) -> list[tuple[int | str, str]]:
     """Check every chunk file on disk against the manifest's record of it (size and sha256 of the
     whole file, run range and row count); remove what the manifest does not vouch for, so it is
@@ -300,6 +308,7 @@ def verify_chunks(exp: Experiment, records: dict[int, dict]) -> list[tuple[int |
                 or rec.get("first_run") != i * exp.chunk_size):
             del records[i]
     on_disk = {store.chunk_index(p.name): p for p in store.chunk_files(out)}
+    want = set(expected_columns(exp))
     for i, p in sorted(on_disk.items()):
         if i >= n_chunks(exp):
             why = "beyond the experiment's last chunk"
@@ -307,6 +316,8 @@ def verify_chunks(exp: Experiment, records: dict[int, dict]) -> list[tuple[int |
             why = "not recorded in the manifest"
         else:
             why = store.record_problem(p, records[i])
+            if why is None and set(store.chunk_columns(p)) != want:  # rows of a mixed schema never
+                why = "written by another version of vbmsweep (its columns differ from this version's)"
         if why:
             if p.is_dir() and not p.is_symlink():  # not vbmsweep's to delete
                 raise RunError(f"{p} is a folder where a chunk file belongs; move it away and re-run")
@@ -391,7 +402,8 @@ def run_local(exp: Experiment, todo: list[int], meta: dict, on_record=None) -> I
 
 
 def _progress(total: int, initial: int, name: str, enabled: bool):
-    from tqdm.auto import tqdm
+    from .progress import bar
 
-    return tqdm(total=total, initial=initial, unit="runs", desc=name, disable=not enabled,
-                file=sys.stderr, dynamic_ncols=True, smoothing=0.1)
+    b = bar(total, name, enabled, initial=initial)
+    b.leave = True  # a sweep's bar stays: it says how many runs it did
+    return b

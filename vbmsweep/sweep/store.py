@@ -245,6 +245,13 @@ def record_problem(path: Path, record: dict) -> str | None:
     return None
 
 
+def chunk_columns(path: str | Path) -> list[str]:
+    """The column names of one chunk file (its Parquet schema; no data is read)."""
+    import pyarrow.parquet as pq
+
+    return list(pq.read_schema(path).names)
+
+
 def recorded_chunks(man: dict | None) -> dict[int, dict]:
     """The chunk records of a manifest by index ({} for a manifest that records none)."""
     out = {}

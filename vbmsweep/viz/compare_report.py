@@ -76,17 +76,18 @@ def _fmt_rate(k: int, n: int, cp_hi: float) -> str:
 
 def report(dataset: str | Path, out_dir: str | Path | None = None, tol: theorem.Tolerances = theorem.Tolerances(),
            confirm: bool = True, max_confirm: int | None = None, max_confirm_fine: int | None = None,
-           df: pd.DataFrame | None = None, ev: pd.DataFrame | None = None):
+           df: pd.DataFrame | None = None, ev: pd.DataFrame | None = None, progress: bool = False):
     """Write ``compare.md`` and its figures (default ``DATASET/compare``) and
     ``DATASET/counterexamples.parquet``; returns ``(path, report, counterexamples)``.  ``df``: the
     dataset's rows if already loaded (every column); ``ev``: their
-    :func:`vbmsweep.analysis.compare.evaluate` with ``tol`` if already computed."""
+    :func:`vbmsweep.analysis.compare.evaluate` with ``tol`` if already computed; ``progress``: bars
+    on stderr for the confirmation."""
     from ..sweep import store
     from .maps import map_figure
 
     dataset = Path(dataset)
     out_dir = Path(out_dir) if out_dir is not None else dataset / "compare"
-    ev, rep, cex = analyse(dataset, tol, confirm, max_confirm, max_confirm_fine, df=df, ev=ev)
+    ev, rep, cex = analyse(dataset, tol, confirm, max_confirm, max_confirm_fine, df=df, ev=ev, progress=progress)
     out_dir.mkdir(parents=True, exist_ok=True)  # after the dataset is read: nothing made beside a non-dataset
     name = (store.read_manifest(dataset) or {}).get("experiment", dataset.name)
     ts = ", ".join(f"{t:g}" for t in rep["ts_s"])

@@ -71,10 +71,13 @@ def _f(x, fmt=".1f"):
 
 
 def report(dataset: str | Path, out_dir: str | Path | None = None, reference: dict[str, float] = REFERENCE,
-           tune: str = "de", budget: int = 400, seed: int = 0) -> Path:
+           tune: str = "de", budget: int = 400, seed: int = 0, progress: bool = False) -> Path:
     """Write ``energy.md``, ``energy_conditions.csv``, ``pid_runs.parquet`` (every PID run the
     tuning evaluated) and ``pareto.png``.  ``tune``: ``de`` (differential evolution, ``budget``
-    runs per tuning) or ``grid`` (the sweep's own PID runs)."""
+    runs per tuning) or ``grid`` (the sweep's own PID runs).  ``progress``: a bar of the tunings
+    on stderr."""
+    from ..analysis.energy import GROUP_KEYS
+    from ..sweep.progress import bar
     from ..sweep.store import load, read_manifest
 
     dataset = Path(dataset)
@@ -101,7 +104,14 @@ def report(dataset: str | Path, out_dir: str | Path | None = None, reference: di
     else:
         raise ValueError(f"tune must be 'de' or 'grid', got {tune!r}")
     runs: list[pd.DataFrame] = []
-    table = compare_conditions(df, reference, tuner, runs_out=runs)
+    n_tunings = 2 * df.groupby([k for k in GROUP_KEYS if k in df], sort=False).ngroups if tuner else 0
+    with bar(n_tunings, "tune PID", progress and tuner is not None, unit="tunings") as b:
+        def counted(*args, tuner=tuner):
+            out = tuner(*args)
+            b.update()
+            return out
+
+        table = compare_conditions(df, reference, counted if tuner else None, runs_out=runs)
     pid_runs = pd.concat(runs, ignore_index=True) if runs else pd.DataFrame()
     store.write_text_atomic(out_dir / "energy_conditions.csv", table.to_csv(index=False))
     if len(pid_runs):

@@ -36,12 +36,18 @@ def _energy_lines(df: pd.DataFrame) -> list[str]:
         return []
     names = {0: "VSC", 1: "PID", 2: "PID + F_net feedback"}
     ctrl = df["controller_id"] if "controller_id" in df else pd.Series(0, index=df.index)
-    lines = ["## Energy", "", "Per controller, over the runs that did not diverge (the drive model of docs/energy.md):", "",
-             "| controller | runs | energy_j median | energy_j mean | on_time_s median | rms_error_m median |",
-             "|---|---:|---:|---:|---:|---:|"]
+    per_hour = "energy_per_hour_j" in df
+    lines = ["## Energy", "", "Per controller, over the runs that did not diverge (the drive model of docs/energy.md). "
+             "`energy_j` is over the whole horizon, the start transient included"
+             + ("; `energy_per_hour_j` is the settled cost, over the last quarter of the horizon, per hour" if per_hour
+                else "") + ":", "",
+             "| controller | runs | energy_j median | energy_j mean |" + (" energy_per_hour_j median |" if per_hour else "")
+             + " on_time_s median | rms_error_m median |",
+             "|---|---:|---:|---:|" + ("---:|" if per_hour else "") + "---:|---:|"]
     for cid, g in df[~df["diverged"].astype(bool)].groupby(ctrl):
         lines.append(f"| {names.get(int(cid), int(cid))} | {len(g)} | {g['energy_j'].median():.1f} | "
-                     f"{g['energy_j'].mean():.1f} | {g['on_time_s'].median():.1f} | {g['rms_error_m'].median():.3f} |")
+                     f"{g['energy_j'].mean():.1f} |" + (f" {g['energy_per_hour_j'].median():.1f} |" if per_hour else "")
+                     + f" {g['on_time_s'].median():.1f} | {g['rms_error_m'].median():.3f} |")
     return lines + [""]
 
 
@@ -92,20 +98,37 @@ def verdict_lines(rep: dict, ev, confirmed: bool) -> list[str]:
     return lines + ["Rates are one-sided 95 % upper bounds (exact binomial).", ""]
 
 
-def write_report(dataset: str | Path, confirm: bool = False, max_confirm: int | None = None) -> Path:
+REPORT_STEPS = 4
+"""What a report's progress bar counts: load the rows, evaluate them, draw the stability figure,
+write compare/ (its confirmation, with --confirm, has bars of its own)."""
+
+
+def write_report(dataset: str | Path, confirm: bool = False, max_confirm: int | None = None,
+                 progress: bool = False) -> Path:
     """Write ``DATASET/report.md`` (and the figures it links: ``stability.png`` and ``compare/``).
     ``confirm`` re-simulates counter-examples at ts/10 and ts/100 (:func:`vbmsweep.viz.compare_report.report`);
-    without it every counter-example is reported as seen at the dataset's ts."""
+    without it every counter-example is reported as seen at the dataset's ts.  ``progress``: a bar
+    of its :data:`REPORT_STEPS` steps on stderr."""
+    from ..sweep.progress import bar
+
+    with bar(REPORT_STEPS, "report", progress, unit="steps") as steps:
+        return _write_report(Path(dataset), confirm, max_confirm, progress, steps)
+
+
+def _write_report(dataset: Path, confirm: bool, max_confirm: int | None, progress: bool, steps) -> Path:
     from ..analysis.compare import evaluate
     from ..sweep.store import load, read_manifest, read_metadata, write_text_atomic
     from . import compare_report
     from .maps import overview_figure
     from .plots import save_figure
 
-    dataset = Path(dataset)
-    scalar = INPUTS + ("diverged", "energy_j", "on_time_s", "rms_error_m", "cycle_amplitude_m")
+    scalar = INPUTS + ("diverged", "energy_j", "energy_per_hour_j", "on_time_s", "rms_error_m", "cycle_amplitude_m")
+    steps.set_postfix_str("load")
     rows = load(dataset)  # every column, once
+    steps.update()
+    steps.set_postfix_str("evaluate")
     ev = evaluate(rows)  # the per-run table, once: the figures and the comparison only read it
+    steps.update()
     df = rows[[c for c in scalar if c in rows]]
     manifest = read_manifest(dataset) or {}
     meta = read_metadata(dataset)
@@ -116,12 +139,16 @@ def write_report(dataset: str | Path, confirm: bool = False, max_confirm: int | 
              "## What was swept", "", "| input | values | from | to |", "|---|---:|---:|---:|"]
     lines += [f"| {n} | {k} | {lo:g} | {hi:g} |" for n, k, lo, hi in swept_inputs(df)]
     lines += ["", f"Diverged: {int(df['diverged'].sum()):,} runs ({df['diverged'].mean():.1%}).", ""]
+    steps.set_postfix_str("stability figure")
     fig = overview_figure(ev)
     if fig is not None:
         save_figure(fig, dataset / "stability.png")
         lines += ["![stability](stability.png)", ""]
+    steps.update()
+    steps.set_postfix_str("compare")
     path_c, rep, cex = compare_report.report(dataset, dataset / "compare", confirm=confirm, max_confirm=max_confirm,
-                                             df=rows, ev=ev)
+                                             df=rows, ev=ev, progress=progress)
+    steps.update()
     lines += ["## The theorem against the runs", "",
               "A run is covered when the paper's conditions admit it (eqs. 95, 107, 113 at its own |E(α)| and deepest "
               "point, an admissible η at most the F_net rate it measured). "
