@@ -1,0 +1,122 @@
+"""The continuous-time reference (vbmsweep.engine.continuous) against an independent event-driven
+scipy simulator, against closed forms of its modes, and against the sampled engine as ts -> 0."""
+
+import numpy as np
+import pytest
+from reference import TABLE2
+from reference_ct import ct_run
+from scipy.integrate import solve_ivp
+from scipy.optimize import brentq
+
+from vbmsweep.engine import continuous as ct
+from vbmsweep.engine.integrate import simulate
+from vbmsweep.engine.params import make_params
+
+CASES = [
+    dict(u_switch=14.0, e0=2.0),
+    dict(u_switch=8.0, e0=-3.0),
+    dict(u_switch=6.0, e0=0.6),  # below the limit cycle: 3(a) breaks
+    dict(u_switch=14.0, e0=1.0, b=0.1, z_ref=53.7),
+    dict(u_switch=4.0, e0=3.0, z_ref=80.0),
+    dict(u_switch=10.0, e0=-1.5, a=1.0, b=0.05, f_dist=0.1, neutral=True),
+]
+
+
+def _batch(cases, horizon=600.0, **extra):
+    keys = dict(u_switch="u_switch_v", e0="e0_m", z_ref="z_ref_m", b="b_n", a="a_m", f_dist="f_dist_n")
+    rows = [{keys[k]: v for k, v in c.items() if k in keys} for c in cases]
+    names = sorted({k for r in rows for k in r})
+    from vbmsweep.engine.params import PARAMETERS
+
+    vals = {k: np.array([r.get(k, PARAMETERS[k].default) for r in rows]) for k in names}
+    vals["horizon_s"] = np.full(len(rows), horizon)
+    vals.update({k: np.full(len(rows), v) for k, v in extra.items()})
+    return make_params(vals)[0]
+
+
+def test_matches_an_independent_event_driven_scipy_simulator():
+    # DOP853 at rtol 1e-12 with terminal events and its own sliding mode (tests/reference_ct.py)
+    trimmed = [c for c in CASES if not c.get("neutral")]
+    neutral = [c for c in CASES if c.get("neutral")]
+    for group, start in ((trimmed, "trimmed"), (neutral, "neutral")):
+        got = ct.simulate(_batch(group), start=start)
+        for i, c in enumerate(group):
+            want = ct_run(horizon=600.0, **c)
+            assert got["alpha_e_m"][i] == pytest.approx(want["alpha_e_m"], abs=1e-9), c
+            for k in ("growth_3a_m", "growth_3b_n"):
+                assert got[k][i] == pytest.approx(want[k], abs=1e-9, nan_ok=True), (c, k)
+            assert len(got["exit_f_net_n"][i][np.isfinite(got["exit_f_net_n"][i])]) == len(want["exits"]), c
+    assert ct.simulate(_batch(CASES[2:3]))["growth_3a_m"][0] > 0.15  # the start below the cycle grows
+
+
+def test_the_brake_mode_is_its_two_exponentials():
+    # a neutral start inside the band with an upward load: F stays frozen, Z follows
+    # Z* + c1 exp(l1 t) + c2 exp(l2 t), and the run leaves the band at E = +a when that reaches it
+    rg = TABLE2["rho"] * TABLE2["g"]
+    q, k, t2 = TABLE2["psi"] * rg, TABLE2["K2"] / (TABLE2["T2_s"] * rg), TABLE2["T2_s"]
+    z_ref, a, fd = 50.0, 0.5, 0.01
+    out = ct.simulate(_batch([dict(e0=0.0, f_dist=fd)], horizon=200.0), start="neutral", record=True)
+    ev = out["events"][0]
+    t_exit, z_exit = next((t, z) for t, name, _, z, *_ in ev if name == "band")
+    disc = np.sqrt(1 / t2 ** 2 + 4 * k * q)
+    l1, l2 = (-1 / t2 + disc) / 2, (-1 / t2 - disc) / 2
+    f0 = q * z_ref  # neutral: F(0) = psi rho g Z(0)
+    z_eq = (f0 + fd) / q
+    w0 = z_ref - z_eq
+    c1 = -l2 * w0 / (l1 - l2)
+    c2 = w0 - c1
+
+    def z(t):
+        return z_eq + c1 * np.exp(l1 * t) + c2 * np.exp(l2 * t)
+
+    assert t_exit == pytest.approx(brentq(lambda t: z(t) - (z_ref - a), 1e-6, 200.0, xtol=1e-14), abs=1e-9)
+    assert z_exit == pytest.approx(z_ref - a, abs=1e-12)
+
+
+def test_a_motor_stretch_without_pressure_load_has_linear_f():
+    # kz/ku = 0: dF/dt = rho g K1 A U exactly, so F(alpha) = F(0) - rho g K1 A U_switch t_alpha, and
+    # t_alpha (F_net reaching -b) agrees with DOP853 on the same ODE
+    p = _batch([dict(u_switch=10.0, e0=2.0)], horizon=30.0, kz_ku=0.0)
+    out = ct.simulate(p, record=True)
+    t_a, name, mode, z_a, v_a, f_a, fn_a, e_a = out["events"][0][1]
+    assert name == "surface" and mode == "brake"
+    rg = TABLE2["rho"] * TABLE2["g"]
+    r = rg * TABLE2["K1"] * TABLE2["A_m2"]
+    f0 = TABLE2["psi"] * rg * 48.0
+    assert f_a == pytest.approx(f0 - r * 10.0 * t_a, abs=1e-13)
+    q, k, t2 = TABLE2["psi"] * rg, TABLE2["K2"] / (TABLE2["T2_s"] * rg), TABLE2["T2_s"]
+
+    def rhs(t, x):
+        return [x[1], -x[1] / t2 - k * (x[2] - q * x[0]), -r * 10.0]
+
+    hit = lambda t, x: x[2] - q * x[0] + 0.035  # noqa: E731
+    hit.terminal = True
+    sol = solve_ivp(rhs, (0, 30), [48.0, 0.0, f0], method="DOP853", rtol=1e-12, atol=1e-15, events=hit)
+    assert t_a == pytest.approx(sol.t_events[0][0], abs=1e-10)
+    assert fn_a == pytest.approx(-0.035, abs=1e-13)
+
+
+@pytest.mark.slow
+def test_the_sampled_engine_converges_to_it_as_ts_goes_to_zero():
+    cases = CASES[:5]
+    got = ct.simulate(_batch(cases))
+    err = {}
+    for f in (1, 10, 100):
+        m = simulate(_batch(cases, ts_s=0.1 / f), n_periods=6000 * f)
+        err[f] = {k: np.max(np.abs(m[k] - got[k])) for k in ("alpha_e_m", "z_deepest_m", "cycle_amplitude_m")}
+    for k in err[1]:
+        assert err[100][k] < err[10][k] < err[1][k], (k, err)
+    assert err[100]["alpha_e_m"] < 1e-5 and err[100]["cycle_amplitude_m"] < 0.01
+
+
+def test_a_diverging_run_is_caught_and_frozen():
+    # 2 V cannot beat the pressure load at 90 m (3.0 V): the piston meets its stop (saturated) and
+    # the vehicle sinks past the divergence depth
+    out = ct.simulate(_batch([dict(u_switch=2.0, e0=3.0, z_ref=90.0)], div_depth_m=95.0))
+    assert out["diverged"][0] and 0 < out["diverged_at_s"][0] < 600
+    assert out["final_error_m"][0] == pytest.approx(90.0 - 95.0, abs=1e-9)
+
+
+def test_psi_zero_is_refused_naming_it():
+    with pytest.raises(ValueError, match="psi"):
+        ct.simulate(_batch([dict(e0=2.0)], psi=0.0))
