@@ -7,9 +7,8 @@ event that fired, not from tolerances on the state."""
 from __future__ import annotations
 
 import numpy as np
-from scipy.integrate import solve_ivp
-
 from reference import TABLE2
+from scipy.integrate import solve_ivp
 
 
 def ct_run(u_switch=14.0, a=0.5, b=0.035, z_ref=50.0, e0=1.0, f_dist=0.0, horizon=600.0, neutral=False, **plant):
