@@ -58,7 +58,8 @@ def test_falsify_cli_writes_a_dataset(tmp_path, capsys):
     assert set(res["box"]) == {"u_switch_v", "e0_m"}
     w = res["worst"]["3a"]
     # starts below the limit cycle grow: the counter-example region, confirmed
-    assert w["confirmed"] and w["growth_3a_m_ts100"] > 0.1 and w["reproduce"].startswith("vbmsweep simulate")
+    assert w["confirmed"] and w["growth_3a_m_ct"] > 0.1 and w["reproduce"].startswith("vbmsweep simulate")
+    assert w["verdict"] == "confirmed" and w["growth_3a_ct_unc_m"] < 1e-6
 
     import pandas as pd
 

@@ -391,12 +391,20 @@ def test_report_links_existing_images_and_names_the_sweep(tmp_path, capsys, monk
     assert main(["report", str(out)]) == 0
     hint = re.search(r"`(vbmsweep compare [^`]*--max-confirm[^`]*)`", (Path(out) / "report.md").read_text())
     args = build_parser().parse_args(shlex.split(hint.group(1))[1:])
-    assert (args.dataset, args.max_confirm, args.max_confirm_fine) == (str(out), 5000, 1000)
+    assert (args.dataset, args.max_confirm) == (str(out), 5000)
     capsys.readouterr()
     assert main(["report", str(out), "--no-progress"]) == 0
     assert capsys.readouterr().err == ""
-    assert main(["compare", str(out)]) == 0  # the confirmation's bars, one per stage
-    err = capsys.readouterr().err
-    assert "confirm at ts/10" in err and "confirm at ts/100" in err
+    assert main(["compare", str(out)]) == 0  # the continuous-time re-check's bar
+    assert "continuous time" in capsys.readouterr().err
+    # a report after compare quotes its verdicts (stored, keyed by the tolerances), and compare
+    # again reuses them instead of re-simulating
+    assert main(["report", str(out), "--no-progress"]) == 0
+    text = (Path(out) / "report.md").read_text()
+    assert "in continuous time **" in text and "not re-simulated" not in text
+    assert main(["compare", str(out)]) == 0
+    assert "continuous time" not in capsys.readouterr().err
+    assert main(["compare", str(out), "--tol-3a-frac", "0.04"]) == 0  # other tolerances: re-checked
+    assert "continuous time" in capsys.readouterr().err
     assert main(["report", str(tmp_path / "nothing")]) == 2
     assert "not a dataset folder" in capsys.readouterr().err

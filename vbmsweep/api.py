@@ -105,8 +105,8 @@ def experiment_of(experiment: str | Path | dict, out: str | Path | None = None, 
 @dataclass(frozen=True)
 class CompareResult:
     """The theorem against a dataset's runs (what ``vbmsweep compare`` reports): ``summary`` per
-    variant (covered runs, counter-examples per conclusion, confirmed ones where re-simulated,
-    rates and their one-sided 95 % upper bounds), ``table`` the same as one row per variant,
+    variant (covered runs, counter-examples per conclusion at ts, the continuous-time verdicts where
+    re-checked, rates and their one-sided 95 % upper bounds), ``table`` the same as one row per variant,
     ``verdicts`` one row per VSC run (coverage, broken conclusions, counter-examples), and
     ``counterexamples`` the covered runs that break a conclusion, each with its reproduce line."""
 
@@ -183,10 +183,11 @@ class Dataset:
         return overview_figure(self.table())
 
     def compare(self, tol=None, confirm: bool = False, max_confirm: int | None = None,
-                max_confirm_fine: int | None = None, progress: bool = True) -> CompareResult:
-        """The theorem against the runs (``vbmsweep compare``): with ``confirm`` each counter-example
-        is re-simulated at ts/10 and ts/100 (``max_confirm`` and ``max_confirm_fine`` cap how many,
-        by a seeded sample); ``tol`` a :class:`vbmsweep.analysis.theorem.Tolerances`."""
+                progress: bool = True, z_max="deepest") -> CompareResult:
+        """The theorem against the runs (``vbmsweep compare``): with ``confirm`` every covered run is
+        re-checked in continuous time (``max_confirm`` caps how many, by a seeded sample), and
+        without it a re-check ``compare`` stored for the same tolerances is used; ``tol`` a
+        :class:`vbmsweep.analysis.theorem.Tolerances`; ``z_max`` ``"deepest"``, ``"rated"`` or metres."""
         import pandas as pd
 
         from .analysis import bounds, theorem
@@ -194,7 +195,7 @@ class Dataset:
 
         tol = tol or theorem.Tolerances()
         ev, rep, cex = analyse(self.path, tol, confirm=confirm, max_confirm=max_confirm,
-                               max_confirm_fine=max_confirm_fine, df=self.to_pandas(), progress=progress)
+                               df=self.to_pandas(), progress=progress, z_max=z_max)
         rows = [{"variant": v, **{k: val for k, val in rep[v].items() if not isinstance(val, (list, tuple, dict))}}
                 for v in bounds.VARIANTS]
         return CompareResult(summary=rep, table=pd.DataFrame(rows).set_index("variant"), verdicts=ev,

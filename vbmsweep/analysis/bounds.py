@@ -18,6 +18,9 @@ import numpy as np
 
 VARIANTS = ("paper", "consistent")
 
+RATED_DEPTH_M = 100.0
+"""The prototype's rated depth Z_max [m] (Table 2)."""
+
 
 def _default_plant():
     from ..engine.params import make_params

@@ -1,6 +1,7 @@
 """The theorem against simulation (``vbmsweep compare``): coverage and conclusions per variant,
-counter-examples confirmed at finer ts, exact binomial intervals, conservatism of the lower bound,
-and the return map of the same-side turning points.  VSC rows only."""
+every covered run re-checked in continuous time (confirmed, cleared, unresolved), exact binomial
+intervals, conservatism of the lower bound, and the return map of the same-side turning points.
+VSC rows only."""
 
 from __future__ import annotations
 
@@ -44,12 +45,13 @@ def run_table(df: pd.DataFrame, th: Thresholds | None = None, z_max_m: float | N
     return out.assign(**extra)
 
 
-def evaluate(df: pd.DataFrame, tol: theorem.Tolerances = theorem.Tolerances()) -> pd.DataFrame:
+def evaluate(df: pd.DataFrame, tol: theorem.Tolerances = theorem.Tolerances(), z_max="deepest") -> pd.DataFrame:
     """The VSC rows' :func:`run_table` (with the tolerances' thresholds) joined with the theorem's
     verdicts (:func:`vbmsweep.analysis.theorem.verdicts`: coverage, broken conclusions,
-    counter-examples)."""
-    out = run_table(theorem.vsc_only(df), Thresholds(max_amplitude_m=tol.max_amplitude_m, contract_tol_m=tol.tol_3a_m))
-    return out.join(theorem.verdicts(out, tol))
+    counter-examples); ``z_max`` as :data:`vbmsweep.analysis.theorem.Z_MAX_CHOICES`."""
+    contract = tol.tol_3a_m if tol.tol_3a_m is not None else tol.tol_3a_frac_a * 0.5  # the maps' "stable" at a = 0.5 m
+    out = run_table(theorem.vsc_only(df), Thresholds(max_amplitude_m=tol.max_amplitude_m, contract_tol_m=contract))
+    return out.join(theorem.verdicts(out, tol, z_max))
 
 
 def lowest_bounded(ev: pd.DataFrame) -> pd.DataFrame:
@@ -135,17 +137,99 @@ def verdict_classes(ev: pd.DataFrame, cex: pd.DataFrame, variant: str = "paper")
     return cls
 
 
+CONFIRMATION_FILE = "confirmation.parquet"
+VERDICTS_FILE = "verdicts.parquet"
+
+
+def dataset_fingerprint(dataset: str | Path) -> str:
+    """sha256 of the dataset's chunk records (each chunk's own sha256): what a stored confirmation
+    was computed from."""
+    import hashlib
+    import json
+
+    from ..sweep.store import read_manifest
+
+    chunks = (read_manifest(dataset) or {}).get("chunks") or {}
+    return hashlib.sha256(json.dumps({k: v.get("sha256") for k, v in sorted(chunks.items())}).encode()).hexdigest()
+
+
+def stored_confirmation(dataset: str | Path, key: dict, ev: pd.DataFrame) -> pd.DataFrame | None:
+    """The confirmation ``compare`` stored for this dataset under the same ``key`` (tolerances,
+    Z_max, chunks, version), on ``ev``'s index; None where there is none or it was made otherwise."""
+    import json
+
+    import pyarrow.parquet as pq
+
+    path = Path(dataset) / "compare" / CONFIRMATION_FILE
+    if not path.is_file():
+        return None
+    try:
+        table = pq.read_table(path)
+        meta = json.loads((table.schema.metadata or {}).get(b"vbmsweep_confirmation", b"{}"))
+    except (OSError, ValueError):
+        return None
+    if meta.get("key") != key:
+        return None
+    conf = table.to_pandas()
+    pos = pd.Series(ev.index, index=ev["run_id"].to_numpy())
+    conf = conf[conf["run_id"].isin(pos.index)]
+    conf.index = pos.loc[conf["run_id"].to_numpy()].to_numpy()
+    conf.attrs["sampled"] = meta.get("sampled", [len(conf), len(conf)])
+    return conf.drop(columns="run_id")
+
+
+def store_confirmation(dataset: str | Path, key: dict, ev: pd.DataFrame, conf: pd.DataFrame, out_dir: Path) -> None:
+    """Write the confirmation (for :func:`stored_confirmation`) and ``verdicts.parquet``, the
+    per-run, per-variant verdict table, into ``out_dir``."""
+    import json
+
+    import pyarrow as pa
+
+    from ..sweep.store import write_parquet_atomic
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    table = pa.Table.from_pandas(conf.assign(run_id=ev.loc[conf.index, "run_id"].to_numpy()), preserve_index=False)
+    meta = {"key": key, "sampled": conf.attrs.get("sampled")}
+    write_parquet_atomic(table.replace_schema_metadata({"vbmsweep_confirmation": json.dumps(meta)}),
+                         out_dir / CONFIRMATION_FILE)
+    ver = ev[[c for c in ev.columns if c.startswith("covered_")]]
+    write_parquet_atomic(theorem.verdict_table(ev, ver, conf), out_dir / VERDICTS_FILE)
+
+
 def analyse(dataset: str | Path, tol: theorem.Tolerances = theorem.Tolerances(), confirm: bool = True,
-            max_confirm: int | None = None, max_confirm_fine: int | None = None, df: pd.DataFrame | None = None,
-            ev: pd.DataFrame | None = None, progress: bool = False):
+            max_confirm: int | None = None, df: pd.DataFrame | None = None, ev: pd.DataFrame | None = None,
+            progress: bool = False, z_max="deepest", out_dir: str | Path | None = None):
     """``(ev, report, counterexamples)`` for a dataset (see :func:`vbmsweep.analysis.theorem.summary`);
     ``df``: its rows if already loaded (every column); ``ev``: their :func:`evaluate` with ``tol``
-    if already computed; ``progress``: bars on stderr for the confirmation."""
+    if already computed; ``progress``: bars on stderr for the confirmation.
+
+    A confirmation is stored in ``compare/`` (or ``out_dir``) keyed by the dataset's chunks, the
+    tolerances and Z_max, and reused whenever the same key asks for it: ``confirm=False`` (what
+    ``report`` does) uses a stored one where there is one, so a report never says less than the
+    ``compare`` before it; ``confirm=True`` computes one only where none is stored (or the stored
+    one is a sample and ``max_confirm`` asks for more)."""
     from ..sweep.store import load
 
     if ev is None:
-        ev = evaluate(load(dataset) if df is None else df, tol)
-    rep, cex = theorem.summary(ev, tol, confirm_runs=confirm, max_confirm=max_confirm,
-                               max_confirm_fine=max_confirm_fine, progress=progress)
+        ev = evaluate(load(dataset) if df is None else df, tol, z_max)
+    key = None
+    conf = None
+    out_dir = Path(out_dir) if out_dir is not None else Path(dataset) / "compare"
+    if Path(dataset, "manifest.json").is_file():
+        from .verdicts import cache_key
+
+        key = cache_key(dataset_fingerprint(dataset), tol, z_max)
+        conf = stored_confirmation(dataset, key, ev)
+        if conf is not None and confirm:
+            done, total = conf.attrs.get("sampled", [0, 0])
+            if done < total and (max_confirm is None or max_confirm > done):
+                conf = None  # a sample; more is asked for
+    if conf is None and confirm:
+        vev = theorem.vsc_only(ev)
+        conf = theorem.confirm(vev, theorem.verdicts(vev, tol, z_max), tol, max_runs=max_confirm,
+                               progress=progress, z_max=z_max)
+        if key is not None:
+            store_confirmation(dataset, key, ev, conf, out_dir)
+    rep, cex = theorem.summary(ev, tol, confirm_runs=False, z_max=z_max, conf=conf)
     rep["ts_s"] = sorted(float(t) for t in ev["ts_s"].unique()) if "ts_s" in ev else []
     return ev, rep, cex

@@ -6,7 +6,8 @@ sample, ``updating="deferred"``) evaluates whole populations with the batched en
 objective of a run is its violation (``growth_3a_m`` [m], ``growth_3b_n`` [N], or for
 boundedness the cycle amplitude [m], 1e3 m when diverged) where the run is covered by the theorem
 (:mod:`vbmsweep.analysis.theorem`), and a penalty where it is not.  The best cases found at the device's ts
-are then confirmed at ts/10 and ts/100, worst first, until one is confirmed.
+are then re-checked in continuous time (:mod:`vbmsweep.analysis.verdicts`), and the worst confirmed
+one reported.
 """
 
 from __future__ import annotations
@@ -73,16 +74,22 @@ def score(df: pd.DataFrame, conclusion: str, variant: str, tol: theorem.Toleranc
     return np.where(cov, s, -PENALTY)
 
 
-def _threshold(conclusion: str, tol: theorem.Tolerances) -> float:
-    return {"3a": tol.tol_3a_m, "3b": tol.tol_3b_n, "bounded": tol.max_amplitude_m}[conclusion]
+def _threshold(conclusion: str, tol: theorem.Tolerances, df: pd.DataFrame) -> np.ndarray:
+    """The tolerance of ``conclusion`` per row of ``df`` (scaled by its a or b)."""
+    if conclusion == "3a":
+        return tol.tol_3a(df)
+    if conclusion == "3b":
+        return tol.tol_3b(df)
+    return np.full(len(df), tol.max_amplitude_m)
 
 
 def falsify(search: Search = Search(), variant: str = "paper", budget: int = 3000, seed: int = 0,
             conclusions=theorem.CONCLUSIONS, confirm_top: int = 10, progress: bool = False):
     """Run the search: ``(evaluated, worst)``.  ``evaluated`` holds every simulated run (inputs,
     metrics, verdicts, the conclusion searched, the generation); ``worst`` per conclusion the worst
-    case found and confirmed (a dict with the inputs, the growths at ts, ts/10, ts/100, and a
-    reproduce line), or the worst unconfirmed one with ``confirmed = False``, or None where no
+    case found and confirmed (a dict with the inputs, the growths at ts and in continuous time with
+    their uncertainties, the verdict, and a reproduce line), or the worst unconfirmed one with
+    ``confirmed = False``, or None where no
     covered point broke it.  ``budget`` is the number of simulations, split over the conclusions
     (confirmation not counted).  ``progress``: a bar of the simulations on stderr, with the
     conclusion searched and the worst violation found so far."""
@@ -135,7 +142,7 @@ def falsify(search: Search = Search(), variant: str = "paper", budget: int = 300
 
 
 def _confirm_worst(df, conclusion, variant, tol, top, names):
-    mine = df[(df["conclusion_searched"] == conclusion) & (df["violation"] > _threshold(conclusion, tol))]
+    mine = df[(df["conclusion_searched"] == conclusion) & (df["violation"] > _threshold(conclusion, tol, df))]
     if len(mine) == 0:
         return None
     cand = mine.sort_values("violation", ascending=False).drop_duplicates(subset=names).head(top)
@@ -143,8 +150,8 @@ def _confirm_worst(df, conclusion, variant, tol, top, names):
     conf = theorem.confirm(cand, ver, tol)
     key = f"confirmed_{conclusion}_{variant}"
     ok = conf[key] == 1.0
-    fine = {"3a": "growth_3a_m_ts100", "3b": "growth_3b_n_ts100"}.get(conclusion)
-    if ok.any():  # the worst in continuous time: the largest violation left at ts/100
+    fine = {"3a": "growth_3a_m_ct", "3b": "growth_3b_n_ct"}.get(conclusion)
+    if ok.any():  # the worst in continuous time
         pick = conf.loc[ok, fine].idxmax() if fine else conf.index[ok][0]
     else:
         pick = cand.index[0]
@@ -154,9 +161,9 @@ def _confirm_worst(df, conclusion, variant, tol, top, names):
                e_alpha_m=float(abs(row["alpha_e_m"])), growth_3a_m=float(row["growth_3a_m"]),
                growth_3b_n=float(row["growth_3b_n"]), diverged=bool(row["diverged"]), confirmed=bool(ok.any()),
                candidates_checked=int(len(cand)), reproduce=theorem.reproduce_line(row))
-    for k in conf.columns:
-        if k.endswith(("_ts10", "_ts100")):
-            out[k] = float(conf.loc[pick, k])
+    for k in ("growth_3a_m_ct", "growth_3b_n_ct", "growth_3a_ct_unc_m", "growth_3b_ct_unc_n", "cycle_amplitude_m_ct"):
+        out[k] = float(conf.loc[pick, k]) if pick in conf.index else float("nan")
+    out["verdict"] = str(conf.loc[pick, f"verdict_{conclusion}_{variant}"]) if pick in conf.index else "not covered"
     return out
 
 

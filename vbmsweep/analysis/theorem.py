@@ -3,20 +3,22 @@
 A run is **covered** by the theorem, per variant of the bounds (``bounds.VARIANTS``), when
 
 - it is a VSC run (``controller_id == 0``) with the proof's assumptions: constant F_dist (no step,
-  sine or ramp term), exact F_net (no observer, no depth-sensor noise or quantisation);
+  sine or ramp term), exact F_net (no observer, no depth-sensor noise or quantisation), a start at
+  rest with F_net(0) = 0;
 - it has a point alpha (``alpha_e_m`` finite: |E(alpha)| > a by definition);
-- U_switch is admissible (eqs. 95, 107, 113) for E_alpha = |E(alpha)| with Z_max = ``z_deepest_m``;
+- U_switch is admissible (eqs. 95, 107, 113) for E_alpha = |E(alpha)| with Z_max as chosen
+  (:data:`Z_MAX_CHOICES`: by default ``z_deepest_m``, the deepest point the run reached);
 - and some admissible eta is at most ``eta_measured_n_per_s``: condition 2 holds with an
   admissible eta (the admissible set is the open interval (eta_min, eta_max), so this is
   ``eta_min < eta_measured``).
 
-Its conclusions are checked separately: **3(a)** ``growth_3a_m <= tol_3a_m`` (|E(eps2)| <= |E(alpha)|
-for each same-side pair of turning points), **3(b)** ``growth_3b_n <= tol_3b_n`` (|F_net(zeta)| <=
-|F_net(beta)|), and **bounded** (not diverged, ``cycle_amplitude_m <= max_amplitude_m``).  A
-**counter-example** is a covered run that breaks a conclusion.  The proof is continuous-time: a
-counter-example is **confirmed** when the same run, re-simulated with exact stepping at ts/10 and
-at ts/100, is still covered and still breaks the conclusion; otherwise it is *sampled-only*, a
-property of the sampled controller at the device's ts.
+Its conclusions are checked separately: **3(a)** ``growth_3a_m <= tol_3a`` (|E(eps2)| <= |E(alpha)|
+for each same-side pair of turning points), **3(b)** ``growth_3b_n <= tol_3b`` (|F_net(zeta)| <=
+|F_net(beta)|), and **bounded** (not diverged, ``cycle_amplitude_m <= max_amplitude_m``), the
+tolerances scaled by a and b (:class:`Tolerances`).  A **counter-example** at the dataset's ts is a
+covered run that breaks a conclusion there.  The proof is continuous-time, so :func:`confirm`
+re-checks every covered run in continuous time (:mod:`vbmsweep.analysis.verdicts`) and gives each
+conclusion a verdict: confirmed, cleared or unresolved.
 
 VSC runs outside the assumptions are counted as ``out_of_scope``; PID rows are left out.
 """
@@ -33,8 +35,6 @@ from . import bounds
 from .classify import plant_of
 
 CONCLUSIONS = ("3a", "3b", "bounded")
-CONFIRM_FACTORS = (10, 100)
-"""ts is divided by each of these to confirm a counter-example (docs/MODEL.md: re-simulate at ts/10, ts/100)."""
 
 INPUT_NAMES = tuple(dict.fromkeys([*(n for n in PARAMETERS if not PARAMETERS[n].static),
                                    *(f"step{i}_{k}" for i in range(N_STEPS_MAX) for k in ("time_s", "n"))]))
@@ -43,17 +43,40 @@ INPUT_NAMES = tuple(dict.fromkeys([*(n for n in PARAMETERS if not PARAMETERS[n].
 
 @dataclass(frozen=True)
 class Tolerances:
-    """What counts as breaking a conclusion (SI)."""
+    """What counts as breaking a conclusion (SI).  3(a) is broken when a same-side turning point
+    grows by more than ``tol_3a_frac_a`` x a (or the absolute ``tol_3a_m``), 3(b) when |F_net| at
+    same-side band exits grows by more than ``tol_3b_frac_b`` x b (or ``tol_3b_n``): both scale with
+    the band they are measured against (docs/theorem.md gives the choice and the counts at half and
+    twice each)."""
 
-    tol_3a_m: float = 0.01
-    tol_3b_n: float = 1e-3
+    tol_3a_m: float | None = None
+    tol_3b_n: float | None = None
     max_amplitude_m: float = 5.0
+    tol_3a_frac_a: float = 0.02
+    tol_3b_frac_b: float = 0.02
 
     def __post_init__(self):
-        for name in ("tol_3a_m", "tol_3b_n", "max_amplitude_m"):
+        for name in ("tol_3a_m", "tol_3b_n", "max_amplitude_m", "tol_3a_frac_a", "tol_3b_frac_b"):
             v = getattr(self, name)
-            if not (np.isfinite(v) and v >= 0):
+            if v is not None and not (np.isfinite(v) and v >= 0):
                 raise ValueError(f"{name} = {v!r} must be a finite number >= 0")
+
+    def tol_3a(self, df: pd.DataFrame) -> np.ndarray:
+        """The 3(a) tolerance of each row [m]."""
+        if self.tol_3a_m is not None:
+            return np.full(len(df), float(self.tol_3a_m))
+        return self.tol_3a_frac_a * column_or_default(df, "a_m")
+
+    def tol_3b(self, df: pd.DataFrame) -> np.ndarray:
+        """The 3(b) tolerance of each row [N]."""
+        if self.tol_3b_n is not None:
+            return np.full(len(df), float(self.tol_3b_n))
+        return self.tol_3b_frac_b * column_or_default(df, "b_n")
+
+    def describe(self) -> dict:
+        return {"tol_3a": f"{self.tol_3a_m:g} m" if self.tol_3a_m is not None else f"{self.tol_3a_frac_a:g} a",
+                "tol_3b": f"{self.tol_3b_n:g} N" if self.tol_3b_n is not None else f"{self.tol_3b_frac_b:g} b",
+                "max_amplitude_m": self.max_amplitude_m}
 
 
 def column_or_default(df: pd.DataFrame, name: str, default: float | None = None) -> np.ndarray:
@@ -78,23 +101,42 @@ def vsc_only(df: pd.DataFrame) -> pd.DataFrame:
 
 
 def in_scope(df: pd.DataFrame) -> np.ndarray:
-    """VSC rows under the proof's assumptions: constant F_dist, exact F_net."""
+    """VSC rows under the proof's assumptions: constant F_dist, exact F_net, a start at rest with
+    F_net(0) = 0 (a neutral start with a disturbance has F_net(0) = F_dist)."""
     steps = np.zeros(len(df), bool)
     for i in range(N_STEPS_MAX):
         steps |= column_or_default(df, f"step{i}_n", 0.0) != 0
     varying = steps | (column_or_default(df, "sine_amp_n", 0.0) != 0) | (column_or_default(df, "ramp_delta_n", 0.0) != 0)
     sensed = (column_or_default(df, "use_observer", 0.0) != 0) | (column_or_default(df, "depth_noise_m", 0.0) > 0) | (
         column_or_default(df, "depth_quant_m", 0.0) > 0)
-    return vsc_rows(df) & ~varying & ~sensed
+    loaded = np.zeros(len(df), bool)
+    if "start" in df:
+        loaded = (df["start"].astype(str).to_numpy() == "neutral") & (column_or_default(df, "f_dist_n", 0.0) != 0)
+    return vsc_rows(df) & ~varying & ~sensed & ~loaded
 
 
-def coverage(df: pd.DataFrame, variant: str) -> dict[str, np.ndarray]:
-    """Per row: ``has_alpha``, ``admissible`` (at |E(alpha)|, Z_max = z_deepest_m), ``eta_ok``
+Z_MAX_CHOICES = ("deepest", "rated")
+"""How coverage takes Z_max (eqs. 107, 113): ``deepest``, each run's deepest sampled point (the
+default: what the run met); ``rated``, the rated depth :data:`vbmsweep.analysis.bounds.RATED_DEPTH_M`
+(what a designer knows before the run); or a number of metres."""
+
+
+def z_max_of(df: pd.DataFrame, z_max="deepest") -> np.ndarray:
+    """Z_max per row under the choice ``z_max`` (:data:`Z_MAX_CHOICES` or metres)."""
+    if z_max == "deepest":
+        return column_or_default(df, "z_deepest_m", np.nan)
+    if z_max == "rated":
+        return np.full(len(df), bounds.RATED_DEPTH_M)
+    return np.full(len(df), float(z_max))
+
+
+def coverage(df: pd.DataFrame, variant: str, z_max="deepest") -> dict[str, np.ndarray]:
+    """Per row: ``has_alpha``, ``admissible`` (at |E(alpha)|, Z_max as ``z_max`` says), ``eta_ok``
     (an admissible eta <= eta_measured), ``covered``, and the admissible ``eta_min``/``eta_max`` [N/s]."""
     ea = np.abs(column_or_default(df, "alpha_e_m", np.nan))
     has = np.isfinite(ea)
     adm = bounds.admissible(column_or_default(df, "u_switch_v"), np.where(has, ea, 1.0), column_or_default(df, "b_n"), column_or_default(df, "a_m"),
-                            column_or_default(df, "z_deepest_m", np.nan), p=plant_of(df), variant=variant)
+                            z_max_of(df, z_max), p=plant_of(df), variant=variant)
     eta_meas = column_or_default(df, "eta_measured_n_per_s", np.nan)
     admissible = has & np.asarray(adm.admissible, bool)
     with np.errstate(invalid="ignore"):
@@ -107,13 +149,13 @@ def broken(df: pd.DataFrame, tol: Tolerances = Tolerances()) -> dict[str, np.nda
     """Per row and conclusion: True where the run breaks it (NaN growth: nothing to compare, holds)."""
     with np.errstate(invalid="ignore"):
         return {
-            "3a": column_or_default(df, "growth_3a_m", np.nan) > tol.tol_3a_m,
-            "3b": column_or_default(df, "growth_3b_n", np.nan) > tol.tol_3b_n,
+            "3a": column_or_default(df, "growth_3a_m", np.nan) > tol.tol_3a(df),
+            "3b": column_or_default(df, "growth_3b_n", np.nan) > tol.tol_3b(df),
             "bounded": df["diverged"].to_numpy(bool) | ~(column_or_default(df, "cycle_amplitude_m", np.nan) <= tol.max_amplitude_m),
         }
 
 
-def verdicts(df: pd.DataFrame, tol: Tolerances = Tolerances()) -> pd.DataFrame:
+def verdicts(df: pd.DataFrame, tol: Tolerances = Tolerances(), z_max="deepest") -> pd.DataFrame:
     """Columns ``has_alpha``, ``admissible_<variant>`` (1.0/0.0, NaN without a point alpha),
     ``covered_<variant>``, ``broken_<conclusion>`` and ``counterexample_<conclusion>_<variant>``."""
     out = pd.DataFrame(index=df.index)
@@ -121,7 +163,7 @@ def verdicts(df: pd.DataFrame, tol: Tolerances = Tolerances()) -> pd.DataFrame:
     for c in CONCLUSIONS:
         out[f"broken_{c}"] = br[c]
     for v in bounds.VARIANTS:
-        full = coverage(df, v)
+        full = coverage(df, v, z_max)
         cov = full["covered"]
         out["has_alpha"] = full["has_alpha"]
         out[f"admissible_{v}"] = np.where(full["has_alpha"], full["admissible"].astype(float), np.nan)
@@ -147,65 +189,76 @@ def resimulate(rows: pd.DataFrame, factor: int = 1, chunk_size: int = 4096, prog
                           chunk_size=chunk_size, progress=progress)
 
 
-def confirm(df: pd.DataFrame, ver: pd.DataFrame, tol: Tolerances = Tolerances(),
-            factors=CONFIRM_FACTORS, max_runs: int | None = None,
-            max_final: int | None = None, progress: bool = False) -> pd.DataFrame:
-    """Re-simulate the counter-examples at ts/factor for each factor in turn; a run goes on to the
-    next factor only while it still breaks something there.  Returns, per counter-example row
-    (index of ``df``), ``confirmed_<conclusion>_<variant>`` and, per factor, the growths seen
-    (``growth_3a_m_ts<f>``, ``growth_3b_n_ts<f>``, ``diverged_ts<f>``).  ``max_runs`` caps the
-    number re-simulated at the first factor and ``max_final`` at the last (the costly ts/100 stage):
-    each a seeded uniform random sample of that stage's candidates, so the confirmed fraction among
-    them estimates the whole's; the runs left out get ``confirmed`` = NaN.  ``progress``: a bar
-    per stage on stderr."""
-    from ..sweep.progress import bar
-    cex_cols = [f"counterexample_{c}_{v}" for c in CONCLUSIONS for v in bounds.VARIANTS]
-    any_cex = ver[cex_cols].any(axis=1).to_numpy()
-    idx = df.index[any_cex]
-    rng = np.random.default_rng(0)
+def confirm(df: pd.DataFrame, ver: pd.DataFrame, tol: Tolerances = Tolerances(), max_runs: int | None = None,
+            progress: bool = False, z_max="deepest") -> pd.DataFrame:
+    """Re-check every conclusion of every run covered at the dataset's ts (in some variant) in
+    continuous time (:mod:`vbmsweep.analysis.verdicts`).  Returns, per re-simulated row (index of
+    ``df``), the continuous-time values and their uncertainties (``<metric>_ct``,
+    ``growth_3a_ct_unc_m``, ``growth_3b_ct_unc_n``, ``cycle_amplitude_ct_unc_m``), the tolerances
+    ``tol_3a_m``/``tol_3b_n``, ``covered_ct_<variant>`` and per conclusion and variant
+    ``verdict_<conclusion>_<variant>`` (confirmed, cleared or unresolved; empty where not covered at
+    ts) with its code ``confirmed_<conclusion>_<variant>`` (1, 0, 0.5; NaN where not covered at ts).
+    ``max_runs`` re-simulates a seeded uniform random sample of that many covered runs instead (the
+    ``attrs`` then say how many of how many)."""
+    from . import verdicts as vd
 
-    def sample(ix, cap):
-        if cap is None or len(ix) <= cap:
-            return ix
-        return ix[np.sort(rng.choice(len(ix), size=cap, replace=False))]
-
-    res = pd.DataFrame(index=idx)
-    alive = {(c, v): ver.loc[idx, f"counterexample_{c}_{v}"].to_numpy(bool).copy()
-             for c in CONCLUSIONS for v in bounds.VARIANTS}
-    checked = np.zeros(len(idx), bool)  # re-simulated at every factor (or dropped out on the way)
-    todo = idx
-    for i, f in enumerate(factors):
-        for k in ("growth_3a_m", "growth_3b_n", "diverged", "alpha_e_m", "z_deepest_m"):
-            res[f"{k}_ts{f}"] = np.nan
-        cap = max_runs if i == 0 else (max_final if i == len(factors) - 1 else None)
-        keep = sample(todo, cap)
-        kept = np.isin(idx, keep)
-        # per conclusion: candidates at this stage, and how many of them the sample keeps
-        res.attrs[f"stage_ts{f}"] = {f"{c}_{v}": [int(a.sum()), int((a & kept).sum())] for (c, v), a in alive.items()}
-        left_out = idx.get_indexer(todo.difference(keep))
-        for a in alive.values():
-            a[left_out] = False
-        checked[left_out] = False
-        todo = keep
-        if i == 0:
-            checked[idx.get_indexer(todo)] = True
-        if len(todo) == 0:
-            continue
-        with bar(len(todo), f"confirm at ts/{f}", progress) as b:
-            fine = resimulate(df.loc[todo], f, progress=b.update)
-        fine.index = todo
-        fv = verdicts(fine, tol)
-        for k in ("growth_3a_m", "growth_3b_n", "diverged", "alpha_e_m", "z_deepest_m"):
-            res.loc[todo, f"{k}_ts{f}"] = fine[k].to_numpy(float)
-        pos = idx.get_indexer(todo)
-        still = np.zeros(len(todo), bool)
-        for (c, v), a in alive.items():
-            a[pos] &= fv[f"counterexample_{c}_{v}"].to_numpy(bool)
-            still |= a[pos]
-        todo = todo[still]
-    for (c, v), a in alive.items():
-        res[f"confirmed_{c}_{v}"] = np.where(checked, a.astype(float), np.nan)
+    covered_any = np.zeros(len(df), bool)
+    for v in bounds.VARIANTS:
+        covered_any |= ver[f"covered_{v}"].to_numpy(bool)
+    idx = df.index[covered_any]
+    n_covered = len(idx)
+    if max_runs is not None and len(idx) > max_runs:
+        rng = np.random.default_rng(0)
+        idx = idx[np.sort(rng.choice(len(idx), size=max_runs, replace=False))]
+    rows = df.loc[idx]
+    ct = vd.continuous_metrics(rows, progress=progress)
+    res = ct.copy()
+    res["tol_3a_m"] = tol.tol_3a(rows)
+    res["tol_3b_n"] = tol.tol_3b(rows)
+    as_ct = rows.copy()
+    for k in ("alpha_e_m", "z_deepest_m", "eta_measured_n_per_s"):
+        as_ct[k] = ct[f"{k}_ct"].to_numpy(float)
+    div = ct["diverged_ct"].to_numpy(bool)
+    v3a = vd.three_way(ct["growth_3a_m_ct"], res["tol_3a_m"], ct["growth_3a_ct_unc_m"])
+    v3b = vd.three_way(ct["growth_3b_n_ct"], res["tol_3b_n"], ct["growth_3b_ct_unc_n"])
+    vb = np.where(div, "confirmed", vd.three_way(ct["cycle_amplitude_m_ct"], tol.max_amplitude_m,
+                                                  ct["cycle_amplitude_ct_unc_m"]))
+    for v in bounds.VARIANTS:
+        cov_ts = ver.loc[idx, f"covered_{v}"].to_numpy(bool)
+        cov_ct = coverage(as_ct, v, z_max)["covered"] if len(as_ct) else np.zeros(0, bool)
+        res[f"covered_ct_{v}"] = cov_ct
+        for c, verdict in (("3a", v3a), ("3b", v3b), ("bounded", vb)):
+            verdict = np.where(cov_ct, verdict, "cleared")  # not covered in continuous time: no claim
+            res[f"verdict_{c}_{v}"] = np.where(cov_ts, verdict, "")
+            res[f"confirmed_{c}_{v}"] = np.where(cov_ts, [vd.CODES.get(x, np.nan) for x in verdict], np.nan) \
+                if len(verdict) else np.zeros(0)
+    res.attrs["sampled"] = [len(idx), n_covered]
     return res
+
+
+def verdict_table(df: pd.DataFrame, ver: pd.DataFrame, conf: pd.DataFrame) -> pd.DataFrame:
+    """One row per re-simulated run and variant it is covered in at the dataset's ts: ``run_id``,
+    ``variant``, the continuous-time values with their uncertainties, the tolerances and the three
+    verdicts (what ``compare`` writes as ``compare/verdicts.parquet``)."""
+    parts = []
+    for v in bounds.VARIANTS:
+        sel = ver.loc[conf.index, f"covered_{v}"].to_numpy(bool)
+        c = conf[sel]
+        parts.append(pd.DataFrame({
+            "run_id": df.loc[c.index, "run_id"].to_numpy(np.int64), "variant": v,
+            "covered_ct": c[f"covered_ct_{v}"].to_numpy(bool),
+            "growth_3a_ct_m": c["growth_3a_m_ct"].to_numpy(float), "growth_3a_ct_unc_m": c["growth_3a_ct_unc_m"].to_numpy(float),
+            "growth_3b_ct_n": c["growth_3b_n_ct"].to_numpy(float), "growth_3b_ct_unc_n": c["growth_3b_ct_unc_n"].to_numpy(float),
+            "tol_3a_m": c["tol_3a_m"].to_numpy(float), "tol_3b_n": c["tol_3b_n"].to_numpy(float),
+            "verdict_3a": c[f"verdict_3a_{v}"].to_numpy(str), "verdict_3b": c[f"verdict_3b_{v}"].to_numpy(str),
+            "verdict_bounded": c[f"verdict_bounded_{v}"].to_numpy(str),
+            "diverged_ct": c["diverged_ct"].to_numpy(bool),
+            "cycle_amplitude_ct_m": c["cycle_amplitude_m_ct"].to_numpy(float),
+            "alpha_e_ct_m": c["alpha_e_m_ct"].to_numpy(float), "saturated_ct": c["saturated_ct"].to_numpy(bool),
+            "growth_3a_m": df.loc[c.index, "growth_3a_m"].to_numpy(float),
+            "growth_3b_n": df.loc[c.index, "growth_3b_n"].to_numpy(float),
+        }))
+    return pd.concat(parts, ignore_index=True) if parts else pd.DataFrame()
 
 
 def clopper_pearson(k: int, n: int, confidence: float = 0.95) -> dict[str, float]:
@@ -251,76 +304,90 @@ def reproduce_line(row: pd.Series, ts_factor: int = 1) -> str:
 
 
 def summary(df: pd.DataFrame, tol: Tolerances = Tolerances(), confirm_runs: bool = True,
-            max_confirm: int | None = None, max_confirm_fine: int | None = None,
-            progress: bool = False) -> tuple[dict, pd.DataFrame]:
+            max_confirm: int | None = None, progress: bool = False, z_max="deepest",
+            conf: pd.DataFrame | None = None) -> tuple[dict, pd.DataFrame]:
     """The theorem against a dataset: ``(report, counterexamples)``.
 
-    ``report`` has, per variant, ``covered``, ``counterexamples_3a``, ``confirmed_3a``,
-    ``counterexamples_3b``, ``confirmed_3b``, ``unbounded``, ``confirmed_unbounded``,
-    ``counterexamples`` (any conclusion), ``rate``, ``rate_ci95`` and ``rate_upper95`` (exact
-    Clopper-Pearson; the upper bound one-sided), and the same for confirmed ones; plus the counts of
-    VSC rows and of rows out of the proof's scope.  ``counterexamples`` is one row per run that is a
-    counter-example in some variant, with every input, the verdicts, the confirmation and a
-    reproduce line."""
+    ``report`` has, per variant: ``covered`` (at the dataset's ts); the sampled counts
+    ``counterexamples_3a``, ``counterexamples_3b``, ``unbounded`` and ``counterexamples`` (any) with
+    ``rate``, ``rate_ci95`` and ``rate_upper95`` (exact Clopper-Pearson, the upper bound one-sided);
+    and, where the runs were re-checked in continuous time (:func:`confirm`), ``verdicts``: per
+    conclusion the counts of ``confirmed``, ``cleared`` and ``unresolved`` (and ``unchecked``), with
+    ``confirmed_3a``, ``confirmed_3b``, ``confirmed_unbounded``, ``confirmed`` (any) and its rate;
+    plus the counts of VSC rows and of rows out of the proof's scope.  ``conf``: a confirmation
+    already computed for these rows and tolerances (a stored one), used instead of re-simulating.
+    ``counterexamples`` is one row per run that breaks a conclusion at ts or is confirmed or
+    unresolved in continuous time, in some variant, with every input, the verdicts and a reproduce
+    line."""
     df = vsc_only(df)
-    ver = verdicts(df, tol)
-    conf = confirm(df, ver, tol, max_runs=max_confirm, max_final=max_confirm_fine,
-                   progress=progress) if confirm_runs else None
+    ver = verdicts(df, tol, z_max)
+    if conf is None and confirm_runs:
+        conf = confirm(df, ver, tol, max_runs=max_confirm, progress=progress, z_max=z_max)
     scope = in_scope(df)
     rep: dict = {"vsc_runs": int(len(df)), "out_of_scope": int((~scope).sum()),
                  "with_alpha": int(np.isfinite(column_or_default(df, "alpha_e_m", np.nan)).sum()),
-                 "tolerances": {"tol_3a_m": tol.tol_3a_m, "tol_3b_n": tol.tol_3b_n,
-                                "max_amplitude_m": tol.max_amplitude_m},
-                 "confirm_ts_factors": list(CONFIRM_FACTORS) if confirm_runs else []}
+                 "tolerances": tol.describe(), "z_max": str(z_max),
+                 "confirmation": "continuous-time" if conf is not None else "none"}
+    if conf is not None and conf.attrs.get("sampled"):
+        rep["confirmation_sample"] = conf.attrs["sampled"]
     for v in bounds.VARIANTS:
         cov = ver[f"covered_{v}"].to_numpy(bool)
         n = int(cov.sum())
         r = {"covered": n}
         anyc = np.zeros(len(df), bool)
         anyconf = np.zeros(len(df), bool)
+        if conf is not None:
+            r["verdicts"] = {}
         for c in CONCLUSIONS:
             cx = ver[f"counterexample_{c}_{v}"].to_numpy(bool)
             anyc |= cx
-            key = "unbounded" if c == "bounded" else f"counterexamples_{c}"
-            r[key] = int(cx.sum())
+            r["unbounded" if c == "bounded" else f"counterexamples_{c}"] = int(cx.sum())
             if conf is not None:
-                col = pd.Series(np.nan, index=df.index)
-                col.loc[conf.index] = conf[f"confirmed_{c}_{v}"]
-                ok = (col == 1.0).to_numpy()
-                anyconf |= ok
-                r["confirmed_unbounded" if c == "bounded" else f"confirmed_{c}"] = int(ok.sum())
-                r[f"unchecked_{c}"] = int((cx & col.isna().to_numpy()).sum())
-                for f in CONFIRM_FACTORS:  # sampled stages: estimate the confirmed count of the whole
-                    n_cand, n_kept = conf.attrs.get(f"stage_ts{f}", {}).get(f"{c}_{v}", [0, 0])
-                    if n_kept < n_cand:
-                        stage_hits = int(ok.sum())  # every confirmed run went through every stage's sample
-                        cf = clopper_pearson(stage_hits, n_kept) if n_kept else None
-                        if cf is not None:
-                            key = "unbounded" if c == "bounded" else c
-                            r[f"confirmed_{key}_estimate"] = n_cand * cf["rate"]
-                            r[f"confirmed_{key}_estimate_ci95"] = [n_cand * cf["ci_low"], n_cand * cf["ci_high"]]
-                            r[f"sampled_{key}_ts{f}"] = [n_kept, n_cand]
+                code = pd.Series(np.nan, index=df.index)
+                code.loc[conf.index] = conf[f"confirmed_{c}_{v}"].to_numpy(float)
+                code = code.to_numpy()
+                counts = {k: int((cov & (code == vcode)).sum()) for k, vcode in
+                          (("confirmed", 1.0), ("cleared", 0.0), ("unresolved", 0.5))}
+                counts["unchecked"] = int((cov & np.isnan(code)).sum())
+                r["verdicts"][c] = counts
+                anyconf |= cov & (code == 1.0)
+                r["confirmed_unbounded" if c == "bounded" else f"confirmed_{c}"] = counts["confirmed"]
+                r[f"unresolved_{c}"] = counts["unresolved"]
+                sampled, total = conf.attrs.get("sampled", [n, n])
+                if sampled < total and counts["confirmed"] + counts["cleared"] + counts["unresolved"]:
+                    k_, n_ = counts["confirmed"], n - counts["unchecked"]
+                    cf = clopper_pearson(k_, n_)
+                    key = "unbounded" if c == "bounded" else c
+                    r[f"confirmed_{key}_estimate"] = n * cf["rate"]
+                    r[f"confirmed_{key}_estimate_ci95"] = [n * cf["ci_low"], n * cf["ci_high"]]
         cp = clopper_pearson(int(anyc.sum()), n)
         r.update(counterexamples=int(anyc.sum()), rate=cp["rate"], rate_ci95=[cp["ci_low"], cp["ci_high"]],
                  rate_upper95=cp["upper"])
         if conf is not None:
-            cpc = clopper_pearson(int(anyconf.sum()), n)
+            checked = n - min(cnt["unchecked"] for cnt in r["verdicts"].values())
+            cpc = clopper_pearson(int(anyconf.sum()), checked)
             r.update(confirmed=int(anyconf.sum()), confirmed_rate=cpc["rate"],
                      confirmed_rate_ci95=[cpc["ci_low"], cpc["ci_high"]], confirmed_rate_upper95=cpc["upper"])
         rep[v] = r
     cex_cols = [c for c in ver.columns if c.startswith("counterexample_")]
-    mask = ver[cex_cols].any(axis=1)
-    rows = df.loc[mask, ["run_id", *[k for k in INPUT_NAMES if k in df]]].copy()
+    mask = ver[cex_cols].any(axis=1).to_numpy().copy()
+    if conf is not None:
+        flagged = pd.Series(False, index=df.index)
+        codes = conf[[c for c in conf.columns if c.startswith("confirmed_")]]
+        flagged.loc[conf.index] = (codes >= 0.5).any(axis=1).to_numpy()
+        mask |= flagged.to_numpy()
+    cols = ["run_id", *[k for k in INPUT_NAMES if k in df]] + (["start"] if "start" in df else [])
+    rows = df.loc[mask, cols].copy()
     rows["e_alpha_m"] = df.loc[mask, "alpha_e_m"].abs()
     for k in ("alpha_e_m", "growth_3a_m", "growth_3b_n", "eta_measured_n_per_s", "z_deepest_m", "diverged",
               "cycle_amplitude_m", "limit_cycle_m"):
         rows[k] = df.loc[mask, k]
     rows = rows.join(ver.loc[mask, [c for c in ver.columns if c.startswith(("broken_", "covered_", "counterexample_"))]])
     if conf is not None:
-        rows = rows.join(conf)
+        rows = rows.join(conf.drop(columns=[c for c in conf.columns if c in rows.columns]))
         cc = [c for c in conf.columns if c.startswith("confirmed_")]
-        checked = ~conf[cc].isna().all(axis=1).reindex(rows.index).to_numpy()
-        hit = conf[cc].eq(1.0).any(axis=1).reindex(rows.index).to_numpy()
+        checked = ~conf[cc].isna().all(axis=1).reindex(rows.index).fillna(True).to_numpy()
+        hit = conf[cc].eq(1.0).any(axis=1).reindex(rows.index).fillna(False).to_numpy(bool)
         rows["confirmed"] = np.where(checked, hit.astype(float), np.nan)
     rows["reproduce"] = reproduce_lines(rows)
     return rep, rows.reset_index(drop=True)

@@ -20,6 +20,7 @@ from .common import (
     parse_where,
     thresholds_from_args,
     tolerances_from_args,
+    z_max_from_args,
 )
 
 
@@ -54,18 +55,19 @@ def cmd_map(args) -> int:
 
 def compare_line(variant: str, r: dict) -> str:
     """One variant's summary as compare.md states it: sampled counter-examples at the dataset's ts,
-    confirmed ones (re-simulated at ts/10 and ts/100) apart, each rate with its one-sided 95 %
-    upper bound; "no covered runs" where there are none."""
+    the continuous-time verdicts apart (confirmed / cleared / unresolved per conclusion), each rate
+    with its one-sided 95 % upper bound; "no covered runs" where there are none."""
     if not r["covered"]:
         return f"{variant}: no covered runs (the theorem says nothing about these runs)"
     line = (f"{variant}: {r['covered']} covered; at the dataset's ts (sampled) 3(a) broken {r['counterexamples_3a']}, "
             f"3(b) {r['counterexamples_3b']}, unbounded {r['unbounded']}: {r['counterexamples']} counter-examples, "
             f"rate < {r['rate_upper95']:.3g}")
-    if "confirmed" in r:
-        line += (f"; confirmed at ts/10 and ts/100: 3(a) {r.get('confirmed_3a', 0)}, 3(b) {r.get('confirmed_3b', 0)}, "
-                 f"unbounded {r.get('confirmed_unbounded', 0)}: {r['confirmed']}, rate < {r['confirmed_rate_upper95']:.3g}")
+    if "verdicts" in r:
+        parts = [f"{c} {n['confirmed']}/{n['cleared']}/{n['unresolved']}" for c, n in r["verdicts"].items()]
+        line += (f"; continuous time, confirmed/cleared/unresolved: {', '.join(parts)}; confirmed counter-examples "
+                 f"{r['confirmed']}, rate < {r['confirmed_rate_upper95']:.3g}")
     else:
-        line += "; not re-simulated (--no-confirm)"
+        line += "; not re-checked in continuous time (--no-confirm)"
     return line + " (one-sided 95 %)"
 
 
@@ -80,14 +82,15 @@ def cmd_compare(args) -> int:
     use_cpu_devices(args.devices)
     try:
         path, rep, cex = report(args.dataset, args.out_dir, tolerances_from_args(args), confirm=not args.no_confirm,
-                                max_confirm=args.max_confirm, max_confirm_fine=args.max_confirm_fine,
-                                progress=not args.no_progress)
+                                max_confirm=args.max_confirm, progress=not args.no_progress,
+                                z_max=z_max_from_args(args))
     except (FileNotFoundError, ValueError) as exc:
         raise CliError(str(exc)) from None
     if args.json:
         keep = ["run_id", *[k for k in cex.columns if k in input_names()], "e_alpha_m", "growth_3a_m",
                 "growth_3b_n", "confirmed", "reproduce"]
-        keep += [k for k in cex.columns if k.startswith(("counterexample_", "confirmed_"))]
+        keep += [k for k in cex.columns if k.startswith(("counterexample_", "confirmed_", "verdict_", "covered_ct_"))
+                 or k.endswith(("_ct", "_ct_unc_m", "_ct_unc_n"))]
         records = cex[[k for k in dict.fromkeys(keep) if k in cex]].to_dict("records")
         rep = {**rep, "report": str(path),
                "counterexamples": [{k: jsonable(v) for k, v in r.items()} for r in records]}
@@ -135,7 +138,7 @@ def cmd_falsify(args) -> int:
                 print(f"  {c}: no covered run breaks it")
             else:
                 print(f"  {c}: worst violation {w['violation']:.4g} at |E(alpha)| = {w['e_alpha_m']:.3g} m, "
-                      f"{'confirmed at ts/10 and ts/100' if w['confirmed'] else 'NOT confirmed (sampled only)'}\n"
+                      f"{'confirmed in continuous time' if w['confirmed'] else 'NOT confirmed in continuous time'}\n"
                       f"      {w['reproduce']}")
     return 0
 

@@ -178,9 +178,23 @@ def tolerances_from_args(args):
     from ..analysis.theorem import Tolerances
 
     try:
-        return Tolerances(args.tol_3a_m, args.tol_3b_n, args.max_amplitude_m)
+        return Tolerances(args.tol_3a_m, args.tol_3b_n, args.max_amplitude_m, args.tol_3a_frac, args.tol_3b_frac)
     except ValueError as exc:
         raise CliError(str(exc)) from None
+
+
+def z_max_from_args(args):
+    """``--z-max``: ``deepest``, ``rated`` or a positive depth in metres."""
+    v = args.z_max
+    if v in ("deepest", "rated"):
+        return v
+    try:
+        x = float(v)
+    except ValueError:
+        raise CliError(f"--z-max: deepest, rated or a depth in metres, got {v!r}") from None
+    if not (math.isfinite(x) and 0 < x <= 1e4):
+        raise CliError(f"--z-max = {v}: a depth in (0, 10000] m, or deepest, or rated")
+    return x
 
 
 def parse_floats(text: str, name: str) -> list[float]:

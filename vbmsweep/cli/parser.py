@@ -34,6 +34,18 @@ class OneLineParser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {' '.join(message.split())} (see '{self.prog} --help')\n")
 
 
+def add_tolerance_options(p) -> None:
+    """The tolerances of conclusions 3(a), 3(b) and boundedness (theorem.Tolerances)."""
+    p.add_argument("--tol-3a-frac", type=float, default=0.02,
+                   help="3(a) is broken when a same-side turning point grows by more than this fraction of a (0.02)")
+    p.add_argument("--tol-3a-m", type=float, default=None,
+                   help="... or by more than this [m] instead (an absolute tolerance)")
+    p.add_argument("--tol-3b-frac", type=float, default=0.02,
+                   help="3(b) is broken when |F_net| at same-side band exits grows by more than this fraction of b (0.02)")
+    p.add_argument("--tol-3b-n", type=float, default=None, help="... or by more than this [N] instead")
+    p.add_argument("--max-amplitude-m", type=float, default=5.0, help="bounded: cycle amplitude at most this [m] (5)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = OneLineParser(prog="vbmsweep", description=DESCRIPTION)
     sub = ap.add_subparsers(dest="command", required=True, title="commands", metavar="COMMAND")
@@ -143,22 +155,22 @@ def build_parser() -> argparse.ArgumentParser:
     add_threshold_options(mp)
     mp.set_defaults(func=cmd_map)
 
-    cp = sub.add_parser("compare", help="the theorem against a dataset: coverage, counter-examples (confirmed at "
-                                        "ts/10 and ts/100), Clopper-Pearson rates; Markdown report")
+    cp = sub.add_parser("compare", help="the theorem against a dataset: coverage, every covered run re-checked in "
+                                        "continuous time (confirmed, cleared, unresolved), Clopper-Pearson rates; "
+                                        "Markdown report and compare/verdicts.parquet")
     cp.add_argument("dataset", help="dataset folder")
     cp.add_argument("--out-dir", help="default: DATASET/compare")
     cp.add_argument("--json", action="store_true", help="print the summary and the counter-examples as one JSON object")
-    cp.add_argument("--tol-3a-m", type=float, default=0.01,
-                    help="3(a) is broken when a same-side turning point grows by more than this [m] (0.01)")
-    cp.add_argument("--tol-3b-n", type=float, default=1e-3,
-                    help="3(b) is broken when |F_net| at same-side band exits grows by more than this [N] (0.001)")
-    cp.add_argument("--max-amplitude-m", type=float, default=5.0, help="bounded: cycle amplitude at most this [m] (5)")
-    cp.add_argument("--no-confirm", action="store_true", help="do not re-simulate counter-examples at ts/10, ts/100")
+    add_tolerance_options(cp)
+    cp.add_argument("--z-max", default="deepest", metavar="deepest|rated|VALUE",
+                    help="Z_max of eqs. 107 and 113 in coverage: deepest (default: each run's deepest point), rated "
+                         "(the rated depth, 100 m) or a depth in metres (docs/theorem.md)")
+    cp.add_argument("--no-confirm", action="store_true", help="do not re-check the covered runs in continuous time")
     cp.add_argument("--max-confirm", type=int, default=None,
-                    help="re-simulate at most this many counter-examples at ts/10, a seeded random sample (default: all)")
+                    help="re-check at most this many covered runs, a seeded random sample (default: all); a sample "
+                         "gives the confirmed fraction with its exact 95 %% interval")
     cp.add_argument("--max-confirm-fine", type=int, default=None,
-                    help="... and at most this many of the survivors at ts/100, the costly stage (default: all); "
-                         "a sample gives the confirmed fraction with its exact 95 %% interval")
+                    help="accepted and ignored (the continuous-time re-check has one stage)")
     cp.add_argument("--devices", type=int, default=None, help="CPU devices to shard over (default: all cores)")
     cp.add_argument("--no-progress", action="store_true", help="no progress bars on stderr")
     cp.set_defaults(func=cmd_compare)
@@ -175,9 +187,7 @@ def build_parser() -> argparse.ArgumentParser:
     fz.add_argument("--seed", type=int, default=0, help="optimiser seed (0)")
     fz.add_argument("--out", help="output folder (default results/falsify-VARIANT)")
     fz.add_argument("--json", action="store_true", help="print the result as one JSON object")
-    fz.add_argument("--tol-3a-m", type=float, default=0.01, help="3(a) tolerance [m] (0.01)")
-    fz.add_argument("--tol-3b-n", type=float, default=1e-3, help="3(b) tolerance [N] (0.001)")
-    fz.add_argument("--max-amplitude-m", type=float, default=5.0, help="bounded: cycle amplitude at most this [m] (5)")
+    add_tolerance_options(fz)
     fz.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     fz.add_argument("--devices", type=int, default=None, help="CPU devices to shard over (default: all cores)")
     fz.set_defaults(func=cmd_falsify)

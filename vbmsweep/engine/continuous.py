@@ -78,7 +78,8 @@ class Plant:
     @staticmethod
     def of(p) -> "Plant":
         """From :class:`vbmsweep.engine.params.RunParams` with numpy leaves of shape (n,)."""
-        a = lambda x: np.asarray(x, dtype=float)  # noqa: E731
+        n = max(np.size(p.e0_m), np.size(p.u_switch_v), np.size(p.z_ref_m), np.size(p.K2))
+        a = lambda x: np.broadcast_to(np.asarray(x, dtype=float), (n,)).copy()  # noqa: E731
         rg = a(p.rho) * a(p.g)
         if np.any(a(p.psi) <= 0):
             raise ValueError("psi: the continuous-time reference needs psi > 0 (the brake mode's exponentials)")
@@ -385,7 +386,8 @@ class _Book:
         }
 
 
-def simulate(p, start: str = "trimmed", record: bool = False, max_iterations: int = 10_000_000):
+def simulate(p, start: str = "trimmed", record: bool = False, max_iterations: int = 10_000_000,
+             grid_scale: float = 1.0):
     """The continuous-time closed loop of every run of ``p`` (a :class:`vbmsweep.engine.params.RunParams`
     batch with numpy leaves of shape (n,); constant F_dist only) over its horizon.
 
@@ -396,11 +398,12 @@ def simulate(p, start: str = "trimmed", record: bool = False, max_iterations: in
     alpha), ``peak_errors_m`` (a list per run: the signed turning-point peak of each completed
     excursion), ``saturated`` (the piston reached a volume stop, outside the proof's setting) and
     ``n_events``.  ``record``: also ``events``, per run a list of ``(t_s, event, mode, Z, V, F,
-    F_net, E)`` with the mode entered there."""
+    F_net, E)`` with the mode entered there.  ``grid_scale`` scales :data:`GRID_STEP_S` (another
+    bracketing of the same events: a check of the result's numerical uncertainty)."""
     pl = Plant.of(p)
     n = pl.r.shape[0]
     modes = _Modes(pl)
-    x = initial_state(pl, np.asarray(p.e0_m, float), start)
+    x = initial_state(pl, np.broadcast_to(np.asarray(p.e0_m, float), (n,)), start)
     t = np.zeros(n)
     book = _Book(pl, x, n)
     seg, held = _select(pl, np.arange(n), x)
@@ -418,7 +421,7 @@ def simulate(p, start: str = "trimmed", record: bool = False, max_iterations: in
             break
         sg = _Segment(*(getattr(seg, k)[idx] for k in ("mode", "d", "inside", "sv", "stop")))
         x0, t0 = x[idx], t[idx]
-        h = np.vectorize(GRID_STEP_S.get)(sg.mode) if idx.size else np.zeros(0)
+        h = grid_scale * np.vectorize(GRID_STEP_S.get)(sg.mode)
         t_fixed = np.where(t0 < window[idx], window[idx], pl.horizon_s[idx])
         span = np.minimum(h * GRID_POINTS, t_fixed - t0)
         tau = np.minimum(h[:, None] * grid, span[:, None])

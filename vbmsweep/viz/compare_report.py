@@ -63,9 +63,13 @@ def verdict_map_figure(ev: pd.DataFrame, cex: pd.DataFrame, variant: str = "pape
         ax.set_ylabel("E0 [m]")
     fig.legend(handles=[Patch(color=c, label=l) for l, c in VERDICT_CLASSES], loc="outside lower center", ncol=4,
                fontsize=7, frameon=False)
-    fig.suptitle(f"The theorem run by run ({variant} variant; confirmed = still broken at ts/10 and ts/100)",
+    fig.suptitle(f"The theorem run by run ({variant} variant; confirmed = broken in continuous time)",
                  fontsize=10)
     return fig
+
+
+def _z_max_text(z_max: str) -> str:
+    return {"deepest": "the deepest point the run reached", "rated": "the rated depth (100 m)"}.get(z_max, f"{z_max} m")
 
 
 def _fmt_rate(k: int, n: int, cp_hi: float) -> str:
@@ -75,19 +79,21 @@ def _fmt_rate(k: int, n: int, cp_hi: float) -> str:
 
 
 def report(dataset: str | Path, out_dir: str | Path | None = None, tol: theorem.Tolerances = theorem.Tolerances(),
-           confirm: bool = True, max_confirm: int | None = None, max_confirm_fine: int | None = None,
-           df: pd.DataFrame | None = None, ev: pd.DataFrame | None = None, progress: bool = False):
+           confirm: bool = True, max_confirm: int | None = None, df: pd.DataFrame | None = None,
+           ev: pd.DataFrame | None = None, progress: bool = False, z_max="deepest"):
     """Write ``compare.md`` and its figures (default ``DATASET/compare``) and
     ``DATASET/counterexamples.parquet``; returns ``(path, report, counterexamples)``.  ``df``: the
     dataset's rows if already loaded (every column); ``ev``: their
     :func:`vbmsweep.analysis.compare.evaluate` with ``tol`` if already computed; ``progress``: bars
-    on stderr for the confirmation."""
+    on stderr for the confirmation; ``z_max`` as :data:`vbmsweep.analysis.theorem.Z_MAX_CHOICES`.
+    The continuous-time confirmation is stored in ``compare/`` and reused (:func:`vbmsweep.analysis.compare.analyse`)."""
     from ..sweep import store
     from .maps import map_figure
 
     dataset = Path(dataset)
     out_dir = Path(out_dir) if out_dir is not None else dataset / "compare"
-    ev, rep, cex = analyse(dataset, tol, confirm, max_confirm, max_confirm_fine, df=df, ev=ev, progress=progress)
+    ev, rep, cex = analyse(dataset, tol, confirm, max_confirm, df=df, ev=ev, progress=progress, z_max=z_max,
+                           out_dir=out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)  # after the dataset is read: nothing made beside a non-dataset
     name = (store.read_manifest(dataset) or {}).get("experiment", dataset.name)
     ts = ", ".join(f"{t:g}" for t in rep["ts_s"])
@@ -95,34 +101,40 @@ def report(dataset: str | Path, out_dir: str | Path | None = None, tol: theorem.
              f"{rep['vsc_runs']} VSC runs (ts = {ts} s); {rep['out_of_scope']} outside the proof's assumptions "
              f"(time-varying F_dist, observer or sensor); {rep['with_alpha']} reach a point α (|E(α)| > a).", "",
              "A run is **covered** when it is in scope, has a point α, U_switch is admissible (eqs. 95, 107, 113) at "
-             "E_α = |E(α)| with Z_max = the deepest point reached, and an admissible η is at most the smallest F_net "
+             f"E_α = |E(α)| with Z_max = {_z_max_text(rep['z_max'])}, and an admissible η is at most the smallest F_net "
              f"rate measured in region 2 (condition 2). Conclusions: **3(a)** no same-side turning point farther than "
-             f"the one before (from α; tolerance {tol.tol_3a_m:g} m), **3(b)** |F_net| at same-side band exits does not "
-             f"grow (tolerance {tol.tol_3b_n:g} N), **bounded** (not diverged, cycle amplitude ≤ "
-             f"{tol.max_amplitude_m:g} m). A counter-example is *confirmed* when it is still covered and still broken "
-             "when re-simulated with exact stepping at ts/10 and at ts/100; otherwise it is *sampled-only*.", ""]
+             f"the one before (from α; tolerance {tol.describe()['tol_3a']}), **3(b)** |F_net| at same-side band exits "
+             f"does not grow (tolerance {tol.describe()['tol_3b']}), **bounded** (not diverged, cycle amplitude ≤ "
+             f"{tol.max_amplitude_m:g} m).", "",
+             "The proof is continuous-time: every covered run is re-simulated with the continuous-time reference "
+             "(the continuous VSC, events located exactly, sliding on F_net = ±b) and each conclusion gets a verdict: "
+             "**confirmed** (broken by more than its numerical uncertainty), **cleared** (held by more than it, or "
+             "the run is not covered in continuous time) or **unresolved**. Counts *at ts* are the dataset's own "
+             "sampled runs, a property of the sampled controller."
+             + ("" if rep.get("confirmation") == "continuous-time" else
+                " **These runs were not re-simulated** (`vbmsweep compare` re-checks them)."), ""]
     inscope = ev.loc[ev["in_scope"].to_numpy(bool) & ev["has_alpha"].to_numpy(bool),
                      ["broken_3a", "broken_3b", "broken_bounded"] + [f"covered_{v}" for v in bounds.VARIANTS]]
     for v in bounds.VARIANTS:
         r = rep[v]
         lines += [f"## Variant `{v}`", "", f"Covered runs: **{r['covered']}**.", "",
-                  "| conclusion | covered runs breaking it (at ts) | confirmed at ts/10 and ts/100 | not re-simulated |",
-                  "|---|---:|---:|---:|"]
+                  "| conclusion | broken at ts (sampled) | confirmed | cleared | unresolved | not re-simulated |",
+                  "|---|---:|---:|---:|---:|---:|"]
         for c, label in (("3a", "3(a) turning points"), ("3b", "3(b) exit forces"), ("bounded", "bounded")):
             k = "unbounded" if c == "bounded" else f"counterexamples_{c}"
-            kc = "confirmed_unbounded" if c == "bounded" else f"confirmed_{c}"
-            lines.append(f"| {label} | {r[k]} | {r.get(kc, '–')} | {r.get(f'unchecked_{c}', '–')} |")
-        lines += ["", f"- counter-examples (any conclusion, at ts): {_fmt_rate(r['counterexamples'], r['covered'], r['rate_upper95'])}"]
+            cnt = r.get("verdicts", {}).get(c, {})
+            lines.append(f"| {label} | {r[k]} | {cnt.get('confirmed', '–')} | {cnt.get('cleared', '–')} | "
+                         f"{cnt.get('unresolved', '–')} | {cnt.get('unchecked', r['covered'])} |")
+        lines += ["", f"- broken at ts (any conclusion, sampled): {_fmt_rate(r['counterexamples'], r['covered'], r['rate_upper95'])}"]
         if "confirmed" in r:
-            lines.append(f"- confirmed (continuous-time) counter-examples: "
+            lines.append(f"- confirmed in continuous time (any conclusion): "
                          f"{_fmt_rate(r['confirmed'], r['covered'], r['confirmed_rate_upper95'])}")
             for c in ("3a", "3b", "unbounded"):
                 if f"confirmed_{c}_estimate" in r:
                     lo, hi = r[f"confirmed_{c}_estimate_ci95"]
-                    stage = next(k for k in r if k.startswith(f"sampled_{c}_ts"))
-                    lines.append(f"- {c}: a random sample of {r[stage][0]} of the {r[stage][1]} candidates was re-simulated "
-                                 f"at {stage.rsplit('_', 1)[1].replace('ts', 'ts/')}; estimated confirmed count "
-                                 f"{r[f'confirmed_{c}_estimate']:.0f} (95 % CI {lo:.0f}–{hi:.0f})")
+                    done, total = rep.get("confirmation_sample", [0, 0])
+                    lines.append(f"- {c}: a seeded random sample of {done} of the {total} covered runs was re-simulated; "
+                                 f"estimated confirmed count {r[f'confirmed_{c}_estimate']:.0f} (95 % CI {lo:.0f}–{hi:.0f})")
         lines += ["", "Runs in scope with a point α: covered against conclusion held (at ts):", "",
                   "| | 3(a) holds | 3(a) broken | 3(b) holds | 3(b) broken | bounded | unbounded |",
                   "|---|---:|---:|---:|---:|---:|---:|"]
@@ -139,7 +151,7 @@ def report(dataset: str | Path, out_dir: str | Path | None = None, tol: theorem.
         store.write_parquet_atomic(cex, dataset / COUNTEREXAMPLES_FILE)
         order = cex.sort_values("growth_3a_m", ascending=False, na_position="last")
         cols = [c for c in ("run_id", "u_switch_v", "b_n", "a_m", "z_ref_m", "e0_m", "ts_s", "e_alpha_m", "growth_3a_m",
-                            "growth_3a_m_ts10", "growth_3a_m_ts100", "growth_3b_n", "diverged", "confirmed")
+                            "growth_3a_m_ct", "growth_3b_n", "growth_3b_n_ct", "diverged", "confirmed")
                 if c in order]
         lines += [f"## Counter-examples ({len(cex)} runs; the 20 with the largest 3(a) growth; all in "
                   f"`{COUNTEREXAMPLES_FILE}`)", "", _table(order.head(20)[cols]), "",

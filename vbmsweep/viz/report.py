@@ -12,9 +12,9 @@ import pandas as pd
 from ..analysis import bounds
 
 REPORT_FILE = "report.md"
-CONFIRM_SAMPLE_HINT = 20_000
-"""From this many counter-examples on, the report suggests confirming a sample of them (at ts/100
-each one takes 100 times the control periods it took in the sweep)."""
+CONFIRM_SAMPLE_HINT = 50_000
+"""From this many covered runs on, the report suggests re-checking a seeded sample of them in
+continuous time (about 10 ms per run-hour and core, twice for the uncertainty)."""
 AUTO_REPORT_MAX_RUNS = 100_000
 """``vbmsweep run`` writes the report itself up to this many runs (``vbmsweep report`` takes about 24 s per
 10^6 runs on 2 cores)."""
@@ -59,7 +59,8 @@ def verdict_lines(rep: dict, ev, confirmed: bool) -> list[str]:
     """The report's opening: per variant of the bounds, in plain words, whether every admitted run
     is bounded, how conservative the bound is (paper variant: the lowest admissible against the
     lowest bounded U_switch per depth), and the 3(a) and 3(b) counts, confirmed ones apart from
-    sampled-only ones, each with its one-sided 95 % bound."""
+    sampled-only ones, each with its one-sided 95 % bound.  ``confirmed``: the runs were re-checked in
+    continuous time (``rep`` has their verdicts)."""
     from ..analysis.compare import lowest_bounded
     from ..analysis.theorem import clopper_pearson
 
@@ -87,13 +88,17 @@ def verdict_lines(rep: dict, ev, confirmed: bool) -> list[str]:
                              f"U_switch against the lowest from which every higher one stays bounded ({depths}).")
         for c, label in (("3a", "3(a) (turning points do not grow)"), ("3b", "3(b) (band-exit forces do not grow)")):
             sampled = int(r[f"counterexamples_{c}"])
-            if confirmed and f"confirmed_{c}" in r:
-                kc = int(r[f"confirmed_{c}"])
-                lines.append(f"  {label}: {_n(sampled)} covered runs break it at the dataset's ts; re-simulated at ts/10 "
-                             f"and ts/100, **{_n(kc)} confirmed** (rate < {clopper_pearson(kc, n)['upper']:.2g}).")
+            if confirmed and "verdicts" in r:
+                cnt = r["verdicts"][c]
+                kc = cnt["confirmed"]
+                lines.append(f"  {label}: {_n(sampled)} covered runs break it at the dataset's ts; in continuous time "
+                             f"**{_n(kc)} confirmed** (rate < {clopper_pearson(kc, n)['upper']:.2g}), {_n(cnt['cleared'])} "
+                             f"cleared, {_n(cnt['unresolved'])} unresolved"
+                             + (f", {_n(cnt['unchecked'])} not re-simulated" if cnt["unchecked"] else "") + ".")
             else:
                 lines.append(f"  {label}: {_n(sampled)} covered runs break it at the dataset's ts, **sampled only, not "
-                             f"re-simulated** (a 10 Hz controller's limit cycle wanders; `vbmsweep compare` confirms).")
+                             f"re-simulated** (a 10 Hz controller's limit cycle wanders; `vbmsweep compare` re-checks them in "
+                             "continuous time).")
         lines.append("")
     return lines + ["Rates are one-sided 95 % upper bounds (exact binomial).", ""]
 
@@ -106,8 +111,9 @@ write compare/ (its confirmation, with --confirm, has bars of its own)."""
 def write_report(dataset: str | Path, confirm: bool = False, max_confirm: int | None = None,
                  progress: bool = False) -> Path:
     """Write ``DATASET/report.md`` (and the figures it links: ``stability.png`` and ``compare/``).
-    ``confirm`` re-simulates counter-examples at ts/10 and ts/100 (:func:`vbmsweep.viz.compare_report.report`);
-    without it every counter-example is reported as seen at the dataset's ts.  ``progress``: a bar
+    ``confirm`` re-checks every covered run in continuous time (:func:`vbmsweep.viz.compare_report.report`);
+    without it the verdicts a ``vbmsweep compare`` stored for the same tolerances are quoted, or,
+    where there are none, every counter-example as seen at the dataset's ts.  ``progress``: a bar
     of its :data:`REPORT_STEPS` steps on stderr."""
     from ..sweep.progress import bar
 
@@ -149,15 +155,19 @@ def _write_report(dataset: Path, confirm: bool, max_confirm: int | None, progres
     path_c, rep, cex = compare_report.report(dataset, dataset / "compare", confirm=confirm, max_confirm=max_confirm,
                                              df=rows, ev=ev, progress=progress)
     steps.update()
+    checked = rep.get("confirmation") == "continuous-time"
+    covered = max(rep[v]["covered"] for v in bounds.VARIANTS)
     lines += ["## The theorem against the runs", "",
               "A run is covered when the paper's conditions admit it (eqs. 95, 107, 113 at its own |E(α)| and deepest "
               "point, an admissible η at most the F_net rate it measured). "
-              + ("Counter-examples were re-simulated at ts/10 and ts/100." if confirm else
+              + ("Every covered run was re-checked in continuous time (the proof's own setting): `confirmed` counts "
+                 "conclusions broken there by more than their numerical uncertainty." if checked else
                  "Counter-examples are as seen at the dataset's ts, **not re-simulated**: "
-                 f"`vbmsweep compare {dataset}` confirms them at ts/10 and ts/100."
-                 + (f" With {len(cex):,} of them, a seeded sample gives the confirmed fraction with its exact "
-                    f"95 % interval at a fraction of the cost: `vbmsweep compare {dataset} --max-confirm 5000 "
-                    "--max-confirm-fine 1000`." if len(cex) >= CONFIRM_SAMPLE_HINT else "")), "",
+                 f"`vbmsweep compare {dataset}` re-checks every covered run in continuous time, and this report "
+                 "then quotes its verdicts."
+                 + (f" With {covered:,} covered runs, a seeded sample gives the confirmed fraction with its exact "
+                    f"95 % interval at a fraction of the cost: `vbmsweep compare {dataset} --max-confirm 5000`."
+                    if covered >= CONFIRM_SAMPLE_HINT else "")), "",
               "| variant | covered | 3(a) broken | 3(b) broken | unbounded | confirmed |", "|---|---:|---:|---:|---:|---:|"]
     for v in bounds.VARIANTS:
         r = rep[v]
@@ -165,7 +175,7 @@ def _write_report(dataset: Path, confirm: bool, max_confirm: int | None, progres
                      f"{r['unbounded']} | {r.get('confirmed', '–')} |")
     lines += ["", f"Details, confusion tables and maps: [compare/compare.md](compare/{path_c.name}).", ""]
     at = lines.index("## What was swept")
-    lines[at:at] = verdict_lines(rep, ev, confirmed=confirm)
+    lines[at:at] = verdict_lines(rep, ev, confirmed=checked)
     if len(cex):
         worst = cex.sort_values("growth_3a_m", ascending=False, na_position="last").head(5)
         lines += ["Largest 3(a) growths, with the line that reproduces each:", "", "```bash",
