@@ -121,10 +121,19 @@ def test_audit_cli_prints_both_tables(capsys):
     assert main(["audit", "--e0-m", "0.6", "--horizon-s", "300"]) == 0
     out = capsys.readouterr().out
     assert "eq.94 paper [s]" in out and "(i) margin meas [m]" in out
+    assert "continuous-time trajectory" in out
     assert main(["audit", "--e0-m", "0.6", "--horizon-s", "300", "--json"]) == 0
     row = json.loads(capsys.readouterr().out)[0]
     # the small-E_alpha start grows (3(a) broken), while the paper's eq. 95 predicts a positive margin
     assert row["outcome_3a_m"] > 0.1 and row["margin_i_eq95_paper_m"] > 0 > row["margin_i_measured_m"]
+    # in continuous time the crossing takes the consistent eq. 94's time exactly, and eq. 50 gives
+    # E(gamma2) exactly; the run sampled at 0.01 s takes a sample longer
+    assert row["measured"] == "continuous time"
+    assert row["t_cross_measured_s"] == pytest.approx(row["t_cross_consistent_s"], rel=1e-9)
+    assert row["e_gamma2_measured_m"] == pytest.approx(row["e_gamma2_eq50_m"], abs=1e-9)
+    assert row["t_cross_measured_s_sampled"] - row["t_cross_measured_s"] > 0.005
+    assert main(["audit", "--e0-m", "0.6", "--horizon-s", "300", "--ts-s", "0.1"]) == 0
+    assert "sampled at ts = 0.1 s" in capsys.readouterr().out
 
 
 def test_reproduce_lines_name_every_non_default_input_with_its_exact_value():

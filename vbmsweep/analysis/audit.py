@@ -156,15 +156,17 @@ def cycle_points(traj: Any, a_m: float, b_n: float) -> CyclePoints:
 
 # ----- pure pieces of the proof --------------------------------------------------------------------
 
-def region2_rates_n_per_s(f_net_n, u_v, ts_s: float, k0: int, k1: int) -> np.ndarray:
+def region2_rates_n_per_s(f_net_n, u_v, ts_s: float, k0: int, k1: int, t_s=None) -> np.ndarray:
     """Rate of F_net in the commanded direction, sign(U) * (F_net[k+1] - F_net[k]) / ts [N/s], for
     every region-2 period k in [k0, k1) (U != 0: brake released).  Condition 2 (eq. 12) asks for
-    this to be >= eta > 0; U > 0 raises the buoyancy, so sign(U) is the commanded direction."""
+    this to be >= eta > 0; U > 0 raises the buoyancy, so sign(U) is the commanded direction.
+    ``t_s``: the sample times, for a trajectory not sampled every ``ts_s`` (the continuous one)."""
     f = np.asarray(f_net_n, dtype=float)
     u = np.asarray(u_v, dtype=float)
     k = np.arange(max(k0, 0), min(k1, f.size - 1))
     k = k[u[k] != 0]
-    return np.sign(u[k]) * (f[k + 1] - f[k]) / ts_s
+    step = ts_s if t_s is None else np.asarray(t_s, float)[k + 1] - np.asarray(t_s, float)[k]
+    return np.sign(u[k]) * (f[k + 1] - f[k]) / step
 
 
 def crossing_time_s(crossing_force_n, eta_n_per_s):
@@ -239,9 +241,9 @@ def _trapz(y: np.ndarray, t: np.ndarray) -> float:
     return float(np.sum(0.5 * (y[1:] + y[:-1]) * np.diff(t))) if y.size > 1 else 0.0
 
 
-def _phase(t, z, fn, u, ts, k_in, k_out):
+def _phase(t, z, fn, u, ts, k_in, k_out, uneven=False):
     """Measured quantities of one region-2 crossing from band exit k_in to region-2 exit k_out."""
-    rates = region2_rates_n_per_s(fn, u, ts, k_in, k_out)
+    rates = region2_rates_n_per_s(fn, u, ts, k_in, k_out, t if uneven else None)
     dt = float(t[k_out] - t[k_in])
     return dict(
         t_s=dt,
@@ -292,7 +294,7 @@ def _slide_force(fn, s_side, k1, k2):
     return float(np.mean(s_side * fn[k1:k2 + 1]))
 
 
-def audit_trajectory(traj: Any, p: Any) -> dict[str, float]:
+def audit_trajectory(traj: Any, p: Any, uneven: bool = False) -> dict[str, float]:
     """One row of the proof-step audit from a recorded trajectory and its run's parameters ``p``
     (scalar :class:`~vbmsweep.engine.params.RunParams`, or anything with its attribute names).  Pure: no
     simulation.  Columns (SI units in the names; NaN where the trajectory lacks the points):
@@ -324,7 +326,11 @@ def audit_trajectory(traj: Any, p: Any) -> dict[str, float]:
     margin decomposition (module docstring): ``margin_i_*_m``, ``step_i_*_m``, ``margin_ii_*_m``,
       ``step_ii_*_m``; ``margin_i_eq95_<variant>_keep_intz_m``: eq. 95 without assumption 2
       (int Z dt = Z(beta) t); eq. 95 / 107 margins in volts ``margin_eq95_<variant>_v`` /
-      ``margin_eq107_<variant>_v`` at the achieved rate."""
+      ``margin_eq107_<variant>_v`` at the achieved rate.
+
+    ``uneven``: the samples are not every ts apart (the continuous-time trajectory of
+    :func:`vbmsweep.engine.continuous.trajectory`, its events included exactly): rates use the
+    samples' own spacing."""
     t = _arr(traj, "t_s")
     e = _arr(traj, "e_m")
     z = _arr(traj, "z_m")
@@ -382,7 +388,7 @@ def audit_trajectory(traj: Any, p: Any) -> dict[str, float]:
     # --- beta -> gamma1: the region-2 crossing (eqs. 39-44, 93-94)
     if pts.gamma1 is None:
         return row
-    ph = _phase(t, z, fn, u, ts, pts.beta, pts.gamma1)
+    ph = _phase(t, z, fn, u, ts, pts.beta, pts.gamma1, uneven)
     _crossing_columns(row, "", ph, cf, cf, adm)
     row["f_net_gamma1_n"] = float(fn[pts.gamma1])
     for var in bounds.VARIANTS:
@@ -421,7 +427,7 @@ def audit_trajectory(traj: Any, p: Any) -> dict[str, float]:
     row["f_net_delta_eq59_n"] = -s * float(eq38_f_net_beta_n(eg2, b, a, p))
     if pts.eps1 is None:
         return row
-    ph2 = _phase(t, z, fn, u, ts, pts.delta, pts.eps1)
+    ph2 = _phase(t, z, fn, u, ts, pts.delta, pts.eps1, uneven)
     cf2 = {var: float(bounds.crossing_force_n(eg2, b, a, p, var)) for var in bounds.VARIANTS}
     _crossing_columns(row, "_eps", ph2, cf2, cf, adm)
     for var in bounds.VARIANTS:
@@ -453,7 +459,7 @@ def audit_trajectory(traj: Any, p: Any) -> dict[str, float]:
         row[f"step_ii_tcross_{var}_m"] = k_over * U * (ph2["t_s"] - t2[var])
         row[f"margin_ii_eq107_{var}_m"] = k_over * t2[var] * row[f"margin_eq107_{var}_v"]
 
-    rates = region2_rates_n_per_s(fn, u, ts, pts.alpha, pts.eps2)
+    rates = region2_rates_n_per_s(fn, u, ts, pts.alpha, pts.eps2, t if uneven else None)
     row["eta_achieved_min_n_per_s"] = float(np.min(rates)) if rates.size else np.nan
     for var in bounds.VARIANTS:  # condition 2 holds for some admissible eta: achieved >= eta_min
         row[f"eta_realised_{var}"] = bool(row[f"admissible_{var}"]
@@ -461,23 +467,44 @@ def audit_trajectory(traj: Any, p: Any) -> dict[str, float]:
     return row
 
 
-def audit_run(**params: Any) -> dict[str, float]:
-    """Simulate one run (``make_params`` names; float64, exact per-period step) with its trajectory
-    and return :func:`audit_trajectory`'s row."""
+SAMPLED_KEYS = ("t_cross_measured_s", "t_cross_eps_measured_s", "e_gamma2_measured_m", "e_eps2_measured_m",
+                "v_gamma1_measured_mps", "v_eps1_measured_mps", "delta_e_gamma_measured_m", "delta_e_eps_measured_m",
+                "t_slide_gamma_measured_s", "t_slide_eps_measured_s", "f_net_beta_measured_n", "eta_achieved_min_n_per_s",
+                "outcome_3a_m", "cond_i_m", "cond_ii_m", "e_alpha_abs_m")
+"""Measured quantities a continuous-time audit also reports as sampled (``<name>_sampled``)."""
+CT_SAMPLE_S = 0.001
+"""Spacing of the continuous-time trajectory between its events (integrals and rates; every event
+instant is a sample of its own)."""
+
+
+def audit_run(ts_sampled: bool = False, **params: Any) -> dict[str, float]:
+    """One run's audit row (``make_params`` names).  By default the measured column is the
+    continuous-time trajectory's (:func:`vbmsweep.engine.continuous.trajectory`: the proof's own
+    setting, every cycle point at its exact instant), with the sampled run at ``ts_s`` beside it as
+    ``<name>_sampled`` (:data:`SAMPLED_KEYS`); ``ts_sampled``: the sampled run's row alone
+    (float64, exact per-period step), as a device with that ts would show it.  ``measured`` says
+    which."""
+    from ..engine import continuous
     from ..engine.integrate import simulate_trajectory
     from ..engine.params import make_params, n_periods
 
     p, static = make_params(params)
     n = n_periods(float(p.horizon_s), float(p.ts_s))
     _, traj = simulate_trajectory(p, n_periods=n, substeps=static["substeps"])
-    return audit_trajectory(traj, p)
+    sampled = audit_trajectory(traj, p)
+    if ts_sampled:
+        return {**sampled, "measured": f"sampled at ts = {float(p.ts_s):g} s"}
+    row = audit_trajectory(continuous.trajectory(p, dt_s=CT_SAMPLE_S), p, uneven=True)
+    row.update({f"{k}_sampled": sampled.get(k, np.nan) for k in SAMPLED_KEYS}, measured="continuous time")
+    row["ts_s"] = float(p.ts_s)
+    return row
 
 
-def audit_table(runs: list[dict[str, Any]]):
+def audit_table(runs: list[dict[str, Any]], ts_sampled: bool = False):
     """:func:`audit_run` for each parameter dict: a pandas DataFrame, one row per run."""
     import pandas as pd
 
-    return pd.DataFrame([audit_run(**r) for r in runs])
+    return pd.DataFrame([audit_run(ts_sampled, **r) for r in runs])
 
 
 SUMMARY_COLUMNS = {

@@ -158,18 +158,22 @@ def cmd_audit(args) -> int:
     if start != "trimmed":
         raise CliError("audit --set start: the proof's trajectory starts at rest with F_net(0) = 0 (trimmed); "
                        "audit takes no other start")
-    base = {"b_n": 0.035, "a_m": 0.5, "z_ref_m": 50.0, "ts_s": args.ts_s, "horizon_s": args.horizon_s, **sets}
+    sampled = args.ts_s is not None
+    base = {"b_n": 0.035, "a_m": 0.5, "z_ref_m": 50.0, "ts_s": args.ts_s if sampled else 0.01,
+            "horizon_s": args.horizon_s, **sets}
     runs = [{**base, "u_switch_v": u, "e0_m": e} for u in parse_floats(args.u_switch_v, "--u-switch-v")
             for e in parse_floats(args.e0_m, "--e0-m")]
     for r in runs:
         for k, v in r.items():
             validate_value(k, v)
-    df = audit_table(runs)
+    df = audit_table(runs, ts_sampled=sampled)
     if args.json:
         print(df.to_json(orient="records"))
         return 0
-    text = ("## Proof steps against the trajectory\n\n" + markdown_table(df, SUMMARY_COLUMNS) +
-            "\n## Condition (i)/(ii) margins [m], split by proof step\n\n" + markdown_table(df, MARGIN_COLUMNS))
+    how = (f"measured: the run sampled at ts = {base['ts_s']:g} s" if sampled else
+           "measured: the continuous-time trajectory (the proof's setting)")
+    text = (f"## Proof steps against the trajectory ({how})\n\n" + markdown_table(df, SUMMARY_COLUMNS) +
+            f"\n## Condition (i)/(ii) margins [m], split by proof step ({how})\n\n" + markdown_table(df, MARGIN_COLUMNS))
     if args.md:
         from ..sweep.store import write_text_atomic
 

@@ -196,7 +196,9 @@ def build_parser() -> argparse.ArgumentParser:
                                       "(eqs. 38, 50, 88/97, 92, 93/103, 95, 107, 113) beside the trajectory")
     au.add_argument("--u-switch-v", default="14", help="comma-separated U_switch values [V] (14)")
     au.add_argument("--e0-m", default="0.6,0.8,1,2,5", help="comma-separated start errors E0 [m] (0.6,0.8,1,2,5)")
-    au.add_argument("--ts-s", type=float, default=0.01, help="sample period [s] (0.01)")
+    au.add_argument("--ts-s", type=float, default=None,
+                    help="audit the run sampled at this period [s] instead of in continuous time (default: the "
+                         "continuous-time trajectory, with the run sampled at 0.01 s beside it as *_sampled)")
     au.add_argument("--horizon-s", type=float, default=600.0, help="simulated time [s] (600)")
     au.add_argument("--set", action="append", metavar="NAME=VALUE",
                     help="any other simulator parameter (defaults here: b_n=0.035, a_m=0.5, z_ref_m=50)")

@@ -562,3 +562,41 @@ def _refine(pl: Plant, modes: _Modes, idx, seg: _Segment, x0, lo, hi, col: int):
 
 def _fn(pl: Plant, i, xi):
     return xi[2] + pl.f_dist_n[i] - pl.q[i] * xi[0]
+
+
+def trajectory(p, start: str = "trimmed", dt_s: float = 0.01) -> dict[str, np.ndarray]:
+    """One run's continuous-time trajectory (``p`` with scalar leaves) sampled every ``dt_s`` within
+    each segment, every event instant included exactly: arrays ``t_s``, ``z_m``, ``v_mps``,
+    ``f_vbm_n``, ``f_net_n``, ``e_m`` and ``u_v`` (the voltage of the segment that starts there:
+    +-U_switch while the motor runs or holds a stop, 0 in the brake and on a slide, whose Filippov
+    voltage lies between)."""
+    from ..engine.params import RunParams
+
+    batch = RunParams(*(np.asarray(x, float)[None] for x in p))
+    pl = Plant.of(batch)
+    modes = _Modes(pl)
+    ev = simulate(batch, start=start, record=True)["events"][0]
+    ts, zs, vs, fs, us = [], [], [], [], []
+    code = {name: i for i, name in enumerate(MODE_NAMES)}
+    for (t0, _, mode_name, z0, v0, f0, _, e0), nxt in zip(ev, ev[1:] + [None]):
+        t1 = float(pl.horizon_s[0]) if nxt is None else nxt[0]
+        if nxt is None and t0 >= t1:
+            tau = np.zeros(1)
+        else:
+            tau = np.arange(0.0, max(t1 - t0, 0.0), dt_s)
+        mode = np.array([code[mode_name]])
+        d = np.array([-np.sign(e0)])
+        x = modes.states(mode, np.array([0]), np.array([[z0, v0, f0]]), tau[None, :], d)[0]
+        x[0] = (z0, v0, f0)  # the event's own state, not its closed form's rounding at tau = 0
+        u = d[0] * float(pl.u_switch_v[0]) if mode[0] in (MOTOR, HELD) else 0.0
+        ts.append(t0 + tau)
+        zs.append(x[:, 0])
+        vs.append(x[:, 1])
+        fs.append(x[:, 2])
+        us.append(np.full(tau.size, u))
+    t = np.concatenate(ts)
+    z, v, f, u = (np.concatenate(a) for a in (zs, vs, fs, us))
+    keep = np.r_[True, np.diff(t) > 1e-12]
+    t, z, v, f, u = t[keep], z[keep], v[keep], f[keep], u[keep]
+    return {"t_s": t, "z_m": z, "v_mps": v, "f_vbm_n": f, "f_net_n": f + pl.f_dist_n[0] - pl.q[0] * z,
+            "e_m": pl.z_ref_m[0] - z, "u_v": u}
