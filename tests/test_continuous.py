@@ -120,3 +120,27 @@ def test_a_diverging_run_is_caught_and_frozen():
 def test_psi_zero_is_refused_naming_it():
     with pytest.raises(ValueError, match="psi"):
         ct.simulate(_batch([dict(e0=2.0)], psi=0.0))
+
+
+def test_the_proofs_return_map_predicts_the_continuous_time_limit_cycle_within_5_percent():
+    # the fixed point of the corrected half-cycle map (vbmsweep.analysis.repaired) against the
+    # settled turning points of the continuous-time reference over the paper's ranges of U_switch,
+    # b and Z_ref (a = 0.5 m)
+    from vbmsweep.analysis.repaired import predicted_limit_cycle_m
+
+    g = np.array([(u, b, z) for u in np.linspace(2.0, 14.8, 7) for b in (0.0175, 0.035, 0.07)
+                  for z in (10.0, 40.0, 70.0, 100.0)])
+    n = len(g)
+    p, _ = make_params(u_switch_v=g[:, 0], b_n=g[:, 1], z_ref_m=g[:, 2], e0_m=np.full(n, 2.0),
+                       horizon_s=np.full(n, 3600.0), div_depth_m=np.full(n, 1000.0))
+    out = ct.simulate(p)
+    above, below = predicted_limit_cycle_m(g[:, 0], 0.5, g[:, 1], g[:, 2])
+    ok = ~out["diverged"]
+    settled = [(np.mean([x for x in pk[-6:] if x > 0]), -np.mean([x for x in pk[-6:] if x < 0]))
+               for pk, good in zip(out["peak_errors_m"], ok) if good]
+    assert ok.sum() >= 0.9 * n
+    meas = np.array(settled)
+    ratio = np.r_[above[ok] / meas[:, 0], below[ok] / meas[:, 1]]
+    assert np.all(np.abs(ratio - 1) < 0.05), np.max(np.abs(ratio - 1))
+    # 2 V cannot beat the pressure load at 100 m (3.3 V): the map has no finite cycle there
+    assert not np.isfinite(predicted_limit_cycle_m(2.0, 0.5, 0.035, 100.0)[1])

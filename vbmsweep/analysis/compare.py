@@ -55,10 +55,12 @@ def evaluate(df: pd.DataFrame, tol: theorem.Tolerances = theorem.Tolerances(), z
 
 
 def lowest_bounded(ev: pd.DataFrame) -> pd.DataFrame:
-    """Per (E0, Z_ref, b, a) with a point alpha: the lowest simulated U_switch at and above which
-    every run stays bounded (NaN where the highest one does not), against the lowest simulated U_switch the bounds admit (each run at its
-    own |E(alpha)| and deepest point; paper variant) and the pressure load (kz/ku) Z_ref."""
-    keys = [k for k in ("e0_m", "z_ref_m", "b_n", "a_m") if k in ev]
+    """Per (E0, Z_ref, b, a, F_dist) with a point alpha: the lowest simulated U_switch at and above
+    which every run stays bounded (NaN where the highest one does not), against the lowest simulated
+    U_switch the bounds admit (each run at its own |E(alpha)| and deepest point; paper variant) and
+    the pressure load (kz/ku) Z_ref.  ``lowest_bounded_censored``: the lowest bounded U_switch is the
+    group's lowest simulated one, so the true boundary lies at or below it (an upper bound)."""
+    keys = [k for k in ("e0_m", "z_ref_m", "b_n", "a_m", "f_dist_n") if k in ev and (k != "f_dist_n" or ev[k].nunique() > 1)]
     need = [*keys, "u_switch_v", "bounded", "admissible_paper", "kz_ku", "z_ref_m"]
     has_alpha = ev["has_alpha"]
     has_alpha = has_alpha.fillna(False) if has_alpha.dtype == "boolean" else has_alpha  # NA: no point alpha
@@ -80,6 +82,7 @@ def lowest_bounded(ev: pd.DataFrame) -> pd.DataFrame:
     first = g.iloc[start]
     out = {k: first[k].to_numpy() for k in keys}
     out["lowest_bounded_u_v"] = np.where(top < end, u[np.minimum(top, len(g) - 1)], np.nan)
+    out["lowest_bounded_censored"] = top == start
     out["lowest_admissible_paper_v"] = np.where(adm < end, u[np.minimum(adm, len(g) - 1)], np.nan)
     out["pressure_load_v"] = (first["kz_ku"].to_numpy(float) * first["z_ref_m"].to_numpy(float)
                               if "kz_ku" in g else np.full(len(start), np.nan))

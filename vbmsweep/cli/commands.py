@@ -40,6 +40,10 @@ def cmd_simulate(args) -> int:
 
     values, start = parse_sets(args.set or [])
     params, static = make_params(values)
+    if start == "trimmed" and values.get("f_dist_n", 0.0) != 0:
+        print("warning: f_dist_n: absorbed by the trimmed start (F_net(0) = 0 includes it, so a constant "
+              "disturbance does not move the vehicle); add --set start=neutral to have it act from t = 0",
+              file=sys.stderr)
     merged = {**{k: s.default for k, s in PARAMETERS.items()}, **values}
     n = n_periods(merged["horizon_s"], merged["ts_s"])
     from ..engine.controllers import for_batch

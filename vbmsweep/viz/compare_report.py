@@ -163,14 +163,18 @@ def report(dataset: str | Path, out_dir: str | Path | None = None, tol: theorem.
     low = lowest_bounded(ev)
     if len(low) and low["lowest_bounded_u_v"].notna().any():
         ratio = low["lowest_admissible_paper_v"] / low["lowest_bounded_u_v"]
+        censored = int(low["lowest_bounded_censored"].sum())
         lines += ["## Conservatism of the lower bound", "",
-                  "Per (E0, Z_ref, b, a): the lowest simulated U_switch from which every higher one stays bounded, "
+                  "Per (E0, Z_ref, b, a" + (", F_dist" if "f_dist_n" in low else "") + "): the lowest simulated "
+                  "U_switch from which every higher one stays bounded, "
                   "against the lowest simulated U_switch the paper variant admits (each run at its own |E(α)| and "
                   "deepest point) and the pressure load (kz/ku)·Z_ref:", "",
                   f"- lowest bounded U_switch: median {np.nanmedian(low['lowest_bounded_u_v']):.2f} V "
                   f"({np.nanmedian(low['lowest_bounded_u_v'] / low['pressure_load_v']):.2f} × the pressure load)",
                   f"- lowest admissible U_switch (paper): median {np.nanmedian(low['lowest_admissible_paper_v']):.2f} V, "
-                  f"{np.nanmedian(ratio):.1f} × the lowest bounded one", "",
+                  f"{np.nanmedian(ratio):.1f} × the lowest bounded one"
+                  + (f" ({censored} of {len(low)} groups are bounded down to the lowest U_switch swept: their lowest "
+                     "bounded value is an upper bound, so the ratio there is a lower bound)" if censored else ""), "",
                   _table(low.groupby("z_ref_m")[["lowest_bounded_u_v", "lowest_admissible_paper_v",
                                                  "pressure_load_v"]].median().reset_index()), ""]
         low.to_csv(out_dir / "lowest_bounded.csv", index=False)

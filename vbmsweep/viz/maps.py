@@ -29,7 +29,12 @@ def _unit(name: str) -> str:
 
 
 def metric_unit(name: str) -> str:
-    """The unit a metric column's name ends in: ``energy_j`` -> J, ``eta_measured_n_per_s`` -> N/s."""
+    """A metric column's unit: the metric table's (``energy_per_hour_j`` -> J/h), else the unit its
+    name ends in (``energy_j`` -> J, ``eta_measured_n_per_s`` -> N/s)."""
+    from ..engine.metrics import METRIC_DOCS
+
+    if name in METRIC_DOCS and METRIC_DOCS[name][0] not in ("bool", "count", ""):
+        return METRIC_DOCS[name][0]
     parts = name.split("_")
     if len(parts) >= 4 and parts[-2] == "per":
         num, den = METRIC_UNITS.get(parts[-3], ""), METRIC_UNITS.get(parts[-1], "")
@@ -301,8 +306,13 @@ def map_figure(table, x: str, y: str, facet: str | None = None, metric: str = "b
         if k not in df:
             raise ValueError(f"'{k}' is not a column of the dataset")
     for k, v in (where or {}).items():
-        df = df[np.isclose(df[k].astype(float), float(v))]
-    if "controller_id" in df and metric != "energy_j":
+        kept = df[np.isclose(df[k].astype(float), float(v))]
+        if len(kept) == 0:
+            present = np.unique(df[k].dropna().astype(float))
+            shown = ", ".join(f"{u:g}" for u in present[:12]) + (", ..." if len(present) > 12 else "")
+            raise ValueError(f"--where {k}={float(v):g}: no run has this value; {k} takes {shown}")
+        df = kept
+    if "controller_id" in df and not metric.startswith("energy"):
         df = df[df["controller_id"] == 0]  # the VSC's map (energy maps may compare controllers)
     if len(df) == 0:
         raise ValueError("no rows left after the filters")

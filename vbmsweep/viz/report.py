@@ -84,8 +84,11 @@ def verdict_lines(rep: dict, ev, confirmed: bool) -> list[str]:
                 per = low.groupby("z_ref_m")[["lowest_admissible_paper_v", "lowest_bounded_u_v"]].median()
                 depths = "; ".join(f"Z_ref {z:g} m: {a:.2f} V against {b:.2f} V" for z, (a, b) in per.iterrows()
                                    if np.isfinite(a) and np.isfinite(b))
+                cens = int(low["lowest_bounded_censored"].sum())
                 lines.append(f"  The bound is conservative by a median {ratio:.1f}× on U_switch: the lowest admissible "
-                             f"U_switch against the lowest from which every higher one stays bounded ({depths}).")
+                             f"U_switch against the lowest from which every higher one stays bounded ({depths})"
+                             + (f"; {cens} of {len(low)} groups are bounded down to the lowest U_switch swept, where "
+                                "the ratio is only a lower bound" if cens else "") + ".")
         for c, label in (("3a", "3(a) (turning points do not grow)"), ("3b", "3(b) (band-exit forces do not grow)")):
             sampled = int(r[f"counterexamples_{c}"])
             if confirmed and "verdicts" in r:
