@@ -41,8 +41,9 @@ def counts(ev, conf, tol, z_max, variant):
         as_ct[k] = c[f"{k}_ct"].to_numpy(float)
     cov_ct = theorem.coverage(as_ct, variant, z_max)["covered"]
     out = {"covered": int(cov_ts.sum()), "covered_ct": int(cov_ct.sum())}
-    for name, value, tolv, unc in (("3a", c["growth_3a_m_ct"], tol.tol_3a(rows), c["growth_3a_ct_unc_m"]),
-                                   ("3b", c["growth_3b_n_ct"], tol.tol_3b(rows), c["growth_3b_ct_unc_n"])):
+    tag = "_rep" if variant == "repaired" else ""  # the repaired variant's own conclusions
+    for name, value, tolv, unc in (("3a", c[f"growth_3a{tag}_m_ct"], tol.tol_3a(rows), c[f"growth_3a{tag}_ct_unc_m"]),
+                                   ("3b", c[f"growth_3b{tag}_n_ct"], tol.tol_3b(rows), c[f"growth_3b{tag}_ct_unc_n"])):
         v = np.where(cov_ct, verdicts.three_way(value, tolv, unc), "cleared")
         out[name] = {k: int((v == k).sum()) for k in verdicts.VERDICTS}
     amp = np.where(c["diverged_ct"].to_numpy(bool), "confirmed",
@@ -91,13 +92,26 @@ def main(argv=None) -> int:
                  ("3(b) ½×", theorem.Tolerances(tol_3b_frac_b=0.01), "deepest"),
                  ("3(b) 2×", theorem.Tolerances(tol_3b_frac_b=0.04), "deepest"),
                  ("default", theorem.Tolerances(), "rated")]
-        for v in ("paper", "consistent"):
-            for label, t, zm in cases:
+        for v in theorem.VARIANTS:
+            for label, t, zm in (cases if v != "repaired" else cases[:5]):
                 c, conf = counts(ev, conf, t, zm, v)
                 f = lambda d: f"{d['confirmed']} / {d['cleared']} / {d['unresolved']}"  # noqa: E731
                 lines.append(f"| {v} | {label} | {zm} | {c['covered']} | {c['covered_ct']} | {f(c['3a'])} | "
                              f"{f(c['3b'])} | {f(c['bounded'])} |")
         lines.append("")
+        from vbmsweep.analysis.compare import lowest_bounded
+
+        low = lowest_bounded(ev)
+        per = low.groupby("z_ref_m")[["lowest_bounded_u_v", "lowest_admissible_paper_v",
+                                      "lowest_admissible_repaired_v", "pressure_load_v"]].median()
+        lines += ["Lowest U_switch per depth (medians over E0; lowest bounded: from which every higher one stays "
+                  "bounded, at ts):", "", "| Z_ref [m] | bounded [V] | paper admits [V] | repaired admits [V] | "
+                  "pressure load [V] |", "|---:|---:|---:|---:|---:|"]
+        lines += [f"| {z:g} | {r.lowest_bounded_u_v:.2f} | {r.lowest_admissible_paper_v:.2f} | "
+                  f"{r.lowest_admissible_repaired_v:.2f} | {r.pressure_load_v:.3f} |" for z, r in per.iterrows()]
+        ratio = (per["lowest_admissible_repaired_v"] / per["lowest_bounded_u_v"]).median()
+        ratio_p = (per["lowest_admissible_paper_v"] / per["lowest_bounded_u_v"]).median()
+        lines += ["", f"Median over depths of lowest admissible / lowest bounded: paper {ratio_p:.2f}, repaired {ratio:.2f}.", ""]
     lines += ["## Time", "", "| experiment | runs | run (s) | compare with the continuous-time re-check (s) |",
               "|---|---:|---:|---:|"]
     lines += [f"| `{n}` | {r:,} | {a:.1f} | {b:.1f} |" for n, r, a, b in timing]

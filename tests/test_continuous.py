@@ -144,3 +144,23 @@ def test_the_proofs_return_map_predicts_the_continuous_time_limit_cycle_within_5
     assert np.all(np.abs(ratio - 1) < 0.05), np.max(np.abs(ratio - 1))
     # 2 V cannot beat the pressure load at 100 m (3.3 V): the map has no finite cycle there
     assert not np.isfinite(predicted_limit_cycle_m(2.0, 0.5, 0.035, 100.0)[1])
+
+
+def test_the_repaired_condition_is_checked_before_the_run_and_refuses_the_known_diverging_case():
+    # the case: 1.70 V at Z_ref = 50 m is above the pressure load (1.655 V) yet every start
+    # diverges (the overshoot takes the vehicle deeper, where the load exceeds U): not admitted
+    from vbmsweep.analysis.repaired import admissible_repaired, half_cycle_m, overshoot_bound_m
+
+    for e0 in (-3.0, -0.75, 0.75, 3.0):
+        ok, z_max, lower = admissible_repaired(1.70, e0, 0.5, 0.035, 50.0)
+        assert not ok and z_max > 51.0 and lower > 1.70
+        assert admissible_repaired(14.0, e0, 0.5, 0.035, 50.0)[0]
+    out = ct.simulate(_batch([dict(u_switch=1.70, e0=e0, z_ref=50.0) for e0 in (-3.0, 0.75, 3.0)], horizon=3600.0))
+    assert out["diverged"].all()
+    # the bound on the next turning point is an upper bound on the map's prediction and on the
+    # continuous-time run's own first overshoot
+    for e_in in (0.6, 1.0, 3.0):
+        assert overshoot_bound_m(e_in, 14.0, 0.5, 0.035, 50.0, 1) >= half_cycle_m(e_in, 14.0, 0.5, 0.035, 50.0, 1)
+    got = ct.simulate(_batch([dict(u_switch=14.0, e0=3.0)], horizon=600.0))
+    first_below = -next(x for x in got["peak_errors_m"][0] if x < 0)
+    assert first_below <= overshoot_bound_m(3.0, 14.0, 0.5, 0.035, 50.0, 1)

@@ -1,5 +1,6 @@
 """Classification, confusion tables, maps, the compare report and boundary refinement."""
 
+import json
 import re
 from pathlib import Path
 
@@ -182,7 +183,8 @@ def test_map_cli_errors(tmp_path, capsys):
     assert "'nope' is not a column" in capsys.readouterr().err
     assert main(["map", str(out), "--x", "u_switch_v", "--y", "e0_m", "--where", "z_ref_m=7",
                  "--out", str(tmp_path / "m.png")]) == 2
-    assert "no rows left" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "--where z_ref_m=7: no run has this value; z_ref_m takes 20, 95" in err  # names the values present
     # paper-fig9 is at one b: an axis of one value would stretch one cell over an invented range
     assert main(["map", str(out), "--x", "b_n", "--y", "e0_m", "--out", str(tmp_path / "m.png")]) == 2
     err = capsys.readouterr().err
@@ -397,6 +399,19 @@ def test_report_links_existing_images_and_names_the_sweep(tmp_path, capsys, monk
     assert capsys.readouterr().err == ""
     assert main(["compare", str(out)]) == 0  # the continuous-time re-check's bar
     assert "continuous time" in capsys.readouterr().err
+    ver = pd.read_parquet(Path(out) / "compare" / "verdicts.parquet")
+    assert {"run_id", "variant", "growth_3a_ct_m", "growth_3b_ct_n", "growth_3a_ct_unc_m", "growth_3b_ct_unc_n",
+            "tol_3a_m", "tol_3b_n", "verdict_3a", "verdict_3b", "verdict_bounded"} <= set(ver.columns)
+    assert set(ver["variant"]) <= {"paper", "consistent", "repaired"} and len(ver)
+    assert set(ver[["verdict_3a", "verdict_3b", "verdict_bounded"]].stack()) <= {"confirmed", "cleared", "unresolved"}
+    assert np.allclose(ver["tol_3a_m"], 0.02 * 0.5) and (ver["growth_3a_ct_unc_m"] < 1e-6).all()
+    assert main(["compare", str(out), "--json", "--no-progress"]) == 0
+    js = json.loads(capsys.readouterr().out)
+    assert {"paper", "consistent", "repaired"} <= set(js)
+    assert set(js["repaired"]) >= set(js["paper"]) - {"confirmed_3a_estimate"}
+    for v in ("paper", "repaired"):
+        assert set(js[v]["verdicts"]) == {"3a", "3b", "bounded"}
+        assert set(js[v]["verdicts"]["3a"]) == {"confirmed", "cleared", "unresolved", "unchecked"}
     # a report after compare quotes its verdicts (stored, keyed by the tolerances), and compare
     # again reuses them instead of re-simulating
     assert main(["report", str(out), "--no-progress"]) == 0

@@ -190,14 +190,14 @@ class Dataset:
         :class:`vbmsweep.analysis.theorem.Tolerances`; ``z_max`` ``"deepest"``, ``"rated"`` or metres."""
         import pandas as pd
 
-        from .analysis import bounds, theorem
+        from .analysis import theorem
         from .analysis.compare import analyse
 
         tol = tol or theorem.Tolerances()
         ev, rep, cex = analyse(self.path, tol, confirm=confirm, max_confirm=max_confirm,
                                df=self.to_pandas(), progress=progress, z_max=z_max)
         rows = [{"variant": v, **{k: val for k, val in rep[v].items() if not isinstance(val, (list, tuple, dict))}}
-                for v in bounds.VARIANTS]
+                for v in theorem.VARIANTS]
         return CompareResult(summary=rep, table=pd.DataFrame(rows).set_index("variant"), verdicts=ev,
                              counterexamples=cex)
 

@@ -61,7 +61,7 @@ def lowest_bounded(ev: pd.DataFrame) -> pd.DataFrame:
     the pressure load (kz/ku) Z_ref.  ``lowest_bounded_censored``: the lowest bounded U_switch is the
     group's lowest simulated one, so the true boundary lies at or below it (an upper bound)."""
     keys = [k for k in ("e0_m", "z_ref_m", "b_n", "a_m", "f_dist_n") if k in ev and (k != "f_dist_n" or ev[k].nunique() > 1)]
-    need = [*keys, "u_switch_v", "bounded", "admissible_paper", "kz_ku", "z_ref_m"]
+    need = [*keys, "u_switch_v", "bounded", "admissible_paper", "admissible_repaired", "kz_ku", "z_ref_m"]
     has_alpha = ev["has_alpha"]
     has_alpha = has_alpha.fillna(False) if has_alpha.dtype == "boolean" else has_alpha  # NA: no point alpha
     g = ev.loc[has_alpha.to_numpy(bool), list(dict.fromkeys(c for c in need if c in ev))]  # not the list columns
@@ -79,11 +79,14 @@ def lowest_bounded(ev: pd.DataFrame) -> pd.DataFrame:
     worst = np.maximum.reduceat(np.where(g["bounded"].to_numpy(bool), -np.inf, u), start)
     top = np.minimum.reduceat(np.where(u > worst[np.repeat(np.arange(len(start)), end - start)], pos, len(g)), start)
     adm = np.minimum.reduceat(np.where(g["admissible_paper"].to_numpy() == 1.0, pos, len(g)), start)
+    rep = np.minimum.reduceat(np.where(g["admissible_repaired"].to_numpy() == 1.0, pos, len(g)), start) \
+        if "admissible_repaired" in g else np.full(len(start), len(g))
     first = g.iloc[start]
     out = {k: first[k].to_numpy() for k in keys}
     out["lowest_bounded_u_v"] = np.where(top < end, u[np.minimum(top, len(g) - 1)], np.nan)
     out["lowest_bounded_censored"] = top == start
     out["lowest_admissible_paper_v"] = np.where(adm < end, u[np.minimum(adm, len(g) - 1)], np.nan)
+    out["lowest_admissible_repaired_v"] = np.where(rep < end, u[np.minimum(rep, len(g) - 1)], np.nan)
     out["pressure_load_v"] = (first["kz_ku"].to_numpy(float) * first["z_ref_m"].to_numpy(float)
                               if "kz_ku" in g else np.full(len(start), np.nan))
     return pd.DataFrame(out)

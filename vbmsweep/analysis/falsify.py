@@ -19,7 +19,7 @@ import numpy as np
 import pandas as pd
 
 from ..engine.params import PARAMETERS, validate_value
-from . import bounds, theorem
+from . import theorem
 
 PAPER_BOX = {"u_switch_v": (0.5, 14.8), "b_n": (0.0175, 0.07), "z_ref_m": (5.0, 95.0), "e0_m": (-5.0, 5.0)}
 """The paper's ranges (§4.5): U_switch up to the battery, b from 0.5 % to 2 % of the buoyancy
@@ -64,10 +64,12 @@ def search_from_experiment(exp) -> Search:
 def score(df: pd.DataFrame, conclusion: str, variant: str, tol: theorem.Tolerances) -> np.ndarray:
     """Violation of ``conclusion`` per row where covered in ``variant`` (larger: worse), else ``-PENALTY``."""
     cov = theorem.coverage(df, variant)["covered"]
+    g3a, g3b = theorem.repaired_columns(df) if variant == "repaired" else (
+        df["growth_3a_m"].to_numpy(float), df["growth_3b_n"].to_numpy(float))
     if conclusion == "3a":
-        s = df["growth_3a_m"].to_numpy(float)
+        s = g3a
     elif conclusion == "3b":
-        s = df["growth_3b_n"].to_numpy(float)
+        s = g3b
     else:
         s = np.where(df["diverged"].to_numpy(bool), DIVERGED_SCORE_M, df["cycle_amplitude_m"].to_numpy(float))
     s = np.where(np.isfinite(s), s, -1.0)  # nothing to compare: no violation
@@ -97,8 +99,8 @@ def falsify(search: Search = Search(), variant: str = "paper", budget: int = 300
 
     from ..sweep.progress import bar
 
-    if variant not in bounds.VARIANTS:
-        raise ValueError(f"variant must be one of {bounds.VARIANTS}, got {variant!r}")
+    if variant not in theorem.VARIANTS:
+        raise ValueError(f"variant must be one of {theorem.VARIANTS}, got {variant!r}")
     if budget < 16 * len(conclusions):
         raise ValueError(f"budget = {budget} must be at least {16 * len(conclusions)} (16 runs per conclusion)")
     names = list(search.box)
@@ -150,7 +152,8 @@ def _confirm_worst(df, conclusion, variant, tol, top, names):
     conf = theorem.confirm(cand, ver, tol)
     key = f"confirmed_{conclusion}_{variant}"
     ok = conf[key] == 1.0
-    fine = {"3a": "growth_3a_m_ct", "3b": "growth_3b_n_ct"}.get(conclusion)
+    tag = "_rep" if variant == "repaired" else ""  # the repaired variant's own conclusions
+    fine = {"3a": f"growth_3a{tag}_m_ct", "3b": f"growth_3b{tag}_n_ct"}.get(conclusion)
     if ok.any():  # the worst in continuous time
         pick = conf.loc[ok, fine].idxmax() if fine else conf.index[ok][0]
     else:
@@ -161,8 +164,10 @@ def _confirm_worst(df, conclusion, variant, tol, top, names):
                e_alpha_m=float(abs(row["alpha_e_m"])), growth_3a_m=float(row["growth_3a_m"]),
                growth_3b_n=float(row["growth_3b_n"]), diverged=bool(row["diverged"]), confirmed=bool(ok.any()),
                candidates_checked=int(len(cand)), reproduce=theorem.reproduce_line(row))
-    for k in ("growth_3a_m_ct", "growth_3b_n_ct", "growth_3a_ct_unc_m", "growth_3b_ct_unc_n", "cycle_amplitude_m_ct"):
-        out[k] = float(conf.loc[pick, k]) if pick in conf.index else float("nan")
+    for k, src in (("growth_3a_m_ct", f"growth_3a{tag}_m_ct"), ("growth_3b_n_ct", f"growth_3b{tag}_n_ct"),
+                   ("growth_3a_ct_unc_m", f"growth_3a{tag}_ct_unc_m"), ("growth_3b_ct_unc_n", f"growth_3b{tag}_ct_unc_n"),
+                   ("cycle_amplitude_m_ct", "cycle_amplitude_m_ct")):
+        out[k] = float(conf.loc[pick, src]) if pick in conf.index else float("nan")
     out["verdict"] = str(conf.loc[pick, f"verdict_{conclusion}_{variant}"]) if pick in conf.index else "not covered"
     return out
 

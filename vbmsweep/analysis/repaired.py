@@ -94,3 +94,100 @@ def predicted_limit_cycle_m(u_switch_v, a_m, b_n, z_ref_m, p=None, iterations: i
         e = np.where(np.isfinite(above), above, np.inf)
     below = half_cycle_m(e, u_switch_v, a_m, b_n, z_ref_m, +1, p)
     return e, below
+
+
+# ----- the repaired variant: checkable before the run --------------------------------------------
+
+def overshoot_bound_m(e_in, u_switch_v, a_m, b_n, z_ref_m, towards: int, p=None):
+    """A proven upper bound on the next turning point's |E| from a turning point at ``e_in``: the
+    half-cycle of :func:`half_cycle_m` with every speed at the eq. 92 bound V_gamma1 = K2 psi
+    (a + E_in) + K2 b/(rho g) (no speed exceeds the steady sink speed of the largest |F_net|, reached
+    at beta) and the crossing's rate taken at its deepest point; inf where the motor cannot make the
+    crossing."""
+    from .bounds import v_gamma1_mps
+
+    p = plant_or_default(p)
+    rg = _rg(p)
+    q = p.psi * rg
+    e_in, a, b = (np.asarray(x, float) for x in (e_in, a_m, b_n))
+    v = v_gamma1_mps(e_in, b, a, p)
+    force = 2 * b + q * (a + e_in)
+    t = np.zeros(np.shape(v))
+    for _ in range(4):  # the deepest point of the crossing depends on its duration
+        with np.errstate(divide="ignore", invalid="ignore"):
+            z = np.asarray(z_ref_m, float) + towards * (a + v * np.where(np.isfinite(t), t, 0.0))
+            eta = rg * p.K1 * p.A_m2 * (np.asarray(u_switch_v, float) - towards * p.kz_ku * z) - q * v
+            t = np.where(eta > 0, force / eta, np.inf)
+    with np.errstate(invalid="ignore"):
+        return np.where(np.isfinite(t), a + v * t + delta_e_m(v, b, p), np.inf)
+
+
+def a_priori_peaks_m(e0_m, u_switch_v, a_m, b_n, z_ref_m, p=None, half_cycles: int = 80):
+    """The largest |E| a run can reach above and below the band, bounded before the run: the start
+    |E0| and the turning points :func:`overshoot_bound_m` allows in turn from it, over
+    ``half_cycles`` half-cycles (the bound map contracts onto its own fixed point, so its maximum is
+    reached early).  ``(above_max, below_max)`` [m]; inf where some crossing cannot be made."""
+    e0 = np.asarray(e0_m, float)
+    shape = np.broadcast(e0, u_switch_v, a_m, b_n, z_ref_m).shape
+    above = np.where(e0 > 0, np.abs(e0), 0.0) * np.ones(shape)
+    below = np.where(e0 < 0, np.abs(e0), 0.0) * np.ones(shape)
+    cur = np.abs(e0) * np.ones(shape)
+    side = np.sign(e0) * np.ones(shape)  # the side the current turning point is on
+    for _ in range(half_cycles):
+        nxt = np.where(side > 0, overshoot_bound_m(cur, u_switch_v, a_m, b_n, z_ref_m, 1, p),
+                       overshoot_bound_m(cur, u_switch_v, a_m, b_n, z_ref_m, -1, p))
+        side = -side
+        above = np.where(side > 0, np.maximum(above, nxt), above)
+        below = np.where(side < 0, np.maximum(below, nxt), below)
+        cur = nxt
+    return above, below
+
+
+def admissible_repaired(u_switch_v, e0_m, a_m, b_n, z_ref_m, p=None):
+    """The repaired variant's condition, checked before the run from the mission alone: U_switch
+    beats the pressure load at the a-priori deepest point Z_max = Z_ref + (largest |E| below the
+    band, :func:`a_priori_peaks_m`) with the eq. 113 terms of the motion (eq. 113 at eta -> 0+:
+    U_switch > (kz/ku) Z_max + K2 psi b/(rho g K1 A) + K2 psi^2 (a + E_max)/(K1 A)), so every
+    region-2 crossing and every slide of the cycle can be made.  ``(admissible, z_max_m, lower_v)``."""
+    from .bounds import lower_113_v
+
+    p = plant_or_default(p)
+    above, below = a_priori_peaks_m(e0_m, u_switch_v, a_m, b_n, z_ref_m, p)
+    e_max = np.maximum(above, below)
+    z_max = np.asarray(z_ref_m, float) + below
+    with np.errstate(invalid="ignore"):
+        lower = np.where(np.isfinite(e_max), lower_113_v(0.0, e_max, b_n, a_m, z_max, p), np.inf)
+    return np.asarray(u_switch_v, float) > lower, z_max, lower
+
+
+def repaired_growths(peaks, exits, alpha_e_m, u_switch_v, a_m, b_n, z_ref_m, p=None):
+    """The repaired conclusions' margins per run (> 0: broken) from its turning points ``peaks``
+    (signed, in order, NaN-padded rows; the first, the start's excursion, precedes alpha) and the
+    |F_net| of its band exits after alpha ``exits``:
+
+    - 3(a)': every later turning point on alpha's side has |E| <= max(|E(alpha)|, L) (L the predicted
+      limit cycle on that side): ``max |peak| - max(|E(alpha)|, L)``;
+    - 3(b)': every band exit has |F_net| <= b + psi rho g (a + E_cap), E_cap = max(|E(alpha)|, L on
+      both sides, the half-cycle from |E(alpha)|): the exit force of a turning point no farther out.
+
+    NaN where there is nothing to compare."""
+    p = plant_or_default(p)
+    q = p.psi * _rg(p)
+    peaks = np.atleast_2d(np.asarray(peaks, float))
+    exits = np.atleast_2d(np.asarray(exits, float))
+    ea = np.abs(np.asarray(alpha_e_m, float))
+    s = np.sign(np.asarray(alpha_e_m, float))
+    l_above, l_below = predicted_limit_cycle_m(u_switch_v, a_m, b_n, z_ref_m, p)
+    l_side = np.where(s > 0, l_above, l_below)
+    later = peaks[:, 1:] if peaks.shape[1] > 1 else np.full((len(peaks), 0), np.nan)
+    mine = np.where(np.sign(later) == s[:, None], np.abs(later), np.nan)
+    with np.errstate(invalid="ignore"), np.errstate(all="ignore"):
+        cap_a = np.maximum(ea, l_side)
+        g3a = np.nanmax(np.where(np.isfinite(mine), mine - cap_a[:, None], -np.inf), axis=1, initial=-np.inf)
+        other = np.where(s > 0, half_cycle_m(ea, u_switch_v, a_m, b_n, z_ref_m, 1, p),
+                         half_cycle_m(ea, u_switch_v, a_m, b_n, z_ref_m, -1, p))
+        e_cap = np.nanmax(np.stack([ea, l_above * np.ones_like(ea), l_below * np.ones_like(ea),
+                                    np.where(np.isfinite(other), other, np.nan)]), axis=0)
+        f_cap = np.asarray(b_n, float) + q * (np.asarray(a_m, float) + e_cap)
+        g3b = np.nanmax(np.where(np.isfinite(exits), exits - f_cap[:, None], -np.inf), axis=1, initial=-np.inf)
+    return np.where(np.isfinite(g3a), g3a, np.nan), np.where(np.isfinite(g3b), g3b, np.nan)

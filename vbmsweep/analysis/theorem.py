@@ -1,6 +1,6 @@
 """The paper's theorem (§4, conditions 2, 3(a), 3(b)) checked run by run, on the paper's own points.
 
-A run is **covered** by the theorem, per variant of the bounds (``bounds.VARIANTS``), when
+A run is **covered** by the theorem, per variant of the bounds (:data:`VARIANTS`), when
 
 - it is a VSC run (``controller_id == 0``) with the proof's assumptions: constant F_dist (no step,
   sine or ramp term), exact F_net (no observer, no depth-sensor noise or quantisation), a start at
@@ -35,6 +35,10 @@ from . import bounds
 from .classify import plant_of
 
 CONCLUSIONS = ("3a", "3b", "bounded")
+VARIANTS = bounds.VARIANTS + ("repaired",)
+"""The statements compared with the runs: the paper's bounds as printed and with the consistent
+crossing time (``bounds.VARIANTS``), and the repaired statement (:mod:`vbmsweep.analysis.repaired`:
+its condition checked before the run, its conclusions contraction onto the predicted limit cycle)."""
 
 INPUT_NAMES = tuple(dict.fromkeys([*(n for n in PARAMETERS if not PARAMETERS[n].static),
                                    *(f"step{i}_{k}" for i in range(N_STEPS_MAX) for k in ("time_s", "n"))]))
@@ -132,9 +136,21 @@ def z_max_of(df: pd.DataFrame, z_max="deepest") -> np.ndarray:
 
 def coverage(df: pd.DataFrame, variant: str, z_max="deepest") -> dict[str, np.ndarray]:
     """Per row: ``has_alpha``, ``admissible`` (at |E(alpha)|, Z_max as ``z_max`` says), ``eta_ok``
-    (an admissible eta <= eta_measured), ``covered``, and the admissible ``eta_min``/``eta_max`` [N/s]."""
+    (an admissible eta <= eta_measured), ``covered``, and the admissible ``eta_min``/``eta_max`` [N/s].
+    The ``repaired`` variant is admitted from the mission alone (U_switch, E0, a, b, Z_ref, the
+    plant; :func:`vbmsweep.analysis.repaired.admissible_repaired`), whatever ``z_max``."""
     ea = np.abs(column_or_default(df, "alpha_e_m", np.nan))
     has = np.isfinite(ea)
+    if variant == "repaired":
+        from .repaired import admissible_repaired
+
+        adm_r, _, _ = admissible_repaired(column_or_default(df, "u_switch_v"), column_or_default(df, "e0_m"),
+                                          column_or_default(df, "a_m"), column_or_default(df, "b_n"),
+                                          column_or_default(df, "z_ref_m"), plant_of(df))
+        admissible = has & np.asarray(adm_r, bool)
+        nan = np.full(len(df), np.nan)
+        return {"has_alpha": has, "admissible": admissible, "eta_ok": admissible,
+                "covered": in_scope(df) & admissible, "eta_min": nan, "eta_max": nan}
     adm = bounds.admissible(column_or_default(df, "u_switch_v"), np.where(has, ea, 1.0), column_or_default(df, "b_n"), column_or_default(df, "a_m"),
                             z_max_of(df, z_max), p=plant_of(df), variant=variant)
     eta_meas = column_or_default(df, "eta_measured_n_per_s", np.nan)
@@ -145,12 +161,32 @@ def coverage(df: pd.DataFrame, variant: str, z_max="deepest") -> dict[str, np.nd
             "eta_min": adm.eta_min, "eta_max": adm.eta_max}
 
 
-def broken(df: pd.DataFrame, tol: Tolerances = Tolerances()) -> dict[str, np.ndarray]:
-    """Per row and conclusion: True where the run breaks it (NaN growth: nothing to compare, holds)."""
+def repaired_columns(df: pd.DataFrame) -> tuple[np.ndarray, np.ndarray]:
+    """The repaired conclusions' margins of each row (:func:`vbmsweep.analysis.repaired.repaired_growths`)
+    from its turning points and band-exit forces (NaN where the dataset lacks them)."""
+    from .classify import list_matrix
+    from .repaired import repaired_growths
+
+    if "peak_errors_m" not in df or "exit_f_net_n" not in df or len(df) == 0:
+        nan = np.full(len(df), np.nan)
+        return nan, nan.copy()
+    return repaired_growths(list_matrix(df["peak_errors_m"]), list_matrix(df["exit_f_net_n"]),
+                            column_or_default(df, "alpha_e_m", np.nan), column_or_default(df, "u_switch_v"),
+                            column_or_default(df, "a_m"), column_or_default(df, "b_n"),
+                            column_or_default(df, "z_ref_m"), plant_of(df))
+
+
+def broken(df: pd.DataFrame, tol: Tolerances = Tolerances(), variant: str = "paper") -> dict[str, np.ndarray]:
+    """Per row and conclusion: True where the run breaks it (NaN growth: nothing to compare, holds).
+    ``variant`` ``"repaired"``: its conclusions (contraction onto the predicted cycle)."""
+    if variant == "repaired":
+        g3a, g3b = repaired_columns(df)
+    else:
+        g3a, g3b = column_or_default(df, "growth_3a_m", np.nan), column_or_default(df, "growth_3b_n", np.nan)
     with np.errstate(invalid="ignore"):
         return {
-            "3a": column_or_default(df, "growth_3a_m", np.nan) > tol.tol_3a(df),
-            "3b": column_or_default(df, "growth_3b_n", np.nan) > tol.tol_3b(df),
+            "3a": g3a > tol.tol_3a(df),
+            "3b": g3b > tol.tol_3b(df),
             "bounded": df["diverged"].to_numpy(bool) | ~(column_or_default(df, "cycle_amplitude_m", np.nan) <= tol.max_amplitude_m),
         }
 
@@ -162,14 +198,15 @@ def verdicts(df: pd.DataFrame, tol: Tolerances = Tolerances(), z_max="deepest") 
     br = broken(df, tol)
     for c in CONCLUSIONS:
         out[f"broken_{c}"] = br[c]
-    for v in bounds.VARIANTS:
+    br_rep = broken(df, tol, "repaired")
+    for v in VARIANTS:
         full = coverage(df, v, z_max)
         cov = full["covered"]
         out["has_alpha"] = full["has_alpha"]
         out[f"admissible_{v}"] = np.where(full["has_alpha"], full["admissible"].astype(float), np.nan)
         out[f"covered_{v}"] = cov
         for c in CONCLUSIONS:
-            out[f"counterexample_{c}_{v}"] = cov & br[c]
+            out[f"counterexample_{c}_{v}"] = cov & (br_rep if v == "repaired" else br)[c]
     return out
 
 
@@ -203,7 +240,7 @@ def confirm(df: pd.DataFrame, ver: pd.DataFrame, tol: Tolerances = Tolerances(),
     from . import verdicts as vd
 
     covered_any = np.zeros(len(df), bool)
-    for v in bounds.VARIANTS:
+    for v in VARIANTS:
         covered_any |= ver[f"covered_{v}"].to_numpy(bool)
     idx = df.index[covered_any]
     n_covered = len(idx)
@@ -219,14 +256,16 @@ def confirm(df: pd.DataFrame, ver: pd.DataFrame, tol: Tolerances = Tolerances(),
     for k in ("alpha_e_m", "z_deepest_m", "eta_measured_n_per_s"):
         as_ct[k] = ct[f"{k}_ct"].to_numpy(float)
     div = ct["diverged_ct"].to_numpy(bool)
-    v3a = vd.three_way(ct["growth_3a_m_ct"], res["tol_3a_m"], ct["growth_3a_ct_unc_m"])
-    v3b = vd.three_way(ct["growth_3b_n_ct"], res["tol_3b_n"], ct["growth_3b_ct_unc_n"])
+    three = {tag: (vd.three_way(ct[f"growth_3a{tag}_m_ct"], res["tol_3a_m"], ct[f"growth_3a{tag}_ct_unc_m"]),
+                   vd.three_way(ct[f"growth_3b{tag}_n_ct"], res["tol_3b_n"], ct[f"growth_3b{tag}_ct_unc_n"]))
+             for tag in ("", "_rep")}
     vb = np.where(div, "confirmed", vd.three_way(ct["cycle_amplitude_m_ct"], tol.max_amplitude_m,
                                                   ct["cycle_amplitude_ct_unc_m"]))
-    for v in bounds.VARIANTS:
+    for v in VARIANTS:
         cov_ts = ver.loc[idx, f"covered_{v}"].to_numpy(bool)
         cov_ct = coverage(as_ct, v, z_max)["covered"] if len(as_ct) else np.zeros(0, bool)
         res[f"covered_ct_{v}"] = cov_ct
+        v3a, v3b = three["_rep" if v == "repaired" else ""]
         for c, verdict in (("3a", v3a), ("3b", v3b), ("bounded", vb)):
             verdict = np.where(cov_ct, verdict, "cleared")  # not covered in continuous time: no claim
             res[f"verdict_{c}_{v}"] = np.where(cov_ts, verdict, "")
@@ -241,14 +280,17 @@ def verdict_table(df: pd.DataFrame, ver: pd.DataFrame, conf: pd.DataFrame) -> pd
     ``variant``, the continuous-time values with their uncertainties, the tolerances and the three
     verdicts (what ``compare`` writes as ``compare/verdicts.parquet``)."""
     parts = []
-    for v in bounds.VARIANTS:
+    for v in VARIANTS:
         sel = ver.loc[conf.index, f"covered_{v}"].to_numpy(bool)
         c = conf[sel]
+        tag = "_rep" if v == "repaired" else ""  # the repaired variant's own conclusions
         parts.append(pd.DataFrame({
             "run_id": df.loc[c.index, "run_id"].to_numpy(np.int64), "variant": v,
             "covered_ct": c[f"covered_ct_{v}"].to_numpy(bool),
-            "growth_3a_ct_m": c["growth_3a_m_ct"].to_numpy(float), "growth_3a_ct_unc_m": c["growth_3a_ct_unc_m"].to_numpy(float),
-            "growth_3b_ct_n": c["growth_3b_n_ct"].to_numpy(float), "growth_3b_ct_unc_n": c["growth_3b_ct_unc_n"].to_numpy(float),
+            "growth_3a_ct_m": c[f"growth_3a{tag}_m_ct"].to_numpy(float),
+            "growth_3a_ct_unc_m": c[f"growth_3a{tag}_ct_unc_m"].to_numpy(float),
+            "growth_3b_ct_n": c[f"growth_3b{tag}_n_ct"].to_numpy(float),
+            "growth_3b_ct_unc_n": c[f"growth_3b{tag}_ct_unc_n"].to_numpy(float),
             "tol_3a_m": c["tol_3a_m"].to_numpy(float), "tol_3b_n": c["tol_3b_n"].to_numpy(float),
             "verdict_3a": c[f"verdict_3a_{v}"].to_numpy(str), "verdict_3b": c[f"verdict_3b_{v}"].to_numpy(str),
             "verdict_bounded": c[f"verdict_bounded_{v}"].to_numpy(str),
@@ -330,7 +372,7 @@ def summary(df: pd.DataFrame, tol: Tolerances = Tolerances(), confirm_runs: bool
                  "confirmation": "continuous-time" if conf is not None else "none"}
     if conf is not None and conf.attrs.get("sampled"):
         rep["confirmation_sample"] = conf.attrs["sampled"]
-    for v in bounds.VARIANTS:
+    for v in VARIANTS:
         cov = ver[f"covered_{v}"].to_numpy(bool)
         n = int(cov.sum())
         r = {"covered": n}

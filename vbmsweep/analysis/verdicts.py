@@ -44,7 +44,9 @@ GRID_SCALE = 0.7
 CHUNK = 2048
 """Runs per continuous-time batch (and per worker task)."""
 CT_COLUMNS = ("alpha_e_m", "growth_3a_m", "growth_3b_n", "diverged", "cycle_amplitude_m", "z_deepest_m",
-              "eta_measured_n_per_s", "limit_cycle_m", "saturated")
+              "eta_measured_n_per_s", "limit_cycle_m", "saturated", "growth_3a_rep_m", "growth_3b_rep_n")
+"""The continuous-time values kept per run (``growth_3*_rep_*``: the repaired conclusions' margins,
+:func:`vbmsweep.analysis.repaired.repaired_growths`, from every turning point of the run)."""
 
 
 def _params(rows: pd.DataFrame, e0_shift: float = 0.0):
@@ -60,8 +62,16 @@ def _params(rows: pd.DataFrame, e0_shift: float = 0.0):
 def _one_batch(args):
     rows, start, grid_scale, e0_shift = args
     from ..engine import continuous as ct
+    from .repaired import repaired_growths
 
-    out = ct.simulate(_params(rows, e0_shift), start=start, grid_scale=grid_scale)
+    p = _params(rows, e0_shift)
+    out = ct.simulate(p, start=start, grid_scale=grid_scale)
+    width = max([len(x) for x in out["peak_errors_m"]] + [1])
+    peaks = np.array([list(x) + [np.nan] * (width - len(x)) for x in out["peak_errors_m"]])
+    n = len(rows)
+    col = lambda x: np.broadcast_to(np.asarray(x, float), (n,))  # noqa: E731
+    out["growth_3a_rep_m"], out["growth_3b_rep_n"] = repaired_growths(
+        peaks, out["exit_f_net_n"], out["alpha_e_m"], col(p.u_switch_v), col(p.a_m), col(p.b_n), col(p.z_ref_m), p)
     return {k: np.asarray(out[k]) for k in CT_COLUMNS}
 
 
@@ -95,7 +105,8 @@ def continuous_metrics(rows: pd.DataFrame, progress: bool = False, workers: int 
     if rows.empty:
         for k in CT_COLUMNS:
             out[f"{k}_ct"] = pd.Series(dtype=float)
-        for k in ("growth_3a_ct_unc_m", "growth_3b_ct_unc_n", "cycle_amplitude_ct_unc_m"):
+        for k in ("growth_3a_ct_unc_m", "growth_3b_ct_unc_n", "growth_3a_rep_ct_unc_m", "growth_3b_rep_ct_unc_n",
+                  "cycle_amplitude_ct_unc_m"):
             out[k] = pd.Series(dtype=float)
         return out
     starts = rows["start"].astype(str) if "start" in rows else pd.Series("trimmed", index=rows.index)
@@ -109,6 +120,8 @@ def continuous_metrics(rows: pd.DataFrame, progress: bool = False, workers: int 
                 out.loc[sel, f"{k}_ct"] = base[k]
             for k, unc, floor in (("growth_3a_m", "growth_3a_ct_unc_m", FLOOR["3a"]),
                                   ("growth_3b_n", "growth_3b_ct_unc_n", FLOOR["3b"]),
+                                  ("growth_3a_rep_m", "growth_3a_rep_ct_unc_m", FLOOR["3a"]),
+                                  ("growth_3b_rep_n", "growth_3b_rep_ct_unc_n", FLOOR["3b"]),
                                   ("cycle_amplitude_m", "cycle_amplitude_ct_unc_m", FLOOR["bounded"])):
                 d = np.abs(base[k].astype(float) - other[k].astype(float))
                 nan_differs = np.isfinite(base[k].astype(float)) != np.isfinite(other[k].astype(float))
@@ -128,6 +141,10 @@ def three_way(value, tol, unc) -> np.ndarray:
                         np.where(margin > unc, "confirmed", np.where(margin < -unc, "cleared", "unresolved")))
 
 
+CONFIRMATION_FORMAT = 2
+"""Bumped whenever what a stored confirmation holds changes (its columns, the variants)."""
+
+
 def cache_key(dataset_fingerprint: str, tol, z_max) -> dict:
     """What a stored verdict table depends on: the dataset's chunks, the tolerances, Z_max and the
     reference's grid (its version)."""
@@ -135,4 +152,4 @@ def cache_key(dataset_fingerprint: str, tol, z_max) -> dict:
 
     return {"dataset": dataset_fingerprint, "tol_3a_frac_a": tol.tol_3a_frac_a, "tol_3a_m": tol.tol_3a_m,
             "tol_3b_frac_b": tol.tol_3b_frac_b, "tol_3b_n": tol.tol_3b_n, "max_amplitude_m": tol.max_amplitude_m,
-            "z_max": str(z_max), "version": __version__}
+            "z_max": str(z_max), "version": __version__, "format": CONFIRMATION_FORMAT}

@@ -96,7 +96,7 @@ def cmd_compare(args) -> int:
                "counterexamples": [{k: jsonable(v) for k, v in r.items()} for r in records]}
         print(json.dumps(rep))
     else:
-        for v in ("paper", "consistent"):
+        for v in ("paper", "consistent", "repaired"):
             print(compare_line(v, rep[v]))
         print(path)
     return 0

@@ -181,7 +181,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="optional TOML: its random/LHS/Sobol axes (low, high) are the search box and its [base] "
                          "the fixed inputs (default: the paper's ranges, U_switch 0.5-14.8 V, b 0.0175-0.07 N, "
                          "Z_ref 5-95 m, E0 -5..5 m; a = 0.5 m, ts = 0.1 s, 600 s)")
-    fz.add_argument("--variant", choices=("paper", "consistent"), default="paper",
+    fz.add_argument("--variant", choices=("paper", "consistent", "repaired"), default="paper",
                     help="which reading of the bounds defines the covered set (paper)")
     fz.add_argument("--budget", type=int, default=3000, help="simulations in all, split over the 3 conclusions (3000)")
     fz.add_argument("--seed", type=int, default=0, help="optimiser seed (0)")

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from ..analysis import bounds, theorem
+from ..analysis import theorem
 from ..analysis.compare import (
     COUNTEREXAMPLES_FILE,
     VERDICT_CLASSES,
@@ -68,6 +68,11 @@ def verdict_map_figure(ev: pd.DataFrame, cex: pd.DataFrame, variant: str = "pape
     return fig
 
 
+def _median_ratio(low: pd.DataFrame, column: str) -> str:
+    r = (low[column] / low["lowest_bounded_u_v"]).to_numpy(float)
+    return f"{np.nanmedian(r):.2f}" if np.isfinite(r).any() else "n/a"
+
+
 def _z_max_text(z_max: str) -> str:
     return {"deepest": "the deepest point the run reached", "rated": "the rated depth (100 m)"}.get(z_max, f"{z_max} m")
 
@@ -114,8 +119,8 @@ def report(dataset: str | Path, out_dir: str | Path | None = None, tol: theorem.
              + ("" if rep.get("confirmation") == "continuous-time" else
                 " **These runs were not re-simulated** (`vbmsweep compare` re-checks them)."), ""]
     inscope = ev.loc[ev["in_scope"].to_numpy(bool) & ev["has_alpha"].to_numpy(bool),
-                     ["broken_3a", "broken_3b", "broken_bounded"] + [f"covered_{v}" for v in bounds.VARIANTS]]
-    for v in bounds.VARIANTS:
+                     ["broken_3a", "broken_3b", "broken_bounded"] + [f"covered_{v}" for v in theorem.VARIANTS]]
+    for v in theorem.VARIANTS:
         r = rep[v]
         lines += [f"## Variant `{v}`", "", f"Covered runs: **{r['covered']}**.", "",
                   "| conclusion | broken at ts (sampled) | confirmed | cleared | unresolved | not re-simulated |",
@@ -172,16 +177,19 @@ def report(dataset: str | Path, out_dir: str | Path | None = None, tol: theorem.
                   f"- lowest bounded U_switch: median {np.nanmedian(low['lowest_bounded_u_v']):.2f} V "
                   f"({np.nanmedian(low['lowest_bounded_u_v'] / low['pressure_load_v']):.2f} × the pressure load)",
                   f"- lowest admissible U_switch (paper): median {np.nanmedian(low['lowest_admissible_paper_v']):.2f} V, "
-                  f"{np.nanmedian(ratio):.1f} × the lowest bounded one"
+                  f"{np.nanmedian(ratio):.1f} × the lowest bounded one; the repaired variant's lowest admissible "
+                  f"U_switch (checked before the run): median {_median_ratio(low, 'lowest_admissible_repaired_v')} × "
+                  "the lowest bounded one"
                   + (f" ({censored} of {len(low)} groups are bounded down to the lowest U_switch swept: their lowest "
                      "bounded value is an upper bound, so the ratio there is a lower bound)" if censored else ""), "",
                   _table(low.groupby("z_ref_m")[["lowest_bounded_u_v", "lowest_admissible_paper_v",
+                                                 "lowest_admissible_repaired_v",
                                                  "pressure_load_v"]].median().reset_index()), ""]
         low.to_csv(out_dir / "lowest_bounded.csv", index=False)
     rm = out_dir / "return_map.png"
     save_figure(return_map_figure(ev), rm)
     lines += ["## Return map", "", f"![return map]({rm.name})", ""]
-    for v in bounds.VARIANTS:
+    for v in theorem.VARIANTS:
         fig = verdict_map_figure(ev, cex, variant=v)
         vm = out_dir / f"verdict_map_{v}.png"
         if fig is not None:

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from ..analysis import bounds
+from ..analysis import theorem
 
 REPORT_FILE = "report.md"
 CONFIRM_SAMPLE_HINT = 50_000
@@ -65,7 +65,7 @@ def verdict_lines(rep: dict, ev, confirmed: bool) -> list[str]:
     from ..analysis.theorem import clopper_pearson
 
     lines = ["## Verdict", ""]
-    for v in bounds.VARIANTS:
+    for v in theorem.VARIANTS:
         r = rep[v]
         n = int(r["covered"])
         if not n:
@@ -159,7 +159,7 @@ def _write_report(dataset: Path, confirm: bool, max_confirm: int | None, progres
                                              df=rows, ev=ev, progress=progress)
     steps.update()
     checked = rep.get("confirmation") == "continuous-time"
-    covered = max(rep[v]["covered"] for v in bounds.VARIANTS)
+    covered = max(rep[v]["covered"] for v in theorem.VARIANTS)
     lines += ["## The theorem against the runs", "",
               "A run is covered when the paper's conditions admit it (eqs. 95, 107, 113 at its own |E(α)| and deepest "
               "point, an admissible η at most the F_net rate it measured). "
@@ -172,7 +172,7 @@ def _write_report(dataset: Path, confirm: bool, max_confirm: int | None, progres
                     f"95 % interval at a fraction of the cost: `vbmsweep compare {dataset} --max-confirm 5000`."
                     if covered >= CONFIRM_SAMPLE_HINT else "")), "",
               "| variant | covered | 3(a) broken | 3(b) broken | unbounded | confirmed |", "|---|---:|---:|---:|---:|---:|"]
-    for v in bounds.VARIANTS:
+    for v in theorem.VARIANTS:
         r = rep[v]
         lines.append(f"| {v} | {r['covered']} | {r['counterexamples_3a']} | {r['counterexamples_3b']} | "
                      f"{r['unbounded']} | {r.get('confirmed', '–')} |")
