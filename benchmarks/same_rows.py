@@ -50,15 +50,16 @@ def _bits(a: np.ndarray) -> np.ndarray:
     return a.view(np.uint64 if a.dtype.itemsize == 8 else np.uint32) if a.dtype.kind == "f" else a
 
 
-def differing_columns(a, b) -> list[str]:
+def differing_columns(a, b, added=()) -> list[str]:
     """Names of the columns of two pyarrow tables that are not identical bit for bit (a column in
-    only one of them counts); ``["<rows>"]`` when the row counts differ."""
+    only one of them counts, unless it is in ``added``: new in ``b`` by design); ``["<rows>"]``
+    when the row counts differ."""
     import pyarrow.compute as pc
 
     if a.num_rows != b.num_rows:
         return ["<rows>"]
     differ = []
-    for name in sorted(set(a.column_names) | set(b.column_names)):
+    for name in sorted((set(a.column_names) | set(b.column_names)) - (set(added) - set(a.column_names))):
         if name not in a.column_names or name not in b.column_names:
             differ.append(name)
             continue
@@ -88,6 +89,7 @@ def main(argv=None) -> int:
     p.add_argument("--after", type=Path, default=REPO)
     p.add_argument("--only", default="", help="comma-separated experiment names (default: every one)")
     p.add_argument("--out", type=Path, default=HERE / "SAME_ROWS.md")
+    p.add_argument("--added", default="", help="comma-separated columns new in --after by design (reported, not compared)")
     a = p.parse_args(argv)
     before, after = a.before.resolve(), a.after.resolve()
     exps = sorted((REPO / "experiments").glob("*.toml"))
@@ -95,14 +97,25 @@ def main(argv=None) -> int:
         exps = [e for e in exps if e.stem in a.only.split(",")]
     rows, ok = [], True
     with tempfile.TemporaryDirectory(prefix="same-rows-") as tmp:
+        added = [c for c in a.added.split(",") if c]
         for exp in exps:
-            t_b = run_tree(before, exp, Path(tmp) / f"{exp.stem}-before")
             t_a = run_tree(after, exp, Path(tmp) / f"{exp.stem}-after")
+            try:
+                t_b = run_tree(before, exp, Path(tmp) / f"{exp.stem}-before")
+            except subprocess.CalledProcessError:
+                ta = read_rows(Path(tmp) / f"{exp.stem}-after")
+                rows.append(f"| `{exp.stem}` | {ta.num_rows} | {ta.num_columns} | the earlier tree cannot run this "
+                            f"file (a key or experiment added since) | – | {t_a:.1f} |")
+                print(rows[-1], flush=True)
+                subprocess.run(["rm", "-rf", f"{tmp}/{exp.stem}-before", f"{tmp}/{exp.stem}-after"], check=True)
+                continue
             tb, ta = read_rows(Path(tmp) / f"{exp.stem}-before"), read_rows(Path(tmp) / f"{exp.stem}-after")
-            differ = differing_columns(tb, ta)
+            differ = differing_columns(tb, ta, added)
             ok &= not differ
+            new = [c for c in added if c in ta.column_names and c not in tb.column_names]
             rows.append(f"| `{exp.stem}` | {ta.num_rows} | {ta.num_columns} | "
-                        f"{'identical' if not differ else 'DIFFER: ' + ', '.join(differ)} | {t_b:.1f} | {t_a:.1f} |")
+                        f"{'identical' if not differ else 'DIFFER: ' + ', '.join(differ)}"
+                        f"{' (+ ' + ', '.join(new) + ', new)' if new else ''} | {t_b:.1f} | {t_a:.1f} |")
             print(rows[-1], flush=True)
             subprocess.run(["rm", "-rf", f"{tmp}/{exp.stem}-before", f"{tmp}/{exp.stem}-after"], check=True)
     rev = lambda t: subprocess.run(["git", "-C", str(t), "rev-parse", "--short", "HEAD"],  # noqa: E731

@@ -231,7 +231,7 @@ def test_energy_report_tunes_the_pid_per_condition(tmp_path):
         return dict(scenario=cond, controller_id=float(cid), u_switch_v=u, a_m=0.5, b_n=0.035, pid_kp=1.0,
                     pid_ki=0.0, pid_kd=50.0, pid_kf=kf, pid_u_min_v=1.0, diverged=div, rms_error_m=rms,
                     energy_j=energy, on_time_s=1.0, volt_seconds=1.0, brake_releases=1, drive_efficiency=0.6,
-                    brake_release_j=0.0)
+                    brake_release_j=0.0, horizon_s=300.0)
 
     rows = [row("A", 0, 0.8, 100.0), row("A", 0, 0.7, 300.0, u=10.0),
             row("A", 1, 0.9, 10.0),             # tracks worse than the VSC: infeasible
@@ -349,3 +349,25 @@ def test_energy_per_hour_is_the_settled_windows_energy_per_hour():
 
     m = simulate(RunParams(*(np.asarray(x)[None] for x in p)), n_periods=6000)
     assert m["diverged"][0] and np.isnan(m["energy_per_hour_j"][0])
+
+
+def test_the_mechanism_counts_what_the_metrics_count():
+    # energy.mechanism reads the per-period trajectory; its release count and energy must be the
+    # engine's own brake_releases and energy_j for the same run, and its stroke and share outside
+    # the band must follow from the trajectory's definition
+    from vbmsweep.analysis.energy import mechanism
+    from vbmsweep.engine.integrate import simulate
+    from vbmsweep.engine.params import RunParams, make_params
+
+    for inputs in (dict(u_switch_v=14.0, e0_m=2.0, horizon_s=900.0),
+                   dict(controller_id=1.0, pid_kp=4.0, pid_kd=50.0, pid_kf=300.0, pid_u_min_v=2.0, e0_m=2.0,
+                        horizon_s=900.0)):
+        m = mechanism(inputs)
+        p, _ = make_params(inputs)
+        from vbmsweep.engine.controllers import for_batch
+
+        ref = simulate(RunParams(*(np.asarray(x)[None] for x in p)), n_periods=9000,
+                       controller=for_batch([inputs.get("controller_id", 0.0)]), engine="per-period")
+        assert m["releases_per_h"] * 900.0 / 3600.0 == pytest.approx(float(ref["brake_releases"][0]))
+        assert m["energy_j"] == pytest.approx(float(ref["energy_j"][0]), rel=1e-12)
+        assert 0 < m["share_outside_band"] < 1 and m["stroke_cm3_per_h"] > 0 and m["pulse_median_s"] >= 0.1

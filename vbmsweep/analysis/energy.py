@@ -103,6 +103,7 @@ def compare_conditions(df: pd.DataFrame, reference: dict[str, float] = REFERENCE
             raise ValueError(f"condition {dict(zip(keys, key))}: no VSC run at the reference setting {reference}")
         ref = vsc[sel].iloc[0]
         rec = {"condition": key[0], **dict(zip(keys[1:], key[1:])), "vsc_energy_j": ref["energy_j"],
+               **{f"input_{k}": v for k, v in _condition_inputs(ref).items()},
                "vsc_rms_error_m": ref["rms_error_m"], "vsc_on_time_s": ref["on_time_s"],
                "vsc_brake_releases": ref["brake_releases"]}
         vsc_ok = vsc[~vsc["diverged"] & (vsc["rms_error_m"] <= ref["rms_error_m"])]
@@ -118,6 +119,8 @@ def compare_conditions(df: pd.DataFrame, reference: dict[str, float] = REFERENCE
             rec[f"{tag}_rms_error_m"] = res.get("rms_error_m", np.nan)
             rec[f"{tag}_brake_releases"] = res.get("brake_releases", np.nan)
             rec[f"{tag}_gains"] = _gains(res)
+            for k in TUNED:
+                rec[f"{tag}_{k}"] = res.get(k, np.nan)
             e = rec[f"{tag}_energy_j"]
             rec[f"ratio_vsc_over_{tag}"] = ref["energy_j"] / e if np.isfinite(e) and e > 0 else np.nan
         rows.append(rec)
@@ -135,3 +138,33 @@ def verdict_22(ratio: float) -> str:
     if saving >= CLAIMED_SAVING - 0.10:
         return "reproduced"
     return "contradicted"
+
+
+MECHANISM_COLUMNS = ("releases_per_h", "pulse_median_s", "share_outside_band", "stroke_cm3_per_h",
+                     "hydraulic_work_j", "energy_j")
+"""What :func:`mechanism` measures on one controller's trajectory over the horizon."""
+
+
+def mechanism(inputs: dict[str, float]) -> dict[str, float]:
+    """How a controller spends its energy, from its per-period trajectory (the same run the sweep
+    made): brake releases per hour, the median length of a release (U != 0) [s], the share of the
+    time with |E| > a, the piston's stroke (total |dF| / (rho g), in cm^3 per hour), the hydraulic
+    work [J] and the energy [J]."""
+    from ..engine.controllers import for_batch
+    from ..engine.integrate import simulate_trajectory
+    from ..engine.params import make_params, n_periods
+
+    p, static = make_params(inputs)
+    h, ts = float(p.horizon_s), float(p.ts_s)
+    m, tr = simulate_trajectory(p, n_periods=n_periods(h, ts), controller=for_batch([float(p.controller_id)]),
+                                observer=bool(static["use_observer"]))
+    on = np.asarray(tr.u_v[:-1]) != 0
+    starts = np.flatnonzero(on & ~np.r_[False, on[:-1]])
+    ends = np.flatnonzero(on & ~np.r_[on[1:], False])
+    pulses = (ends - starts + 1) * ts
+    stroke = np.sum(np.abs(np.diff(np.asarray(tr.f_vbm_n)))) / (float(p.rho) * float(p.g)) * 1e6
+    return {"releases_per_h": len(starts) * 3600.0 / h,
+            "pulse_median_s": float(np.median(pulses)) if len(pulses) else 0.0,
+            "share_outside_band": float(np.mean(np.abs(np.asarray(tr.e_m)) > float(p.a_m))),
+            "stroke_cm3_per_h": stroke * 3600.0 / h,
+            "hydraulic_work_j": float(m["hydraulic_work_j"]), "energy_j": float(m["energy_j"])}

@@ -159,9 +159,46 @@ def report(dataset: str | Path, out_dir: str | Path | None = None, reference: di
               f"- reference VSC brake releases per hour: median {np.median(table['vsc_brake_releases']):.0f}; tuned PID: "
               f"median {np.nanmedian(table['pid_brake_releases']):.0f}",
               "", f"![Pareto fronts]({fig.name})", ""]
+    lines += _mechanism_lines(table, reference, drive, out_dir)
     path = out_dir / "energy.md"
     store.write_text_atomic(path, "\n".join(lines) + "\n")
     return path
+
+
+def _mechanism_lines(table: pd.DataFrame, reference: dict, drive: dict, out_dir: Path) -> list[str]:
+    """The mechanism, measured: per scenario (at the middle drive efficiency and the lowest brake
+    energy), the reference VSC and the tuned PID with F_net feedback re-run with their trajectories
+    (:func:`vbmsweep.analysis.energy.mechanism`); also written to ``mechanism.csv``."""
+    from ..analysis.energy import TUNED, mechanism
+
+    sel = np.ones(len(table), bool)
+    for k, v in drive.items():
+        if k in table:
+            sel &= np.isclose(table[k].to_numpy(float), v)
+    rows = []
+    for _, r in table[sel].iterrows():
+        inputs = {k[len("input_"):]: r[k] for k in table.columns if k.startswith("input_") and np.isfinite(r[k])}
+        for who, extra in (("VSC", {**reference, "controller_id": 0.0}),
+                           ("tuned PID", {"controller_id": 1.0, **{k: r[f"pid_{k}"] for k in TUNED}})):
+            if who == "tuned PID" and not r.get("pid_feasible", False):
+                continue
+            rows.append({"condition": r["condition"], "controller": who, **mechanism({**inputs, **extra})})
+    if not rows:
+        return []
+    mech = pd.DataFrame(rows)
+    store.write_text_atomic(out_dir / "mechanism.csv", mech.to_csv(index=False))
+    lines = ["## How each spends its energy", "",
+             f"Per scenario at η = {drive.get('drive_efficiency', float('nan')):g} and {drive.get('brake_release_j', 0):g} J "
+             "per brake release: the reference VSC and the tuned PID with F_net feedback, re-run with their "
+             "trajectories (`mechanism.csv`). A release is a stretch with U ≠ 0; the stroke is the piston's total "
+             "travel, Σ|ΔF|/(ρg).", "",
+             "| condition | controller | releases per hour | median release [s] | time with \\|E\\| > a | stroke [cm³/h] "
+             "| hydraulic work [J] | energy [J] |", "|---|---|---:|---:|---:|---:|---:|---:|"]
+    for _, m in mech.iterrows():
+        lines.append(f"| {m['condition']} | {m['controller']} | {m['releases_per_h']:.0f} | {m['pulse_median_s']:.1f} | "
+                     f"{m['share_outside_band']:.0%} | {m['stroke_cm3_per_h']:.0f} | {m['hydraulic_work_j']:.1f} | "
+                     f"{m['energy_j']:.1f} |")
+    return lines + [""]
 
 
 def _gmean(x) -> float:

@@ -89,7 +89,10 @@ def verdict_lines(rep: dict, ev, confirmed: bool) -> list[str]:
                              f"U_switch against the lowest from which every higher one stays bounded ({depths})"
                              + (f"; {cens} of {len(low)} groups are bounded down to the lowest U_switch swept, where "
                                 "the ratio is only a lower bound" if cens else "") + ".")
-        for c, label in (("3a", "3(a) (turning points do not grow)"), ("3b", "3(b) (band-exit forces do not grow)")):
+        labels = ((("3a", "3(a)′ (turning points stay within max(|E(α)|, the predicted cycle))"),
+                   ("3b", "3(b)′ (band-exit forces stay within those of that cycle)")) if v == "repaired" else
+                  (("3a", "3(a) (turning points do not grow)"), ("3b", "3(b) (band-exit forces do not grow)")))
+        for c, label in labels:
             sampled = int(r[f"counterexamples_{c}"])
             if confirmed and "verdicts" in r:
                 cnt = r["verdicts"][c]
