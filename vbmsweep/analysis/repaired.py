@@ -23,7 +23,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from .bounds import _rg, delta_e_m, plant_or_default
+from .bounds import delta_e_m, plant_or_default
+
+
+def _rg(p):
+    return np.asarray(p.rho, float) * np.asarray(p.g, float)
 
 
 def _brake_exit(e_in, a, b, p):

@@ -144,7 +144,7 @@ class _Modes:
     def brake(self, idx, x0, tau):
         """States at times ``tau`` (m, G) after ``x0`` (m, 3) with F frozen."""
         pl = self.pl
-        q, k, fd = pl.q[idx], pl.k[idx], pl.f_dist_n[idx]
+        q, fd = pl.q[idx], pl.f_dist_n[idx]
         l1, l2 = self.lam1[idx], self.lam2[idx]
         z_eq = (x0[:, 2] + fd) / q
         w0 = x0[:, 0] - z_eq
@@ -153,7 +153,6 @@ class _Modes:
         e1, e2 = np.exp(l1[:, None] * tau), np.exp(l2[:, None] * tau)
         z = z_eq[:, None] + c1[:, None] * e1 + c2[:, None] * e2
         v = (c1 * l1)[:, None] * e1 + (c2 * l2)[:, None] * e2
-        del k
         return np.stack([z, v, np.broadcast_to(x0[:, 2:3], z.shape)], axis=-1)
 
     def slide(self, idx, x0, tau, d):
@@ -459,8 +458,7 @@ def simulate(p, start: str = "trimmed", record: bool = False, max_iterations: in
         x1 = modes.states(sg.mode, idx, x0, tau_end[:, None], sg.d)[:, 0]
         g1 = _triggers(pl, idx, sg, x1[:, None, :])[:, 0]
         which = np.where(hit[:, None], g1 > 0, False)
-        # a bracket whose end passed several functions: only those already past zero at the first
-        # event count (the others are armed again in the next segment)
+        # only the functions already past zero at the first event count (the others re-arm)
         # measurements along the segment (grid points up to the event, and the event itself)
         upto = np.arange(GRID_POINTS)[None, :] < j[:, None]
         zs = np.where(upto, xs[..., 0], -np.inf)

@@ -316,7 +316,8 @@ def update(m: MetricsCarry, *, live, ts_s, u_prev_v, u_v, e_next_m, t_next_s,
     on = (u_v != 0)
     release = live & (u_prev_v == 0) & on
     regen = jnp.maximum(jnp.minimum(jnp.maximum(-power_w, 0.0) * ts_s, eta * work_in_j), 0.0)
-    energy = jnp.where(live, jnp.maximum(power_w, 0.0) * ts_s, 0.0) + jnp.where(release, brake_release_j, 0.0)
+    drawn = jnp.where(live, jnp.maximum(power_w, 0.0) * ts_s, 0.0)
+    released = jnp.where(release, brake_release_j, 0.0)
     return MetricsCarry(
         diverged_at_s=jnp.where(live & diverged_now, t_next_s, m.diverged_at_s),
         sum_e2=m.sum_e2 + jnp.where(live, e_next_m * e_next_m, 0.0),
@@ -329,11 +330,11 @@ def update(m: MetricsCarry, *, live, ts_s, u_prev_v, u_v, e_next_m, t_next_s,
         brake_releases=m.brake_releases + release.astype(jnp.int32),
         switch_count=m.switch_count + (live & (u_prev_v != u_v)).astype(jnp.int32),
         volt_seconds=m.volt_seconds + jnp.where(live, jnp.abs(u_v) * ts_s, 0.0),
-        energy_j=m.energy_j + energy,
+        energy_j=m.energy_j + drawn + released,  # summed in this order: the rows' last bits depend on it
         regen_j=m.regen_j + jnp.where(live, regen, 0.0),
         hydraulic_work_out_j=m.hydraulic_work_out_j + jnp.where(live, work_out_j, 0.0),
         hydraulic_work_in_j=m.hydraulic_work_in_j + jnp.where(live, work_in_j, 0.0),
-        cycle_energy_j=m.cycle_energy_j + jnp.where(in_cycle_window, energy, 0.0),
+        cycle_energy_j=m.cycle_energy_j + jnp.where(in_cycle_window, drawn + released, 0.0),
         cy=m.cy,
     )
 
