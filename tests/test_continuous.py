@@ -164,3 +164,17 @@ def test_the_repaired_condition_is_checked_before_the_run_and_refuses_the_known_
     got = ct.simulate(_batch([dict(u_switch=14.0, e0=3.0)], horizon=600.0))
     first_below = -next(x for x in got["peak_errors_m"][0] if x < 0)
     assert first_below <= overshoot_bound_m(3.0, 14.0, 0.5, 0.035, 50.0, 1)
+
+
+def test_the_repaired_condition_refuses_a_mission_that_can_surface():
+    # found by an independent review: a shallow target reached from 23 m below with a wide band
+    # overshoots above the surface in continuous time; the a-priori peak above the band (11.6 m)
+    # exceeds Z_ref (7.5 m), so the condition must refuse it
+    from vbmsweep.analysis.repaired import a_priori_peaks_m, admissible_repaired
+
+    case = dict(u_switch=13.49, a=5.0, b=0.4647, z_ref=7.538, e0=-22.87)
+    above, _ = a_priori_peaks_m(case["e0"], case["u_switch"], case["a"], case["b"], case["z_ref"])
+    assert above > case["z_ref"]
+    assert not admissible_repaired(case["u_switch"], case["e0"], case["a"], case["b"], case["z_ref"])[0]
+    out = ct.simulate(_batch([case], horizon=600.0))
+    assert out["diverged"][0] and out["final_error_m"][0] == pytest.approx(case["z_ref"], abs=1e-6)  # surfaced

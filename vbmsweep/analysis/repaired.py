@@ -152,7 +152,8 @@ def admissible_repaired(u_switch_v, e0_m, a_m, b_n, z_ref_m, p=None):
     beats the pressure load at the a-priori deepest point Z_max = Z_ref + (largest |E| below the
     band, :func:`a_priori_peaks_m`) with the eq. 113 terms of the motion (eq. 113 at eta -> 0+:
     U_switch > (kz/ku) Z_max + K2 psi b/(rho g K1 A) + K2 psi^2 (a + E_max)/(K1 A)), so every
-    region-2 crossing and every slide of the cycle can be made.  ``(admissible, z_max_m, lower_v)``."""
+    region-2 crossing and every slide of the cycle can be made; and the a-priori shallowest point,
+    Z_ref - (largest |E| above the band), stays below the surface.  ``(admissible, z_max_m, lower_v)``."""
     from .bounds import lower_113_v
 
     p = plant_or_default(p)
@@ -161,7 +162,8 @@ def admissible_repaired(u_switch_v, e0_m, a_m, b_n, z_ref_m, p=None):
     z_max = np.asarray(z_ref_m, float) + below
     with np.errstate(invalid="ignore"):
         lower = np.where(np.isfinite(e_max), lower_113_v(0.0, e_max, b_n, a_m, z_max, p), np.inf)
-    return np.asarray(u_switch_v, float) > lower, z_max, lower
+    submerged = np.asarray(z_ref_m, float) - above > 0  # a run that surfaces has left the envelope
+    return (np.asarray(u_switch_v, float) > lower) & submerged, z_max, lower
 
 
 def repaired_growths(peaks, exits, alpha_e_m, u_switch_v, a_m, b_n, z_ref_m, p=None):
