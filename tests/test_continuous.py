@@ -124,8 +124,9 @@ def test_psi_zero_is_refused_naming_it():
 
 def test_the_proofs_return_map_predicts_the_continuous_time_limit_cycle_within_5_percent():
     # the fixed point of the corrected half-cycle map (vbmsweep.analysis.repaired) against the
-    # settled turning points of the continuous-time reference over the paper's ranges of U_switch,
-    # b and Z_ref (a = 0.5 m)
+    # settled turning points of the continuous-time reference on a grid of the paper's ranges of
+    # U_switch, b and Z_ref (a = 0.5 m).  Within about 1 V of the pressure load at b = 0.07 N the map
+    # overestimates by up to 10 % (docs/theorem.md): this grid's points are not that close to it.
     from vbmsweep.analysis.repaired import predicted_limit_cycle_m
 
     g = np.array([(u, b, z) for u in np.linspace(2.0, 14.8, 7) for b in (0.0175, 0.035, 0.07)
