@@ -230,12 +230,11 @@ def analyse(dataset: str | Path, tol: theorem.Tolerances = theorem.Tolerances(),
             done, total = conf.attrs.get("sampled", [0, 0])
             if done < total and (max_confirm is None or max_confirm > done):
                 conf = None  # a sample; more is asked for
+    # ev is evaluate()'s table: VSC rows only, the verdicts (for tol and z_max) among its columns
     if conf is None and confirm:
-        vev = theorem.vsc_only(ev)
-        conf = theorem.confirm(vev, theorem.verdicts(vev, tol, z_max), tol, max_runs=max_confirm,
-                               progress=progress, z_max=z_max)
+        conf = theorem.confirm(ev, ev, tol, max_runs=max_confirm, progress=progress, z_max=z_max)
         if key is not None:
             store_confirmation(dataset, key, ev, conf, out_dir)
-    rep, cex = theorem.summary(ev, tol, confirm_runs=False, z_max=z_max, conf=conf)
+    rep, cex = theorem.summary(ev, tol, confirm_runs=False, z_max=z_max, conf=conf, ver=ev)
     rep["ts_s"] = sorted(float(t) for t in ev["ts_s"].unique()) if "ts_s" in ev else []
     return ev, rep, cex

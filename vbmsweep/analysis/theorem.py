@@ -347,7 +347,7 @@ def reproduce_line(row: pd.Series, ts_factor: int = 1) -> str:
 
 def summary(df: pd.DataFrame, tol: Tolerances = Tolerances(), confirm_runs: bool = True,
             max_confirm: int | None = None, progress: bool = False, z_max="deepest",
-            conf: pd.DataFrame | None = None) -> tuple[dict, pd.DataFrame]:
+            conf: pd.DataFrame | None = None, ver: pd.DataFrame | None = None) -> tuple[dict, pd.DataFrame]:
     """The theorem against a dataset: ``(report, counterexamples)``.
 
     ``report`` has, per variant: ``covered`` (at the dataset's ts); the sampled counts
@@ -357,12 +357,14 @@ def summary(df: pd.DataFrame, tol: Tolerances = Tolerances(), confirm_runs: bool
     conclusion the counts of ``confirmed``, ``cleared`` and ``unresolved`` (and ``unchecked``), with
     ``confirmed_3a``, ``confirmed_3b``, ``confirmed_unbounded``, ``confirmed`` (any) and its rate;
     plus the counts of VSC rows and of rows out of the proof's scope.  ``conf``: a confirmation
-    already computed for these rows and tolerances (a stored one), used instead of re-simulating.
+    already computed for these rows and tolerances (a stored one), used instead of re-simulating;
+    ``ver``: their :func:`verdicts` with ``tol`` and ``z_max`` if already computed (the table
+    :func:`vbmsweep.analysis.compare.evaluate` returns holds them).
     ``counterexamples`` is one row per run that breaks a conclusion at ts or is confirmed or
     unresolved in continuous time, in some variant, with every input, the verdicts and a reproduce
     line."""
     df = vsc_only(df)
-    ver = verdicts(df, tol, z_max)
+    ver = verdicts(df, tol, z_max) if ver is None else ver
     if conf is None and confirm_runs:
         conf = confirm(df, ver, tol, max_runs=max_confirm, progress=progress, z_max=z_max)
     scope = in_scope(df)
