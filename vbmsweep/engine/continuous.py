@@ -29,7 +29,7 @@ horizon, the deepest point and the smallest F_net rate in the commanded directio
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 
@@ -230,6 +230,9 @@ class _Segment:
     stop: np.ndarray  # +-1: the stop a held piston sits at
 
 
+SEGMENT_FIELDS = tuple(f.name for f in fields(_Segment))
+
+
 def _trigger(pl: Plant, idx, seg: _Segment, x, c: int):
     """Event function ``c`` of runs ``idx`` at states ``x`` (m, G, 3): the event fires where it
     becomes > 0 (-inf: not armed in this segment)."""
@@ -418,7 +421,7 @@ def simulate(p, start: str = "trimmed", record: bool = False, max_iterations: in
         idx = np.flatnonzero(active)
         if idx.size == 0:
             break
-        sg = _Segment(*(getattr(seg, k)[idx] for k in ("mode", "d", "inside", "sv", "stop")))
+        sg = _take(seg, idx)
         x0, t0 = x[idx], t[idx]
         h = grid_scale * np.vectorize(GRID_STEP_S.get)(sg.mode)
         t_fixed = np.where(t0 < window[idx], window[idx], pl.horizon_s[idx])
@@ -434,7 +437,7 @@ def simulate(p, start: str = "trimmed", record: bool = False, max_iterations: in
         lo = np.where(j > 0, tau[np.arange(idx.size), np.maximum(j - 1, 0)], 0.0)
         hs = np.flatnonzero(hit)
         if hs.size:
-            sub = _Segment(*(getattr(sg, k)[hs] for k in ("mode", "d", "inside", "sv", "stop")))
+            sub = _take(sg, hs)
             g_hi = g[hs, j[hs]]  # (h, N_TRIGGERS) at the bracket's end
             t_ev = np.full(hs.size, np.inf)
             for c in range(N_TRIGGERS):
@@ -506,7 +509,7 @@ def simulate(p, start: str = "trimmed", record: bool = False, max_iterations: in
         book.alpha_f[idx[first]] = fn1[first]
         book.ref_3a[idx[first]] = np.abs(e1[first])  # 3(a) compares the next same-side peak with |E(alpha)|
         book.saturated[idx] |= held
-        for k in ("mode", "d", "inside", "sv", "stop"):
+        for k in SEGMENT_FIELDS:
             getattr(seg, k)[idx] = getattr(nseg, k)
         active[idx[done]] = False
         if record:
@@ -524,7 +527,7 @@ def simulate(p, start: str = "trimmed", record: bool = False, max_iterations: in
 
 
 def _take(seg: _Segment, sel) -> _Segment:
-    return _Segment(*(getattr(seg, k)[sel] for k in ("mode", "d", "inside", "sv", "stop")))
+    return _Segment(*(getattr(seg, k)[sel] for k in SEGMENT_FIELDS))
 
 
 def _refine(pl: Plant, modes: _Modes, idx, seg: _Segment, x0, lo, hi, col: int):
