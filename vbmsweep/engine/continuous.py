@@ -100,6 +100,11 @@ def initial_state(pl: Plant, e0_m, start: str = "trimmed") -> np.ndarray:
     return np.stack([z0, np.zeros_like(z0), f0], axis=-1)
 
 
+def _f_net(pl: Plant, idx, x):
+    """F_net = F + F_dist - psi rho g Z (eq. 1) of states ``x`` (..., 3) of runs ``idx``."""
+    return x[..., 2] + pl.f_dist_n[idx] - pl.q[idx] * x[..., 0]
+
+
 def _b(v, x):
     """Broadcast a per-run array ``v`` (m,) against states ``x`` (m, ..., 3)."""
     v = np.asarray(v)
@@ -283,7 +288,7 @@ def _select(pl: Plant, idx, x):
     surface: ``(_Segment, entered_held)``."""
     z, v, f = x[:, 0], x[:, 1], x[:, 2]
     e = pl.z_ref_m[idx] - z
-    fn = f + pl.f_dist_n[idx] - pl.q[idx] * z
+    fn = _f_net(pl, idx, x)
     a, b = pl.a_m[idx], pl.b_n[idx]
     vdot = -v / pl.t2[idx] - pl.k[idx] * fn
     v_dir = np.where(np.abs(v) > 1e-12, np.sign(v), np.sign(vdot))
@@ -412,10 +417,8 @@ def simulate(p, start: str = "trimmed", record: bool = False, max_iterations: in
     book.saturated |= held
     active = np.ones(n, bool)
     window = 0.75 * pl.horizon_s - 1e-9 * pl.horizon_s
-    events: list[list] | None = [[] for _ in range(n)] if record else None
-    if record:
-        for i in range(n):
-            events[i].append((0.0, "start", MODE_NAMES[seg.mode[i]], *x[i], float(_fn(pl, i, x[i])), float(pl.z_ref_m[i] - x[i, 0])))
+    events = [[(0.0, "start", MODE_NAMES[seg.mode[i]], *x[i], float(_f_net(pl, i, x[i])),
+                float(pl.z_ref_m[i] - x[i, 0]))] for i in range(n)] if record else None
     grid = (np.arange(1, GRID_POINTS + 1, dtype=float))[None, :]
     for _ in range(max_iterations):
         idx = np.flatnonzero(active)
@@ -440,23 +443,21 @@ def simulate(p, start: str = "trimmed", record: bool = False, max_iterations: in
             sub = _take(sg, hs)
             g_hi = g[hs, j[hs]]  # (h, N_TRIGGERS) at the bracket's end
             t_ev = np.full(hs.size, np.inf)
-            for c in range(N_TRIGGERS):
-                on = g_hi[:, c] > 0
-                if on.any():
-                    r = _refine(pl, modes, idx[hs][on], _take(sub, on), x0[hs][on], lo[hs][on], tau_end[hs][on], c)
-                    t_ev[on] = np.minimum(t_ev[on], r)
+
+            def refine(rows, hi_rows, past):  # the earliest root of each function past zero at hi
+                for c in np.flatnonzero(past.any(axis=0)):
+                    w = rows[past[:, c]]
+                    r = _refine(pl, modes, idx[hs][w], _take(sub, w), x0[hs][w], lo[hs][w], hi_rows[past[:, c]], c)
+                    t_ev[w] = np.minimum(t_ev[w], r)
+            refine(np.arange(hs.size), tau_end[hs], g_hi > 0)
             # brake-like modes: a function monotone until V turns may have crossed and come back
             # before the bracket's end; at the turn it is still past zero
-            turn = (g_hi[:, T_VTURN] > 0) & ((sub.mode == BRAKE) | (sub.mode == HELD))
-            if turn.any():
+            turn = np.flatnonzero((g_hi[:, T_VTURN] > 0) & ((sub.mode == BRAKE) | (sub.mode == HELD)))
+            if turn.size:
                 xt = modes.states(sub.mode[turn], idx[hs][turn], x0[hs][turn], t_ev[turn][:, None], sub.d[turn])
-                gt = _triggers(pl, idx[hs][turn], _take(sub, turn), xt)[:, 0]
-                for c in range(N_TRIGGERS):
-                    late = gt[:, c] > 0
-                    if c != T_VTURN and late.any():
-                        w = np.flatnonzero(turn)[late]
-                        r = _refine(pl, modes, idx[hs][w], _take(sub, w), x0[hs][w], lo[hs][w], t_ev[w], c)
-                        t_ev[w] = np.minimum(t_ev[w], r)
+                late = _triggers(pl, idx[hs][turn], _take(sub, turn), xt)[:, 0] > 0
+                late[:, T_VTURN] = False
+                refine(turn, t_ev[turn].copy(), late)
             tau_end[hs] = t_ev
         x1 = modes.states(sg.mode, idx, x0, tau_end[:, None], sg.d)[:, 0]
         g1 = _triggers(pl, idx, sg, x1[:, None, :])[:, 0]
@@ -479,7 +480,7 @@ def simulate(p, start: str = "trimmed", record: bool = False, max_iterations: in
             book.eta_min[idx] = np.where(driven, np.minimum(book.eta_min[idx], dr), book.eta_min[idx])
         t1 = t0 + tau_end
         e1 = pl.z_ref_m[idx] - x1[:, 0]
-        fn1 = x1[:, 2] + pl.f_dist_n[idx] - pl.q[idx] * x1[:, 0]
+        fn1 = _f_net(pl, idx, x1)
         in_window = t1 >= window[idx]
         turned = which[:, T_VTURN]
         outside = ~sg.inside
@@ -526,7 +527,7 @@ def simulate(p, start: str = "trimmed", record: bool = False, max_iterations: in
     return out
 
 
-def _take(seg: _Segment, sel) -> _Segment:
+def _take(seg: _Segment, sel) -> _Segment:  # the segments of the runs ``sel`` selects
     return _Segment(*(getattr(seg, k)[sel] for k in SEGMENT_FIELDS))
 
 
@@ -559,10 +560,6 @@ def _refine(pl: Plant, modes: _Modes, idx, seg: _Segment, x0, lo, hi, col: int):
         f_hi = np.where(~up & (side == -1), 0.5 * f_hi, f_hi)
         side = np.where(up, 1, -1)
     return hi
-
-
-def _fn(pl: Plant, i, xi):
-    return xi[2] + pl.f_dist_n[i] - pl.q[i] * xi[0]
 
 
 def trajectory(p, start: str = "trimmed", dt_s: float = 0.01) -> dict[str, np.ndarray]:
@@ -599,5 +596,5 @@ def trajectory(p, start: str = "trimmed", dt_s: float = 0.01) -> dict[str, np.nd
     z, v, f, u = (np.concatenate(a) for a in (zs, vs, fs, us))
     keep = np.r_[True, np.diff(t) > 1e-12]
     t, z, v, f, u = t[keep], z[keep], v[keep], f[keep], u[keep]
-    return {"t_s": t, "z_m": z, "v_mps": v, "f_vbm_n": f, "f_net_n": f + pl.f_dist_n[0] - pl.q[0] * z,
+    return {"t_s": t, "z_m": z, "v_mps": v, "f_vbm_n": f, "f_net_n": _f_net(pl, 0, np.stack([z, v, f], axis=-1)),
             "e_m": pl.z_ref_m[0] - z, "u_v": u}
