@@ -9,12 +9,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
+
+from provenance import written_by
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -25,10 +26,8 @@ def main(argv=None) -> int:
     ap.add_argument("--md", default=str(REPO / "benchmarks" / "FALSIFY_REPAIRED.md"))
     args = ap.parse_args(argv)
     cli = str(Path(sys.executable).with_name("vbmsweep"))
-    rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=REPO).stdout.strip()
     lines = ["# The falsifier against the paper's and the repaired statement", "",
-             f"Written by `python benchmarks/falsify_repaired.py --budget {args.budget}` at code revision {rev}; "
-             f"machine: {platform.machine()}, {__import__('os').cpu_count()} cores, Python {platform.python_version()}.", "",
+             written_by(f"python benchmarks/falsify_repaired.py --budget {args.budget}") + ".", "",
              "Differential evolution over U_switch 0.5–14.8 V, b 0.0175–0.07 N, Z_ref 5–95 m, E0 −5..5 m (a = 0.5 m, "
              "ts = 0.1 s, 600 s), the budget split over the three conclusions; each conclusion's ten worst covered "
              "cases at ts are re-checked in continuous time.", "",

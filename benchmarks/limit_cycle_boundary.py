@@ -13,13 +13,12 @@ settled turning points of the run that starts at 2 m) and the predicted one
 from __future__ import annotations
 
 import argparse
-import platform
-import subprocess
 import time
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
+from provenance import written_by
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -29,7 +28,7 @@ def main(argv=None) -> int:
     ap.add_argument("--md", default=str(REPO / "benchmarks" / "LIMIT_CYCLE_BOUNDARY.md"))
     args = ap.parse_args(argv)
     from vbmsweep.analysis.repaired import predicted_limit_cycle_m
-    from vbmsweep.analysis.verdicts import _params
+    from vbmsweep.analysis.verdicts import params_of_rows
     from vbmsweep.api import experiment_of
     from vbmsweep.engine import continuous as ct
 
@@ -38,7 +37,7 @@ def main(argv=None) -> int:
     rows["horizon_s"] = exp.design.base["horizon_s"]
     rows["a_m"] = exp.design.base["a_m"]
     t0 = time.perf_counter()
-    out = ct.simulate(_params(rows))
+    out = ct.simulate(params_of_rows(rows))
     dt = time.perf_counter() - t0
     rows["alpha_e_m"] = out["alpha_e_m"]
     rows["growth_3a_m"] = out["growth_3a_m"]
@@ -67,12 +66,10 @@ def main(argv=None) -> int:
                         last_broken_m=last_broken, first_held_m=first_held, held_below_it=mixed,
                         limit_cycle_measured_m=measured, limit_cycle_predicted_m=pred))
     df = pd.DataFrame(res)
-    rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=REPO).stdout.strip()
     ok = df.dropna(subset=["last_broken_m"]) if "last_broken_m" in df else df
     gap = (ok["first_held_m"] - ok["limit_cycle_measured_m"]).abs()
     lines = ["# Where 3(a) starts to fail: the start against the limit cycle", "",
-             f"Written by `python benchmarks/limit_cycle_boundary.py` at code revision {rev}; machine: "
-             f"{platform.machine()}, {__import__('os').cpu_count()} cores, Python {platform.python_version()}; "
+             written_by("python benchmarks/limit_cycle_boundary.py") + "; "
              f"{len(rows):,} continuous-time runs of 30 min in {dt:.0f} s.", "",
              "Per setting and side of the start: the largest start |E0| that breaks 3(a) in continuous time "
              "(tolerance 0.02 a = 1 cm), the smallest start above it that holds, how many starts below that "

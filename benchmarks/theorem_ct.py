@@ -13,13 +13,13 @@ then.
 from __future__ import annotations
 
 import argparse
-import platform
 import subprocess
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
+from provenance import written_by
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -63,10 +63,8 @@ def main(argv=None) -> int:
     from vbmsweep.analysis.compare import analyse, dataset_fingerprint, stored_confirmation
     from vbmsweep.analysis.verdicts import cache_key
 
-    rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=REPO).stdout.strip()
     lines = ["# The theorem in continuous time on the paper's points", "",
-             f"Written by `python benchmarks/theorem_ct.py` at code revision {rev}; machine: {platform.machine()}, "
-             f"{__import__('os').cpu_count()} cores, Python {platform.python_version()}.", "",
+             written_by("python benchmarks/theorem_ct.py") + ".", "",
              "Every run covered at ts = 0.1 s is re-simulated in continuous time (vbmsweep.engine.continuous); "
              "each conclusion is confirmed, cleared or unresolved against its tolerance and the value's numerical "
              "uncertainty. Default tolerances: 3(a) 0.02 a, 3(b) 0.02 b; Z_max = each run's deepest point.", ""]

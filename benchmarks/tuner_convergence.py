@@ -13,13 +13,12 @@ most 5 % above the search's best feasible energy (lower is allowed: the search i
 from __future__ import annotations
 
 import argparse
-import platform
-import subprocess
 import time
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
+from provenance import written_by
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -60,11 +59,9 @@ def main(argv=None) -> int:
     dt = time.perf_counter() - t0
     df = pd.DataFrame(rows)
     passed = int((df["ratio"] <= 1.05).sum())
-    rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=REPO).stdout.strip()
     lines = ["# The PID tuner against a dense search of its box", "",
-             f"Written by `python benchmarks/tuner_convergence.py {args.dataset} --budget {args.budget} "
-             f"--factor {args.factor}` at code revision {rev}; machine: {platform.machine()}, "
-             f"{__import__('os').cpu_count()} cores, Python {platform.python_version()}; {len(df) * n:,} one-hour runs "
+             written_by(f"python benchmarks/tuner_convergence.py {args.dataset} --budget {args.budget} "
+                        f"--factor {args.factor}") + f"; {len(df) * n:,} one-hour runs "
              f"in {dt:.0f} s.", "",
              f"Per condition (η = {etas[len(etas) // 2]:g}, {table['brake_release_j'].min():g} J per release) and PID "
              f"family: the tuned energy (differential evolution, {args.budget} runs, started from the grid's best) "

@@ -49,11 +49,12 @@ CT_COLUMNS = ("alpha_e_m", "growth_3a_m", "growth_3b_n", "diverged", "cycle_ampl
 :func:`vbmsweep.analysis.repaired.repaired_growths`, from every turning point of the run)."""
 
 
-def _params(rows: pd.DataFrame, e0_shift: float = 0.0):
+def params_of_rows(rows: pd.DataFrame, e0_shift: float = 0.0):
     """The rows' parameters (their input columns, the rest at the defaults), E0 moved by
     ``e0_shift`` times max(1, |E0|) [m]."""
-    names = [k for k in rows.columns if k in PARAMETERS and not PARAMETERS[k].static]
-    values = {k: rows[k].to_numpy(float) for k in names}
+    from ..sweep.runner import table_inputs
+
+    values = table_inputs(rows)
     values["e0_m"] = values.get("e0_m", np.full(len(rows), PARAMETERS["e0_m"].default))
     values["e0_m"] = values["e0_m"] + e0_shift * np.maximum(1.0, np.abs(values["e0_m"]))
     return make_params(values)[0]
@@ -64,7 +65,7 @@ def _one_batch(args):
     from ..engine import continuous as ct
     from .repaired import repaired_growths
 
-    p = _params(rows, e0_shift)
+    p = params_of_rows(rows, e0_shift)
     out = ct.simulate(p, start=start, grid_scale=grid_scale)
     width = max([len(x) for x in out["peak_errors_m"]] + [1])
     peaks = np.array([list(x) + [np.nan] * (width - len(x)) for x in out["peak_errors_m"]])

@@ -159,6 +159,14 @@ def simulate_chunk(exp: Experiment, index: int, varying: RunParams | None = None
     return cols
 
 
+def table_inputs(rows) -> dict[str, np.ndarray]:
+    """The simulator inputs a table of runs holds: one float array per traced parameter that is a
+    column of ``rows`` (the others take their defaults when the runs are simulated)."""
+    from ..engine.params import PARAMETERS
+
+    return {k: rows[k].to_numpy(float) for k in rows.columns if k in PARAMETERS and not PARAMETERS[k].static}
+
+
 def simulate_table(rows, ts_factor: int = 1, controller=None, chunk_size: int = 4096, observer: bool = False,
                    pad_to: int | None = None, vary: tuple[str, ...] = (), progress=None):
     """Simulate the runs a table describes: :func:`_simulate_table` per value of its ``start``
@@ -195,8 +203,8 @@ def _simulate_table(rows, ts_factor, controller, chunk_size, observer, pad_to, v
     n = len(rows)
     if pad_to and n < pad_to:
         rows = pd.concat([rows, rows.iloc[[n - 1] * (int(pad_to) - n)]])
-    names = [k for k in rows.columns if k in PARAMETERS and not PARAMETERS[k].static]
-    values = {k: rows[k].to_numpy(float) for k in names}
+    values = table_inputs(rows)
+    names = list(values)
     values["ts_s"] = np.asarray(values.get("ts_s", np.full(len(rows), PARAMETERS["ts_s"].default))) / ts_factor
     params, _ = make_params(values)
     if controller is None:
