@@ -140,11 +140,6 @@ def verdict_22(ratio: float) -> str:
     return "contradicted"
 
 
-MECHANISM_COLUMNS = ("releases_per_h", "pulse_median_s", "share_outside_band", "stroke_cm3_per_h",
-                     "hydraulic_work_j", "energy_j")
-"""What :func:`mechanism` measures on one controller's trajectory over the horizon."""
-
-
 def mechanism(inputs: dict[str, float]) -> dict[str, float]:
     """How a controller spends its energy, from its per-period trajectory (the same run the sweep
     made): brake releases per hour, the median length of a release (U != 0) [s], the share of the

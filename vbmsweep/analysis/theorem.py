@@ -216,14 +216,13 @@ theorem leaves them at their defaults (datasets written before the energy-conser
 motor_r_ohm that is refused today)."""
 
 
-def resimulate(rows: pd.DataFrame, factor: int = 1, chunk_size: int = 4096, progress=None) -> pd.DataFrame:
+def resimulate(rows: pd.DataFrame, factor: int = 1, chunk_size: int = 4096) -> pd.DataFrame:
     """The rows' (VSC) runs again with ts/``factor`` (exact stepping, float64): inputs and metrics
-    (the energy model's inputs at their defaults: they do not change the trajectory).
-    ``progress``: a callable given the runs of each finished chunk."""
+    (the energy model's inputs at their defaults: they do not change the trajectory)."""
     from ..sweep.runner import simulate_table
 
     return simulate_table(rows.drop(columns=[c for c in ENERGY_INPUTS if c in rows]), ts_factor=factor,
-                          chunk_size=chunk_size, progress=progress)
+                          chunk_size=chunk_size)
 
 
 def confirm(df: pd.DataFrame, ver: pd.DataFrame, tol: Tolerances = Tolerances(), max_runs: int | None = None,

@@ -264,8 +264,7 @@ def simulate(p: RunParams, *, n_periods: int, substeps: int = 1, method: str = "
              terms: DisturbanceTerms | None = None, varying: RunParams | None = None,
              n_devices: int | None = None, observer: bool = False,
              sensor: tuple[bool, bool] | None = None, engine: str = "auto",
-             lanes: int | None = None, pad_to: int | None = None, start: str = "trimmed",
-             progress=None) -> dict[str, np.ndarray]:
+             lanes: int | None = None, pad_to: int | None = None, start: str = "trimmed") -> dict[str, np.ndarray]:
     """Metrics of every run of a (numpy) batch, computed ``chunk_size`` runs at a time: a dict of
     arrays named :data:`vbmsweep.engine.metrics.METRIC_NAMES`, one row per run, in run order.
 
@@ -281,8 +280,7 @@ def simulate(p: RunParams, *, n_periods: int, substeps: int = 1, method: str = "
     than this is padded up to it (padding is never simulated there), so a sweep's short last chunk
     reuses the program compiled for the others instead of compiling its own.  ``start``
     (:data:`vbmsweep.engine.period.STARTS`): the initial VBM force, trimmed (F_net(0) = 0, the
-    default) or neutral (F(0) = psi rho g Z(0), so a constant disturbance acts from t = 0).
-    ``progress``: a callable given the number of runs of each chunk as it finishes (a bar)."""
+    default) or neutral (F(0) = psi rho g Z(0), so a constant disturbance acts from t = 0)."""
     parts: list[dict[str, np.ndarray]] = []
     for dev, cfg, size, mesh, n_real, idx, real, leap in _chunks(
             p, n_periods=n_periods, substeps=substeps, method=method, controller=controller, dtype=dtype,
@@ -295,8 +293,6 @@ def simulate(p: RunParams, *, n_periods: int, substeps: int = 1, method: str = "
         slots = np.flatnonzero(real)[np.argsort(idx[real], kind="stable")]  # in run order
         host = jax.device_get([out[k] for k in mx.METRIC_NAMES])  # one transfer, not one per metric
         parts.append({k: v[slots] for k, v in zip(mx.METRIC_NAMES, host)})
-        if progress is not None:
-            progress(len(slots))
     if len(parts) == 1:
         return parts[0]
     return {k: np.concatenate([q[k] for q in parts]) for k in mx.METRIC_NAMES}

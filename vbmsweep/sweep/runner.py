@@ -168,21 +168,20 @@ def table_inputs(rows) -> dict[str, np.ndarray]:
 
 
 def simulate_table(rows, ts_factor: int = 1, controller=None, chunk_size: int = 4096, observer: bool = False,
-                   pad_to: int | None = None, vary: tuple[str, ...] = (), progress=None):
+                   pad_to: int | None = None, vary: tuple[str, ...] = ()):
     """Simulate the runs a table describes: :func:`_simulate_table` per value of its ``start``
-    column (a neutral-start dataset's rows carry one; a table without it starts trimmed).
-    ``progress``: a callable given the runs of each finished chunk."""
+    column (a neutral-start dataset's rows carry one; a table without it starts trimmed)."""
     import pandas as pd
 
     args = (ts_factor, controller, chunk_size, observer, pad_to, vary)
     if "start" not in rows.columns or rows.empty:
-        return _simulate_table(rows, *args, "trimmed", progress)
-    parts = [_simulate_table(g.drop(columns="start"), *args, str(start), progress).assign(start=start)
+        return _simulate_table(rows, *args, "trimmed")
+    parts = [_simulate_table(g.drop(columns="start"), *args, str(start)).assign(start=start)
              for start, g in rows.groupby("start", sort=False)]
     return pd.concat(parts).loc[rows.index]
 
 
-def _simulate_table(rows, ts_factor, controller, chunk_size, observer, pad_to, vary, start, progress):
+def _simulate_table(rows, ts_factor, controller, chunk_size, observer, pad_to, vary, start):
     """Simulate the runs a table describes (one row per run, columns named as the simulator's
     inputs; missing inputs take their defaults) with ts divided by ``ts_factor`` (exact stepping,
     float64): a DataFrame of the given inputs and every metric, on the table's index.  The
@@ -213,7 +212,7 @@ def _simulate_table(rows, ts_factor, controller, chunk_size, observer, pad_to, v
     varying = varying._replace(**{k: True for k in vary if len(rows) > 1})
     steps = int(np.max(np.round(np.asarray(params.horizon_s) / np.asarray(params.ts_s))))
     m = simulate(params, n_periods=max(1, steps), method="exact", dtype="float64", chunk_size=chunk_size,
-                 controller=controller, observer=observer, varying=varying, start=start, progress=progress)
+                 controller=controller, observer=observer, varying=varying, start=start)
     out = rows[names].iloc[:n].copy()
     out["ts_s"] = values["ts_s"][:n]
     for k in METRIC_NAMES:
