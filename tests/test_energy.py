@@ -371,3 +371,79 @@ def test_the_mechanism_counts_what_the_metrics_count():
         assert m["releases_per_h"] * 900.0 / 3600.0 == pytest.approx(float(ref["brake_releases"][0]))
         assert m["energy_j"] == pytest.approx(float(ref["energy_j"][0]), rel=1e-12)
         assert 0 < m["share_outside_band"] < 1 and m["stroke_cm3_per_h"] > 0 and m["pulse_median_s"] >= 0.1
+
+
+def test_start_energy_sensitivity_by_hand():
+    # E(x) = E(0) + x * starts per controller: ratios, the limit and the break-even by hand
+    import pandas as pd
+
+    from vbmsweep.analysis.energy import start_energy_sensitivity
+
+    mech = pd.DataFrame([dict(condition="A", controller="VSC", energy_j=300.0, motor_starts_per_h=40.0),
+                         dict(condition="A", controller="tuned PID", energy_j=20.0, motor_starts_per_h=10.0),
+                         dict(condition="B", controller="VSC", energy_j=100.0, motor_starts_per_h=10.0),
+                         dict(condition="B", controller="tuned PID", energy_j=50.0, motor_starts_per_h=20.0)])
+    s = start_energy_sensitivity(mech, per_start_j=(0.0, 5.0)).set_index("condition")
+    assert s.loc["A", "ratio_at_0_j"] == pytest.approx(15.0)
+    assert s.loc["A", "ratio_at_5_j"] == pytest.approx(500.0 / 70.0)
+    assert s.loc["A", "ratio_limit"] == pytest.approx(4.0) and np.isnan(s.loc["A", "break_even_j"])
+    # B: 100 + 10 x = 50 + 20 x at x = 5 J
+    assert s.loc["B", "break_even_j"] == pytest.approx(5.0) and s.loc["B", "ratio_at_5_j"] == pytest.approx(1.0)
+
+
+def test_motor_starts_are_brake_releases_for_the_vsc_and_price_exactly():
+    # the VSC passes through the brake between opposite motor directions, so each motor start is a
+    # brake release; the engine's own energy at x J per release must be E(0) + x * starts
+    import pandas as pd
+
+    from vbmsweep.analysis.energy import mechanism
+    from vbmsweep.sweep.runner import simulate_table
+
+    inputs = dict(u_switch_v=14.0, e0_m=3.0, horizon_s=900.0)
+    m = mechanism(inputs)
+    assert m["motor_starts_per_h"] == m["releases_per_h"] > 0
+    priced = simulate_table(pd.DataFrame([{**inputs, "brake_release_j": 5.0}])).iloc[0]
+    starts = m["motor_starts_per_h"] * 900.0 / 3600.0
+    assert float(priced["energy_j"]) == pytest.approx(m["energy_j"] + 5.0 * starts, rel=1e-12)
+    # a PID without a brake threshold or dead band reverses the motor without braking: a motor start
+    # that is not a release
+    pid = mechanism(dict(controller_id=1.0, pid_kp=4.0, pid_kd=50.0, pid_u_min_v=0.0, a_m=0.001, e0_m=3.0, horizon_s=900.0))
+    assert pid["motor_starts_per_h"] > pid["releases_per_h"]
+
+
+def test_off_trim_start_is_not_an_equilibrium():
+    # the fairness variant's start: with the trimmed start a PID that never releases its brake sits
+    # still at E0 and spends nothing; with OFF_TRIM_N acting from t = 0 (neutral start) it drifts
+    import pandas as pd
+
+    from vbmsweep.analysis.energy import OFF_TRIM_N
+    from vbmsweep.sweep.runner import simulate_table
+
+    idle = dict(controller_id=1.0, pid_kp=0.1, pid_u_min_v=14.8, e0_m=1.0, z_ref_m=90.0, horizon_s=120.0)
+    trimmed = simulate_table(pd.DataFrame([idle])).iloc[0]
+    off = simulate_table(pd.DataFrame([{**idle, "f_dist_n": OFF_TRIM_N, "start": "neutral"}])).iloc[0]
+    assert trimmed["energy_j"] == 0.0 and trimmed["final_error_m"] == pytest.approx(1.0, abs=1e-12)
+    # F_net = +0.1 N (upward, eq. 1): it rises towards -K2 F_net / (rho g) = 0.081 m/s with the
+    # time constant T2 = 36.3 s, so in 120 s by 0.081 (120 - 36.3 (1 - exp(-120/36.3))) = 6.9 m
+    # (a little more: the psi rho g Z term adds buoyancy as it rises), with the brake on throughout
+    assert off["energy_j"] == 0.0 and 1.0 + 6.0 < off["final_error_m"] < 1.0 + 7.5
+
+
+@pytest.mark.slow
+def test_vsc_tuner_meets_the_tolerance_and_its_rows_reproduce():
+    # the VSC family tuned by the PID's optimiser: feasible, at least as good as its start (the
+    # reference), and the setting it returns gives the same energy when simulated on its own
+    import pandas as pd
+
+    from vbmsweep.analysis.energy import REFERENCE
+    from vbmsweep.analysis.tune import VSC_BOX, tune_vsc
+    from vbmsweep.sweep.runner import simulate_table
+
+    cond = dict(z_ref_m=50.0, e0_m=5.0, horizon_s=600.0, drive_efficiency=0.6)
+    ref = simulate_table(pd.DataFrame([{**cond, **REFERENCE}])).iloc[0]
+    best, runs = tune_vsc(cond, float(ref["rms_error_m"]), budget=128, seed=0, x0=REFERENCE)
+    assert best["feasible"] and best["rms_error_m"] <= ref["rms_error_m"] and best["energy_j"] <= ref["energy_j"] + 1e-9
+    assert (runs["controller_id"] == 0).all() and runs["u_switch_v"].nunique() > 50
+    assert all(VSC_BOX[k][0] <= best[k] <= VSC_BOX[k][1] for k in VSC_BOX)
+    again = simulate_table(pd.DataFrame([{**cond, **{k: best[k] for k in VSC_BOX}}])).iloc[0]
+    assert float(again["energy_j"]) == pytest.approx(best["energy_j"], rel=1e-9)

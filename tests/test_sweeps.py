@@ -439,9 +439,9 @@ horizon_s = [30.0, 60.0, 90.0]
                          ids=["leap", "per-period", "per-period-horizon-axis"])
 @pytest.mark.slow
 def test_programs_lowered_for_a_shared_compile_are_the_ones_the_chunks_run(tmp_path, leap, text):
-    """A chunk run after compile_chunks adds nothing to the compilation cache: the programs lowered
-    from abstract shapes have the same cache keys as those a real run compiles (else every Dask
-    worker would compile them again).  In a fresh process, on one device, as a worker.  On two
+    """A chunk run after compile_chunks adds nothing to the store of executables or the compilation
+    cache: the programs compiled from abstract shapes have the keys a real run looks up (else every
+    Dask worker would compile them again).  In a fresh process, on one device, as a worker.  On two
     devices the lowering is refused (abstract shapes lack the sharded intermediates' shardings)."""
     exp_file = tmp_path / "e.toml"
     exp_file.write_text(("" if leap else "leap = false\n") + text)
@@ -457,13 +457,15 @@ use_cpu_devices(1)
 exp = load(sys.argv[2], output=sys.argv[3])
 assert exp.leap == {leap}
 n = runner.compile_chunks(exp)
+stored = lambda: sorted(p.name for p in (cache / "vbmsweep-executables").iterdir())
 entries = lambda: sorted(p.name for p in cache.iterdir() if p.name.endswith("-cache"))
-before = entries()
-assert n >= 1 and len(before) >= n, (n, before)
+before, before_stored = entries(), stored()
+assert n >= 1 and len(before_stored) == n, (n, before_stored)
 for i in range(runner.n_chunks(exp)):
     runner.simulate_chunk(exp, i)
+assert stored() == before_stored, set(stored()) - set(before_stored)
 assert entries() == before, set(entries()) - set(before)
-print(n, len(before))
+print(n, len(before_stored))
 """
     proc = subprocess.run([sys.executable, "-c", code, str(tmp_path / "cache"), str(exp_file), str(tmp_path / "o")],
                           capture_output=True, text=True, cwd=REPO)

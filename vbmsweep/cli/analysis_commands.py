@@ -222,7 +222,7 @@ def cmd_energy_report(args) -> int:
         ref[k] = v
     try:
         print(report(args.dataset, args.out_dir, ref, tune=args.tune, budget=args.budget, seed=args.seed,
-                     progress=not args.no_progress))
+                     progress=not args.no_progress, fairness=not args.no_fairness))
     except (ValueError, FileNotFoundError) as exc:
         raise CliError(str(exc)) from None
     return 0

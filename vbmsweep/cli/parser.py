@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 
+from ..analysis.tune import DEFAULT_BUDGET
 from .analysis_commands import cmd_audit, cmd_compare, cmd_energy_report, cmd_falsify, cmd_map, cmd_refine
 from .commands import (
     DEFAULT_EXPERIMENT,
@@ -236,7 +237,10 @@ def build_parser() -> argparse.ArgumentParser:
     er.add_argument("--tune", choices=("de", "grid"), default="de",
                     help="de (default): tune each PID by differential evolution on the engine; grid: pick from the "
                          "sweep's own PID runs")
-    er.add_argument("--budget", type=int, default=400, help="simulations per PID tuning with --tune de (400)")
+    er.add_argument("--budget", type=int, default=DEFAULT_BUDGET,
+                    help=f"simulations per tuning with --tune de ({DEFAULT_BUDGET}: within 5 %% of a 10x Sobol search)")
+    er.add_argument("--no-fairness", action="store_true",
+                    help="skip the fairness variants (PID measured, VSC tuned the same way, start off trim)")
     er.add_argument("--seed", type=int, default=0, help="optimiser seed (0)")
     er.add_argument("--devices", type=int, default=None, help="CPU devices to shard over (default: all cores)")
     er.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")

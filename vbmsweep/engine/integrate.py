@@ -34,6 +34,7 @@ from .period import (
     period_step,
     step_matrices,
 )
+from .stored import PendingProgram, StoredProgram
 
 
 def simulate_local(p: RunParams, cfg: SimConfig, axes: RunParams, n: int):
@@ -78,7 +79,8 @@ def _batched(in_axes: RunParams, axis_size: int, cfg: SimConfig, mesh):
         specs = RunParams(*(PartitionSpec("runs") if a == 0 else PartitionSpec() for a in in_axes))
         fn = jax.shard_map(functools.partial(simulate_local, cfg=cfg, axes=in_axes, n=axis_size // n_dev),
                            mesh=mesh, in_specs=(specs,), out_specs=PartitionSpec("runs"), check_vma=False)
-    return jax.jit(fn, compiler_options=opts)
+    devices = None if mesh is None else [d.id for d in mesh.devices.flat]
+    return StoredProgram(lambda: jax.jit(fn, compiler_options=opts), "per-period", (in_axes, axis_size, cfg, mesh, devices))
 
 
 def _batch_program(p: RunParams, cfg: SimConfig, n_runs: int | None, mesh):
@@ -105,14 +107,15 @@ def simulate_batch(p: RunParams, cfg: SimConfig, n_runs: int | None = None, mesh
 def lower_batch(p: RunParams, cfg: SimConfig, n_runs: int | None = None, mesh=None) -> list:
     """The program :func:`simulate_batch` runs for this batch, lowered for its shapes (nothing is
     simulated), as a one-element list (see :func:`compile_share`)."""
-    return [_batch_program(p, cfg, n_runs, mesh).lower(abstract(p))]
+    return [PendingProgram(_batch_program(p, cfg, n_runs, mesh), (abstract(p),))]
 
 
 def compile_share(programs: list, rank: int = 0, count: int = 1) -> int:
-    """Compile this process's share of ``programs`` (lowered, :meth:`jax.stages.Lowered`), where
+    """Compile this process's share of ``programs`` (:class:`vbmsweep.engine.stored.PendingProgram`), where
     ``count`` processes share them by a longest-first greedy split of their size (so the cost of
     one cluster-wide compile is spread evenly), each distinct program once.  With a compilation
-    cache configured, every process then loads all of them from it.  Returns how many it compiled."""
+    cache configured, every process then loads all of them from its store of executables
+    (:mod:`vbmsweep.engine.stored`).  Returns how many it compiled."""
     unique: dict[str, Any] = {}
     for prog in programs:
         unique.setdefault(prog.as_text(), prog)

@@ -41,6 +41,7 @@ from .period import (
     run_length,
     step_matrices,
 )
+from .stored import PendingProgram, StoredProgram
 
 DEFAULT_LANES = 128
 """Lanes per CPU device.  With one kernel per loop (``vbmsweep.LOOP_KERNEL_FLAG``) fewer lanes keep
@@ -345,7 +346,10 @@ def _programs(in_axes: RunParams, axis_size: int, cfg: SimConfig, mesh, lanes: i
         # with one phase only the metrics leave the program (each output buffer costs its launch)
         return (tabs, st) if len(phase_lanes) > 1 else st.out
 
-    if mesh is not None:
+    @functools.cache
+    def specs():
+        """The shardings of the sharded programs' inputs and outputs, from their traced shapes
+        (only a program that is not in the store needs them)."""
         from jax.sharding import PartitionSpec
 
         run, shared = PartitionSpec("runs"), PartitionSpec()
@@ -362,23 +366,36 @@ def _programs(in_axes: RunParams, axis_size: int, cfg: SimConfig, mesh, lanes: i
             return _state_specs(jax.eval_shape(functools.partial(chunk.start, lanes=k), template, *tab_shape,
                                                real_shape), chunk)
 
+        return run, pspec, tspec, state_spec
+
+    def build_first():
+        if mesh is None:
+            return jax.jit(advance_start, compiler_options=opts)
+        run, pspec, tspec, state_spec = specs()
         sspec0 = state_spec(phase_lanes[0])
-        first = jax.shard_map(advance_start, mesh=mesh, in_specs=(pspec, run),
-                              out_specs=(tspec, sspec0) if len(phase_lanes) > 1 else sspec0.out,
-                              check_vma=False)
-    else:
-        first = advance_start
-    later = []
-    for k, stop in zip(phase_lanes[1:], stops[1:]):
+        return jax.jit(jax.shard_map(advance_start, mesh=mesh, in_specs=(pspec, run),
+                                     out_specs=(tspec, sspec0) if len(phase_lanes) > 1 else sspec0.out,
+                                     check_vma=False), compiler_options=opts)
+
+    def build_later(k, stop):
         shrink = functools.partial(chunk.shrink, lanes=k)
         adv = functools.partial(chunk.advance, stop_active=stop)
         if mesh is not None:
+            _, pspec, tspec, state_spec = specs()
             sspec = state_spec(k)
             # a state's shardings do not depend on its lane count
             shrink = jax.shard_map(shrink, mesh=mesh, in_specs=(sspec,), out_specs=sspec, check_vma=False)
             adv = jax.shard_map(adv, mesh=mesh, in_specs=(sspec, pspec, *tspec), out_specs=sspec, check_vma=False)
-        later.append((jax.jit(shrink, compiler_options=opts), jax.jit(adv, compiler_options=opts)))
-    return jax.jit(first, compiler_options=opts), later
+        return jax.jit(shrink, compiler_options=opts), jax.jit(adv, compiler_options=opts)
+
+    devices = None if mesh is None else [d.id for d in mesh.devices.flat]
+    layout = (in_axes, axis_size, cfg, mesh, devices, lanes, refill_every, leap_on, schedule)
+    later = []
+    for k, stop in zip(phase_lanes[1:], stops[1:]):
+        pair = functools.cache(functools.partial(build_later, k, stop))
+        later.append((StoredProgram(lambda pair=pair: pair()[0], "leap-shrink", (layout, k)),
+                      StoredProgram(lambda pair=pair: pair()[1], "leap-advance", (layout, k))))
+    return StoredProgram(build_first, "leap-first", layout), later
 
 
 def _layout(p: RunParams, cfg: SimConfig, n_runs: int, mesh, lanes, refill_every, leap_on, schedule, n_real):
@@ -418,8 +435,8 @@ def simulate_batch(p: RunParams, cfg: SimConfig, n_runs: int, mesh=None, lanes: 
 def lower_batch(p: RunParams, cfg: SimConfig, n_runs: int, mesh=None, lanes: int | None = None,
                 refill_every: int = DEFAULT_REFILL_EVERY, leap_on: bool = True,
                 schedule: tuple | None = None, n_real=None) -> list:
-    """The programs :func:`simulate_batch` runs for this batch, lowered for its arguments' shapes
-    (nothing is simulated), in the order they run; see
+    """The programs :func:`simulate_batch` runs for this batch, for its arguments' shapes
+    (:class:`vbmsweep.engine.stored.PendingProgram`; nothing is simulated), in the order they run; see
     :func:`vbmsweep.engine.integrate.compile_share`."""
     first, later, n_real = _layout(p, cfg, n_runs, mesh, lanes, refill_every, leap_on, schedule, n_real)
     return _lowered(first, later, abstract(p), abstract(jnp.asarray(n_real)))
@@ -428,12 +445,12 @@ def lower_batch(p: RunParams, cfg: SimConfig, n_runs: int, mesh=None, lanes: int
 def _lowered(first, later, p, n_real) -> list:
     """The programs of :func:`simulate_batch`, lowered for abstract arguments (each one's input
     shapes from the previous one's output: advancing keeps the state's shapes)."""
-    out = [first.lower(p, n_real)]
+    out = [PendingProgram(first, (p, n_real))]
     if not later:
         return out
-    tab, st = jax.eval_shape(first, p, n_real)
+    tab, st = jax.eval_shape(first.jitted, p, n_real)
     for shrink, adv in later:
-        out.append(shrink.lower(st))
-        st = jax.eval_shape(shrink, st)
-        out.append(adv.lower(st, p, *tab))
+        out.append(PendingProgram(shrink, (st,)))
+        st = jax.eval_shape(shrink.jitted, st)
+        out.append(PendingProgram(adv, (st, p, *tab)))
     return out

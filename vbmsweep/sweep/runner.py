@@ -384,6 +384,8 @@ def run_local(exp: Experiment, todo: list[int], meta: dict, on_record=None) -> I
 
     varying, terms = _varying_mask(exp), disturbance_terms_of(exp)
     with ThreadPoolExecutor(max_workers=1, thread_name_prefix="vbmsweep-write") as writer:
+        if todo:  # the writer's imports load while the first chunk computes, not after it
+            writer.submit(store.load_writer)
         pending = None  # (index, future) of the chunk being written
 
         def landed():

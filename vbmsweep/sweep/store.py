@@ -343,6 +343,13 @@ def to_table(columns: dict[str, Any], metadata: dict[str, str]):
     return pa.Table.from_arrays(arrays, names=names).replace_schema_metadata(meta)
 
 
+def load_writer() -> None:
+    """Import what :func:`write_chunk` uses (pyarrow's Parquet writer), so that a runner can load it
+    beside its first chunk's compute."""
+    import pyarrow as pa  # noqa: F401
+    import pyarrow.parquet as pq  # noqa: F401
+
+
 def write_chunk(path: str | Path, index: int, columns: dict[str, Any], metadata: dict[str, str],
                 first_run: int | None = None, on_record=None) -> dict:
     """Write one chunk atomically (temporary name, page checksums, fsync, rename) and return its

@@ -11,6 +11,7 @@ import pandas as pd
 from ..analysis.energy import (
     REFERENCE,
     compare_conditions,
+    condition_inputs_of,
     de_tuner,
     pareto_front,
     verdict_22,
@@ -71,9 +72,10 @@ def _f(x, fmt=".1f"):
 
 
 def report(dataset: str | Path, out_dir: str | Path | None = None, reference: dict[str, float] = REFERENCE,
-           tune: str = "de", budget: int = 400, seed: int = 0, progress: bool = False) -> Path:
+           tune: str = "de", budget: int = 1600, seed: int = 0, progress: bool = False, fairness: bool = True) -> Path:
     """Write ``energy.md``, ``energy_conditions.csv``, ``pid_runs.parquet`` (every PID run the
-    tuning evaluated) and ``pareto.png``.  ``tune``: ``de`` (differential evolution, ``budget``
+    tuning evaluated), ``pareto.png``, ``mechanism.csv``, ``start_energy.csv`` and (``fairness``,
+    with ``tune = "de"``) ``fairness.csv``.  ``tune``: ``de`` (differential evolution, ``budget``
     runs per tuning) or ``grid`` (the sweep's own PID runs).  ``progress``: a bar of the tunings
     on stderr."""
     from ..analysis.energy import GROUP_KEYS
@@ -159,7 +161,10 @@ def report(dataset: str | Path, out_dir: str | Path | None = None, reference: di
               f"- reference VSC brake releases per hour: median {np.median(table['vsc_brake_releases']):.0f}; tuned PID: "
               f"median {np.nanmedian(table['pid_brake_releases']):.0f}",
               "", f"![Pareto fronts]({fig.name})", ""]
-    lines += _mechanism_lines(table, reference, drive, out_dir)
+    mech_lines, mech = _mechanism_lines(table, reference, drive, out_dir)
+    lines += mech_lines + _start_energy_lines(mech, out_dir)
+    if fairness and tune == "de":
+        lines += _fairness_lines(table, reference, drive, budget, seed, observer, out_dir, progress)
     path = out_dir / "energy.md"
     store.write_text_atomic(path, "\n".join(lines) + "\n")
     return path
@@ -177,14 +182,14 @@ def _mechanism_lines(table: pd.DataFrame, reference: dict, drive: dict, out_dir:
             sel &= np.isclose(table[k].to_numpy(float), v)
     rows = []
     for _, r in table[sel].iterrows():
-        inputs = {k[len("input_"):]: r[k] for k in table.columns if k.startswith("input_") and np.isfinite(r[k])}
+        inputs = condition_inputs_of(r)
         for who, extra in (("VSC", {**reference, "controller_id": 0.0}),
                            ("tuned PID", {"controller_id": 1.0, **{k: r[f"pid_{k}"] for k in TUNED}})):
             if who == "tuned PID" and not r.get("pid_feasible", False):
                 continue
             rows.append({"condition": r["condition"], "controller": who, **mechanism({**inputs, **extra})})
     if not rows:
-        return []
+        return [], pd.DataFrame()
     mech = pd.DataFrame(rows)
     store.write_text_atomic(out_dir / "mechanism.csv", mech.to_csv(index=False))
     lines = ["## How each spends its energy", "",
@@ -192,12 +197,74 @@ def _mechanism_lines(table: pd.DataFrame, reference: dict, drive: dict, out_dir:
              "per brake release: the reference VSC and the tuned PID with F_net feedback, re-run with their "
              "trajectories (`mechanism.csv`). A release is a stretch with U ≠ 0; the stroke is the piston's total "
              "travel, Σ|ΔF|/(ρg).", "",
-             "| condition | controller | releases per hour | median release [s] | time with \\|E\\| > a | stroke [cm³/h] "
-             "| hydraulic work [J] | energy [J] |", "|---|---|---:|---:|---:|---:|---:|---:|"]
+             "| condition | controller | releases per hour | motor starts per hour | median release [s] "
+             "| time with \\|E\\| > a | stroke [cm³/h] | hydraulic work [J] | energy [J] |",
+             "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
     for _, m in mech.iterrows():
-        lines.append(f"| {m['condition']} | {m['controller']} | {m['releases_per_h']:.0f} | {m['pulse_median_s']:.1f} | "
-                     f"{m['share_outside_band']:.0%} | {m['stroke_cm3_per_h']:.0f} | {m['hydraulic_work_j']:.1f} | "
-                     f"{m['energy_j']:.1f} |")
+        lines.append(f"| {m['condition']} | {m['controller']} | {m['releases_per_h']:.0f} | {m['motor_starts_per_h']:.0f} | "
+                     f"{m['pulse_median_s']:.1f} | {m['share_outside_band']:.0%} | {m['stroke_cm3_per_h']:.0f} | "
+                     f"{m['hydraulic_work_j']:.1f} | {m['energy_j']:.1f} |")
+    return lines + [""], mech
+
+
+def _start_energy_lines(mech: pd.DataFrame, out_dir: Path) -> list[str]:
+    """The sensitivity to an energy per motor start (:func:`vbmsweep.analysis.energy.start_energy_sensitivity`),
+    also written to ``start_energy.csv``."""
+    from ..analysis.energy import start_energy_sensitivity
+
+    if not len(mech):
+        return []
+    sens = start_energy_sensitivity(mech)
+    store.write_text_atomic(out_dir / "start_energy.csv", sens.to_csv(index=False))
+    xs = [c for c in sens.columns if c.startswith("ratio_at_")]
+    lines = ["## An energy per motor start", "",
+             "A motor start (U becomes non-zero from 0, or reverses without braking) costs x J more, at the gains "
+             "of the mechanism table: VSC / tuned PID = (E_VSC + x·n_VSC) / (E_PID + x·n_PID), exact for those gains "
+             "(the trajectory does not depend on x); the main table re-tunes per brake-release energy instead "
+             "(`start_energy.csv`).", "",
+             "| condition | VSC starts/h | PID starts/h | " + " | ".join(f"x = {c[9:-2]} J" for c in xs)
+             + " | x → ∞ | break-even x [J] |", "|---|---:|---:|" + "---:|" * (len(xs) + 2)]
+    for _, r in sens.iterrows():
+        lines.append(f"| {r['condition']} | {r['vsc_motor_starts_per_h']:.0f} | {r['pid_motor_starts_per_h']:.0f} | "
+                     + " | ".join(_f(r[c], ".2f") for c in xs)
+                     + f" | {_f(r['ratio_limit'], '.2f')} | {_f(r['break_even_j'], '.1f') if np.isfinite(r['break_even_j']) else 'none'} |")
+    return lines + [""]
+
+
+def _fairness_lines(table, reference, drive, budget, seed, observer, out_dir: Path, progress: bool) -> list[str]:
+    """The fairness variants (:func:`vbmsweep.analysis.energy.fairness`) at the mechanism's drive
+    assumption, also written to ``fairness.csv``."""
+    from ..analysis.energy import FAIR_SENSOR, OFF_TRIM_N, fairness
+    from ..sweep.progress import bar
+
+    sel = np.ones(len(table), bool)
+    for k, v in drive.items():
+        if k in table:
+            sel &= np.isclose(table[k].to_numpy(float), v)
+    sub = table[sel]
+    n = len(sub) * (3 if observer else 5)
+    with bar(n, "fairness", progress, unit="tunings") as b:
+        fair = fairness(sub, reference, budget=budget, seed=seed, observer=observer, progress=b.update)
+    store.write_text_atomic(out_dir / "fairness.csv", fair.to_csv(index=False))
+    lines = ["## Fairness variants", "",
+             f"Per scenario at η = {drive.get('drive_efficiency', float('nan')):g} and {drive.get('brake_release_j', 0):g} J "
+             f"per brake release, each tuning by the same optimiser and budget ({budget} runs) at the VSC's tolerance "
+             "(`fairness.csv`): *as tuned* is the main table; "
+             + ("" if observer else "*PID measured, VSC exact*: the PIDs see only the disturbance observer's V and F_net and "
+                f"a depth sensor with {FAIR_SENSOR['depth_noise_m'] * 1e3:g} mm noise and "
+                f"{FAIR_SENSOR['depth_quant_m'] * 1e3:g} mm resolution, the VSC the true state; ")
+             + "*VSC tuned the same way*: the VSC's U_switch, a and b tuned like the PID; "
+             f"*start off trim*: a constant {OFF_TRIM_N:g} N acts from t = 0 (neutral start), so no controller starts "
+             "in an equilibrium.", "",
+             "| condition | variant | VSC [J] | VSC RMS [m] | VSC setting | tuned PID [J] | VSC/PID | tuned plain PID [J] "
+             "| VSC/plain PID |", "|---|---|---:|---:|---|---:|---:|---:|---:|"]
+    for _, r in fair.iterrows():
+        lines.append(f"| {r['condition']} | {r['variant']} | {_f(r['vsc_energy_j'])} | {_f(r['vsc_rms_error_m'], '.3f')} | "
+                     f"{r['vsc_setting']} | {_f(r['pid_energy_j'])} | {_f(r['ratio_vsc_over_pid'], '.2f')} | "
+                     f"{_f(r['plain_pid_energy_j'])} | {_f(r['ratio_vsc_over_plain_pid'], '.2f')} |")
+    lines += ["", "Geometric means over the scenarios:", "", "| variant | VSC/PID | VSC/plain PID |", "|---|---:|---:|"]
+    for v, g in fair.groupby("variant", sort=False):
+        lines.append(f"| {v} | {_f(_gmean(g['ratio_vsc_over_pid']), '.2f')} | {_f(_gmean(g['ratio_vsc_over_plain_pid']), '.2f')} |")
     return lines + [""]
 
 
