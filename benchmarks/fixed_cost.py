@@ -18,7 +18,8 @@ alternate within each repetition, so they share the machine's state.
 - *run with report*: the same without ``--no-figure`` (the report and figures a run of at most
   ``AUTO_REPORT_MAX_RUNS`` runs writes).
 
-fixed = run - import - compute.  The issue's target: at most 0.6 s.
+fixed = run - import - compute, from the medians and from the bests (the machine's noise is
+mostly in the import: shared libraries loading).  The issue's target: at most 0.6 s.
 """
 
 from __future__ import annotations
@@ -107,7 +108,9 @@ def main(argv=None) -> int:
             rows["run, store off"].append(run(f"s{i}", off))
             rows["run with report"].append(run(f"f{i}", env, figure=True))
         med = {k: statistics.median(v) for k, v in rows.items()}
+        best = {k: min(v) for k, v in rows.items()}
         fixed = {k: med[k] - med["import"] - med["compute"] for k in ("run", "run, store off", "run with report")}
+        fixed_best = {k: best[k] - best["import"] - best["compute"] for k in fixed}
     finally:
         shutil.rmtree(work, ignore_errors=True)
     lines = ["# The fixed cost of a small sweep", "",
@@ -116,10 +119,11 @@ def main(argv=None) -> int:
              f"medians of {args.repeat} fresh processes after a warm-up that fills the compile cache and the store "
              "of executables (a user's second sweep of a layout). fixed = run − import − compute; the target is "
              "at most 0.6 s.", "",
-             "| measurement | median [s] | spread [s] | fixed [s] |", "|---|---:|---:|---:|"]
+             "| measurement | median [s] | best [s] | spread [s] | fixed, from medians [s] | fixed, from bests [s] |",
+             "|---|---:|---:|---:|---:|---:|"]
     for k, v in rows.items():
-        f = f"{fixed[k]:.2f}" if k in fixed else ""
-        lines.append(f"| {k} | {med[k]:.2f} | {min(v):.2f}–{max(v):.2f} | {f} |")
+        f = f"{fixed[k]:.2f} | {fixed_best[k]:.2f}" if k in fixed else " | "
+        lines.append(f"| {k} | {med[k]:.2f} | {best[k]:.2f} | {min(v):.2f}–{max(v):.2f} | {f} |")
     lines += ["", "*import*: the package with jax and numpy, as the engine needs them; *compute*: the chunk's "
               "simulation with its executable loaded (best of 5 in one process); *run*: `--no-figure` (dataset, "
               "manifest, verification); *store off*: `VBMSWEEP_EXECUTABLE_STORE=off` (the programs traced, lowered "

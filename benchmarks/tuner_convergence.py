@@ -57,8 +57,9 @@ def main(argv=None) -> int:
     rng = np.random.default_rng(0)
 
     def robust(shared, setting, box):
-        """Median energy over PERTURBATIONS runs with every tuned setting off by 1 % (1 sigma)."""
-        x = {k: setting[k] * (1.0 + REL_ERROR * rng.standard_normal(PERTURBATIONS)) for k in box}
+        """Median energy over PERTURBATIONS runs with every tuned setting off by 1 % (1 sigma),
+        kept inside the box (the battery bounds U_switch)."""
+        x = {k: np.clip(setting[k] * (1.0 + REL_ERROR * rng.standard_normal(PERTURBATIONS)), *box[k]) for k in box}
         runs = pd.DataFrame({**{k: np.full(PERTURBATIONS, v) for k, v in shared.items() if k not in box}, **x})
         return float(np.median(simulate_table(runs)["energy_j"]))
 

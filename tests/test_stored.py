@@ -142,3 +142,18 @@ def test_a_program_that_cannot_be_stored_runs_and_is_marked(store):
     names = [p.name for p in store.iterdir()]
     assert len(names) == 1 and names[0].endswith(".unstorable"), names
     assert np.array_equal(stored.StoredProgram(build, "cb", 0)(jnp.arange(3.0)), out)
+
+
+def test_entries_of_other_code_versions_are_pruned_after_a_week(store, monkeypatch):
+    import time
+
+    x, y = jnp.linspace(0.0, 1.0, 7), jnp.float64(0.5)
+    monkeypatch.setattr(stored, "code_fingerprint", lambda: "a" * 64)
+    stored.StoredProgram(_program(), "t", 0)(x, y)
+    (old,) = store.iterdir()
+    week = time.time() - stored.PRUNE_AFTER_S - 60
+    os.utime(old, (week, week))
+    monkeypatch.setattr(stored, "code_fingerprint", lambda: "b" * 64)
+    stored.StoredProgram(_program(), "t", 1)(x, y)  # a new version stores: the old entry goes
+    names = [p.name for p in store.iterdir()]
+    assert len(names) == 1 and names[0].startswith("t-bbbbbbbbbbbb-"), names

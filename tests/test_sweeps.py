@@ -616,3 +616,45 @@ def test_a_chunk_of_another_versions_columns_is_recomputed_on_resume(tmp_path, c
     df = vbmsweep.load(out)
     assert len(df) == 6 and df["energy_per_hour_j"].notna().all()
     assert set(store.chunk_columns(f)) == set(runner.expected_columns(parse(text)))
+
+
+def test_chunk_tables_built_from_buffers_write_the_bytes_pa_array_writes():
+    # store.to_table builds its columns from their buffers (pa.array would import pandas): every
+    # dtype a chunk holds, NaN, booleans, unicode strings and list columns included, must give the
+    # Parquet bytes the pa.array construction gives
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    rng = np.random.default_rng(3)
+    x = rng.standard_normal(7)
+    x[[1, 4]] = np.nan
+    cols = {"f64": x, "f32": x.astype(np.float32), "i64": np.arange(7, dtype=np.int64) - 3,
+            "i32": np.arange(7, dtype=np.int32), "flag": x > 0, "name": np.array(["a", "", "Ωmega", "b c", "a", "d", "e"], object),
+            "lists": np.where(rng.random((7, 3)) > 0.5, np.nan, rng.random((7, 3))), "u8": np.arange(7, dtype=np.uint8)}
+    new = store.to_table(cols, {"k": "v"})
+    old = []
+    for v in cols.values():
+        a = np.asarray(v)
+        if a.ndim == 2:
+            old.append(pa.FixedSizeListArray.from_arrays(pa.array(a.ravel(), type=pa.float64()), a.shape[1]))
+        elif a.dtype == object:
+            old.append(pa.array(a.tolist(), type=pa.string()))
+        else:
+            old.append(pa.array(a))
+    old = pa.Table.from_arrays(old, names=list(cols)).replace_schema_metadata(new.schema.metadata)
+
+    def written(t):
+        sink = pa.BufferOutputStream()
+        pq.write_table(t, sink, write_page_checksum=True)
+        return sink.getvalue().to_pybytes()
+
+    assert written(new) == written(old)
+
+
+def test_writing_a_chunk_does_not_import_pandas(tmp_path):
+    code = ("import sys, numpy as np\nfrom vbmsweep.sweep import store\n"
+            "store.write_chunk(sys.argv[1], 0, {'run_id': np.arange(3), 'x': np.ones(3), 's': np.array(['a'] * 3, object),"
+            " 'l': np.zeros((3, 2)), 'b': np.ones(3, bool)}, {'k': 'v'}, 0)\n"
+            "assert 'pandas' not in sys.modules, 'pandas was imported'\n")
+    proc = subprocess.run([sys.executable, "-c", code, str(tmp_path / "d")], capture_output=True, text=True, cwd=REPO)
+    assert proc.returncode == 0, proc.stderr[-2000:]

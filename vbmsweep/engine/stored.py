@@ -153,7 +153,9 @@ class StoredProgram:
 
     def _path(self, sig: str) -> Path | None:
         folder = store_dir()
-        return folder / f"{self._prefix[0]}-{self._key(sig)}.bin" if folder is not None else None
+        if folder is None:
+            return None
+        return folder / f"{self._prefix[0]}-{code_fingerprint()[:12]}-{self._key(sig)}.bin"
 
     def _load(self, sig: str):
         """The stored executable and its entry's path (None, path where there is none)."""
@@ -184,6 +186,7 @@ class StoredProgram:
             path.parent.mkdir(parents=True, exist_ok=True)
             tmp.write_bytes(pickle.dumps(serialize(compiled)))
             os.replace(tmp, path)  # atomic: a reader sees the whole entry or none
+            _prune(path.parent, self._prefix[0])
         except Exception:  # not storable: a read-only folder, a backend without serialisation, a
             try:  # program with a host callback (its closure does not pickle); the run goes on, and
                 tmp.unlink(missing_ok=True)
@@ -191,6 +194,25 @@ class StoredProgram:
             except OSError:
                 pass
         return compiled
+
+
+PRUNE_AFTER_S = 7 * 86400.0
+"""Entries of another version of the package's code are removed once this old (a week)."""
+
+
+def _prune(folder: Path, name: str) -> None:
+    """Remove ``name``'s entries written by other versions of the code more than
+    :data:`PRUNE_AFTER_S` ago: each version's executables are kept a week after the last
+    one it stored, so the store does not grow with every upgrade."""
+    import time
+
+    mine = f"{name}-{code_fingerprint()[:12]}-"
+    for old in folder.glob(f"{name}-*"):
+        try:
+            if not old.name.startswith(mine) and time.time() - old.stat().st_mtime > PRUNE_AFTER_S:
+                old.unlink()
+        except OSError:  # another process removed it first
+            pass
 
 
 def _compile_uncached(lowered):

@@ -219,11 +219,9 @@ class DaskExecutor:
             pass
 
     def __call__(self, exp, todo: list[int], meta: dict) -> Iterable[int]:
-        client, cluster, cores = self._client()
-        key = f"vbmsweep-{exp.sha256[:12]}"
         # a local cluster shares its compile (module docstring); a remote one compiles per worker,
         # unless its workers share a JAX_COMPILATION_CACHE_DIR of their own
-        shared = (cluster is not None and len(todo) > 1 and int(self.n_workers or 1) > 1
+        shared = (self.scheduler is None and len(todo) > 1 and int(self.n_workers or 1) > 1
                   and self.devices_per_worker == 1)  # the lowering is for one device
         user_cache = os.environ.get("JAX_COMPILATION_CACHE_DIR")
         cache = None
@@ -232,13 +230,18 @@ class DaskExecutor:
                 cache = user_cache or tempfile.mkdtemp(prefix="vbmsweep-xla-")
             except OSError:  # no temporary space: every worker compiles for itself
                 shared = False
+        t0 = time.perf_counter()
+        # the client compiles the chunks' programs into the store while the cluster starts
+        ahead = _CompileAhead(exp, meta, cache) if shared else None
+        client, cluster, cores = self._client()
+        key = f"vbmsweep-{exp.sha256[:12]}"
         self.workers, self.tasks = [], []
         try:
-            t0 = time.perf_counter()
             text = client.scatter(exp.text, broadcast=True)  # the design travels once per worker
             output = str(Path(exp.output).resolve())
             if shared:
-                self._compile(client, text, output, meta, cores, cache, key)
+                if not (ahead is not None and ahead.done()):  # else the workers share the compile
+                    self._compile(client, text, output, meta, cores, cache, key)
                 self.compile_seconds = time.perf_counter() - t0
             futures = [client.submit(run_chunk_task, text, output, i, meta, self.devices_per_worker, cores, cache,
                                      key=f"{key}-chunk-{i}", pure=False)
@@ -258,6 +261,45 @@ class DaskExecutor:
             finally:
                 if cache is not None and not user_cache:
                     shutil.rmtree(cache, ignore_errors=True)
+
+
+class _CompileAhead:
+    """The chunks' programs compiled into the store of executables (:mod:`vbmsweep.engine.stored`)
+    by the client, in a thread, while a local cluster starts: its workers then load them at their
+    first chunk instead of compiling.  ``done()`` waits for it and says whether every program is
+    in the store (else the workers compile as before)."""
+
+    def __init__(self, exp, meta: dict, cache: str):
+        import threading
+
+        self.ok = False
+        self._thread = threading.Thread(target=self._run, args=(exp, meta, cache), daemon=True,
+                                        name="vbmsweep-compile-ahead")
+        self._thread.start()
+
+    def _run(self, exp, meta, cache):
+        try:
+            import dataclasses
+
+            import jax
+
+            from ..engine.stored import store_dir
+            from .runner import compile_chunks
+
+            if jax.config.jax_compilation_cache_dir != cache:
+                _use_compile_cache(cache)
+            if store_dir() is None or len(jax.devices()) != 1:  # the workers' programs are for one device
+                return
+            if meta.get("engine") == "per-period":
+                exp = dataclasses.replace(exp, leap=False)
+            compile_chunks(exp)
+            self.ok = True
+        except Exception:  # the workers compile instead; their errors are the ones users see
+            self.ok = False
+
+    def done(self) -> bool:
+        self._thread.join()
+        return self.ok
 
 
 def dask_executor(scheduler: str | None = None, n_workers: int | None = None, devices_per_worker: int = 1):

@@ -332,15 +332,35 @@ def to_table(columns: dict[str, Any], metadata: dict[str, str]):
     for k, v in columns.items():
         a = np.asarray(v)
         if a.ndim == 2:
-            flat = pa.array(np.ascontiguousarray(a, dtype=np.float64).ravel(), type=pa.float64())
+            flat = _arrow_array(np.ascontiguousarray(a, dtype=np.float64).ravel())
             arrays.append(pa.FixedSizeListArray.from_arrays(flat, a.shape[1]))
-        elif a.dtype == object:
-            arrays.append(pa.array(a.tolist(), type=pa.string()))
         else:
-            arrays.append(pa.array(a))
+            arrays.append(_arrow_array(a))
         names.append(k)
     meta = {(META_PREFIX + k).encode(): str(v).encode() for k, v in metadata.items()}
     return pa.Table.from_arrays(arrays, names=names).replace_schema_metadata(meta)
+
+
+def _arrow_array(a: np.ndarray):
+    """``pa.array(a)`` for a 1-D column, built from its buffers where it can be: ``pa.array``
+    imports pandas (0.3-0.5 s) the first time it sees a numpy array or a list, and a sweep's
+    writer needs nothing of it.  Numbers and booleans keep their values (NaN stays a value, as
+    ``pa.array`` keeps it); an object column becomes strings."""
+    import pyarrow as pa
+
+    native = {np.dtype(np.float64): pa.float64(), np.dtype(np.float32): pa.float32(),
+              np.dtype(np.int64): pa.int64(), np.dtype(np.int32): pa.int32()}
+    if a.dtype in native:
+        a = np.ascontiguousarray(a)
+        return pa.Array.from_buffers(native[a.dtype], len(a), [None, pa.py_buffer(a)])
+    if a.dtype == np.bool_:
+        return pa.Array.from_buffers(pa.bool_(), len(a), [None, pa.py_buffer(np.packbits(a, bitorder="little"))])
+    if a.dtype == object:
+        data = [str(x).encode() for x in a]
+        offsets = np.zeros(len(data) + 1, np.int32)
+        np.cumsum([len(x) for x in data], out=offsets[1:])
+        return pa.Array.from_buffers(pa.string(), len(data), [None, pa.py_buffer(offsets), pa.py_buffer(b"".join(data))])
+    return pa.array(a)
 
 
 def load_writer() -> None:
@@ -348,6 +368,8 @@ def load_writer() -> None:
     beside its first chunk's compute."""
     import pyarrow as pa  # noqa: F401
     import pyarrow.parquet as pq  # noqa: F401
+
+    to_table({"x": np.zeros(1)}, {})
 
 
 def write_chunk(path: str | Path, index: int, columns: dict[str, Any], metadata: dict[str, str],
