@@ -70,19 +70,27 @@ print(best)
 """
 
 
-def timed(cmd: list[str], env: dict) -> float:
+def timed(cmd: list[str], env: dict, cwd: Path) -> float:
     t0 = time.perf_counter()
-    r = subprocess.run(cmd, env=env, capture_output=True, text=True)
+    r = subprocess.run(cmd, env=env, capture_output=True, text=True, cwd=cwd)  # not the repository: its
+    # vbmsweep/ would shadow a --before checkout on sys.path
     dt = time.perf_counter() - t0
     if r.returncode != 0:
         raise SystemExit(f"{' '.join(cmd)} failed:\n{r.stderr[-2000:]}")
     return dt
 
 
+def _revision(tree: str) -> str:
+    r = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=tree, capture_output=True, text=True)
+    return r.stdout.strip() or "unknown"
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--md", default=str(REPO / "benchmarks" / "FIXED_COST.md"))
+    ap.add_argument("--before", help="a checkout of an earlier revision, measured beside this one "
+                                     "(its run and import through PYTHONPATH)")
     args = ap.parse_args(argv)
     work = Path(tempfile.mkdtemp(prefix="vbmsweep-fixed-"))
     try:
@@ -91,30 +99,50 @@ def main(argv=None) -> int:
         env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(work / "cache"), "JAX_PLATFORMS": "cpu"}
         off = {**env, "VBMSWEEP_EXECUTABLE_STORE": "off"}
 
+        before = {**env, "PYTHONPATH": str(Path(args.before).resolve()),
+                  "JAX_COMPILATION_CACHE_DIR": str(work / "cache-before")} if args.before else None
+
         def run(tag, e, figure=False):
             out = work / f"o-{tag}"
             shutil.rmtree(out, ignore_errors=True)
-            return timed([EXE, "run", str(exp), "--out", str(out), "--no-progress"] + ([] if figure else ["--no-figure"]), e)
+            exe = [sys.executable, "-m", "vbmsweep.cli"] if e is before else [EXE]
+            return timed(exe + ["run", str(exp), "--out", str(out), "--no-progress"] + ([] if figure else ["--no-figure"]), e,
+                         work)
 
+        imports = "import vbmsweep.sweep.runner, vbmsweep.engine.integrate"
         run("warm", env, figure=True)
         run("warm-off", off)  # JAX's own cache holds the traced programs too
-        rows: dict[str, list[float]] = {k: [] for k in ("import", "compute", "run", "run, store off", "run with report")}
+        names = ["import", "compute", "run", "run, store off", "run with report"]
+        if before:
+            run("warm-before", before)
+            names += ["import (before)", "compute (before)", "run (before)"]
+        rows: dict[str, list[float]] = {k: [] for k in names}
         for i in range(args.repeat):
-            rows["import"].append(timed([sys.executable, "-c", "import vbmsweep.sweep.runner, vbmsweep.engine.integrate"], env))
-            r = subprocess.run([sys.executable, "-c", COMPUTE, str(exp), str(work / "o-c")], env=env,
-                               capture_output=True, text=True, check=True)
-            rows["compute"].append(float(r.stdout.strip().splitlines()[-1]))
-            rows["run"].append(run(f"r{i}", env))
+            for tag, e in (("", env), (" (before)", before)):
+                if e is None:
+                    continue
+                rows["import" + tag].append(timed([sys.executable, "-c", imports], e, work))
+                r = subprocess.run([sys.executable, "-c", COMPUTE, str(exp), str(work / "o-c")], env=e,
+                                   capture_output=True, text=True, check=True, cwd=work)
+                rows["compute" + tag].append(float(r.stdout.strip().splitlines()[-1]))
+                rows["run" + tag].append(run(f"r{i}{tag.strip()}", e))
             rows["run, store off"].append(run(f"s{i}", off))
             rows["run with report"].append(run(f"f{i}", env, figure=True))
         med = {k: statistics.median(v) for k, v in rows.items()}
         best = {k: min(v) for k, v in rows.items()}
-        fixed = {k: med[k] - med["import"] - med["compute"] for k in ("run", "run, store off", "run with report")}
-        fixed_best = {k: best[k] - best["import"] - best["compute"] for k in fixed}
+
+        def fixed_of(stat, k):
+            tag = " (before)" if k.endswith("(before)") else ""
+            return stat[k] - stat["import" + tag] - stat["compute" + tag]
+
+        kinds = [k for k in names if k.startswith("run")]
+        fixed = {k: fixed_of(med, k) for k in kinds}
+        fixed_best = {k: fixed_of(best, k) for k in kinds}
     finally:
         shutil.rmtree(work, ignore_errors=True)
     lines = ["# The fixed cost of a small sweep", "",
-             written_by(f"python benchmarks/fixed_cost.py --repeat {args.repeat}") + ".", "",
+             written_by(f"python benchmarks/fixed_cost.py --repeat {args.repeat}"
+                        + (f" --before {args.before}" if args.before else "")) + ".", "",
              "A 1 000-run sweep (10 U_switch × 10 E0 × 10 Z_ref, one hour each, one chunk) through `vbmsweep run`, "
              f"medians of {args.repeat} fresh processes after a warm-up that fills the compile cache and the store "
              "of executables (a user's second sweep of a layout). fixed = run − import − compute; the target is "
@@ -127,7 +155,9 @@ def main(argv=None) -> int:
     lines += ["", "*import*: the package with jax and numpy, as the engine needs them; *compute*: the chunk's "
               "simulation with its executable loaded (best of 5 in one process); *run*: `--no-figure` (dataset, "
               "manifest, verification); *store off*: `VBMSWEEP_EXECUTABLE_STORE=off` (the programs traced, lowered "
-              "and loaded from JAX's compile cache); *with report*: the report and figures a small run writes."]
+              "and loaded from JAX's compile cache); *with report*: the report and figures a small run writes"
+              + (f"; *(before)*: the `--before` checkout (code revision {_revision(args.before)}), run through "
+                 "`PYTHONPATH` with a compile cache of its own." if args.before else ".")]
     Path(args.md).write_text("\n".join(lines) + "\n")
     print(args.md)
     return 0

@@ -192,7 +192,10 @@ def _simulate_table(rows, ts_factor, controller, chunk_size, observer, pad_to, v
     successive populations): a table shorter than ``pad_to`` rows is simulated with copies of its
     last row appended (their results dropped), and the inputs named in ``vary`` are passed per run
     even where the table holds one value (a program is compiled per batch size and per set of
-    inputs that vary; the results do not depend on either)."""
+    inputs that vary).  The programs round alike only to the last bit: the sampled closed loop can
+    amplify that over an hour into a different late decision, so a run's metrics can differ
+    between batch layouts (an independent review found 7 of 72 tuned plain PIDs re-simulated
+    alone move by up to 236 J; the PIDs with F_net feedback did not move)."""
 
     import pandas as pd
 
