@@ -12,9 +12,10 @@ The store is a folder beside JAX's compilation cache (``STORE_FOLDER`` inside
 ``jax_compilation_cache_dir``; none when that is unset, so ``VBMSWEEP_COMPILE_CACHE=off`` turns
 it off too).  A stored program is the compiled code itself, so rows do not depend on the store.
 Its key covers everything that decides the program: the program's name and layout, the abstract
-arguments (shapes, dtypes, shardings), the source of every module of the package, the jax and
-jaxlib versions, ``XLA_FLAGS``, the backend, its devices and the host CPU's model and instruction
-sets.  An entry that fails to load is removed and compiled again.
+arguments (shapes and dtypes), the source of every module of the package, the jax and jaxlib
+versions, ``XLA_FLAGS`` and whether the loop-kernel flag took effect
+(:func:`vbmsweep.engine.period.loop_kernels`), the backend, its devices and the host CPU's model
+and instruction sets.  An entry that fails to load is removed and compiled again.
 """
 
 from __future__ import annotations
@@ -58,8 +59,13 @@ def host_fingerprint() -> str:
         cpu = "".join(sorted(set(lines)))
     except OSError:
         pass
+    from .period import loop_kernels
+
     devices = [(d.platform, d.device_kind, d.id) for d in jax.devices()]
-    parts = (jax.__version__, jaxlib.__version__, os.environ.get("XLA_FLAGS", ""), platform.machine(),
+    # XLA reads XLA_FLAGS once, when the backend starts: where vbmsweep added its loop-kernel flag
+    # after that, the variable holds a flag the compiler does not use, so the key also holds the
+    # flag's effect, probed
+    parts = (jax.__version__, jaxlib.__version__, os.environ.get("XLA_FLAGS", ""), loop_kernels(), platform.machine(),
              platform.processor(), cpu, jax.default_backend(), repr(devices), repr(jax.config.jax_enable_x64))
     return hashlib.sha256(repr(parts).encode()).hexdigest()
 
