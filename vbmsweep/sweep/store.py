@@ -159,12 +159,18 @@ def write_text_atomic(path: str | Path, text: str) -> Path:
 def write_parquet_atomic(data, path: str | Path, before_rename=None) -> Path:
     """Write a pyarrow Table or a pandas DataFrame as Parquet with page checksums, atomically (see
     :func:`write_atomic`)."""
+    import pyarrow as pa
     import pyarrow.parquet as pq
 
     if hasattr(data, "to_parquet"):
         return write_atomic(Path(path), lambda tmp: data.to_parquet(tmp, index=False, write_page_checksum=True),
                             before_rename)
-    return write_atomic(Path(path), lambda tmp: pq.write_table(data, tmp, write_page_checksum=True), before_rename)
+    # dictionary pages only for text: on the float metrics they save nothing and cost more than half
+    # of a chunk's write (0.14 s against 0.06 s for 65 536 rows), time a sweep's writer takes from
+    # the engine's cores
+    text = [f.name for f in data.schema if f.type in (pa.string(), pa.large_string())]
+    return write_atomic(Path(path), lambda tmp: pq.write_table(data, tmp, write_page_checksum=True, use_dictionary=text),
+                        before_rename)
 
 
 def file_sha256(path: str | Path) -> str:
