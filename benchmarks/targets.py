@@ -22,16 +22,14 @@ from __future__ import annotations
 
 import os
 import shutil
-import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
+from fixed_cost import EXE, timed
 from provenance import written_by
 
 REPO = Path(__file__).resolve().parents[1]
-EXE = str(Path(sys.executable).with_name("vbmsweep"))
 sys.path.insert(0, str(REPO / "benchmarks"))
 
 HELD_OUT = """name = "held-out-131072"
@@ -55,12 +53,7 @@ z_ref_m = { linspace = [12.0, 92.0, 32] }
 def run(exp: Path, out: Path, cache: Path, *extra: str) -> float:
     shutil.rmtree(out, ignore_errors=True)
     env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(cache), "JAX_PLATFORMS": "cpu"}
-    t0 = time.perf_counter()
-    r = subprocess.run([EXE, "run", str(exp), "--out", str(out), "--no-progress", "--no-figure", *extra], env=env,
-                       capture_output=True, text=True, cwd=out.parent)
-    if r.returncode != 0:
-        raise SystemExit(r.stderr[-2000:])
-    return time.perf_counter() - t0
+    return timed([EXE, "run", str(exp), "--out", str(out), "--no-progress", "--no-figure", *extra], env, out.parent)
 
 
 def same_rows(a: Path, b: Path) -> bool:

@@ -16,6 +16,8 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
+from .tune import DEFAULT_BUDGET
+
 REFERENCE = {"u_switch_v": 14.0, "a_m": 0.5, "b_n": 0.035}
 CLAIMED_SAVING = 0.22  # Sensors 2024, 24(17), 5771: 22 % less energy than the next best PID
 
@@ -60,10 +62,10 @@ def _grid_tuner(pid: pd.DataFrame):
     return tune
 
 
-def de_tuner(budget: int | None = None, seed: int = 0, observer: bool = False, grid: pd.DataFrame | None = None):
+def de_tuner(budget: int = DEFAULT_BUDGET, seed: int = 0, observer: bool = False, grid: pd.DataFrame | None = None):
     """Differential evolution on the batched engine (:func:`vbmsweep.analysis.tune.tune_pid`) as the tuner,
     started from the best feasible run of the sweep's own PID grid where there is one."""
-    from .tune import DEFAULT_BUDGET, tune_pid
+    from .tune import tune_pid
 
     grid_tune = _grid_tuner(grid) if grid is not None and len(grid) else None
 
@@ -72,8 +74,7 @@ def de_tuner(budget: int | None = None, seed: int = 0, observer: bool = False, g
         if grid_tune is not None:
             g, _ = grid_tune(condition, rms_max_m, plain, group)
             x0 = {k: g[k] for k in TUNED} if g["feasible"] else None
-        return tune_pid(condition, rms_max_m, plain=plain, budget=budget or DEFAULT_BUDGET, seed=seed, observer=observer,
-                        x0=x0)
+        return tune_pid(condition, rms_max_m, plain=plain, budget=budget, seed=seed, observer=observer, x0=x0)
     return tune
 
 
@@ -186,7 +187,7 @@ def condition_inputs_of(row: pd.Series) -> dict[str, float]:
     return {k[len("input_"):]: float(row[k]) for k in row.index if k.startswith("input_") and np.isfinite(row[k])}
 
 
-def fairness(table: pd.DataFrame, reference: dict[str, float] = REFERENCE, budget: int = 1600, seed: int = 0,
+def fairness(table: pd.DataFrame, reference: dict[str, float] = REFERENCE, budget: int = DEFAULT_BUDGET, seed: int = 0,
              observer: bool = False, progress=None) -> pd.DataFrame:
     """The comparison under the fairness variants, per condition of ``table`` (rows of
     :func:`compare_conditions`; pass one drive assumption), each a row with the VSC's and the

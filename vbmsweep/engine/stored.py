@@ -118,9 +118,6 @@ class StoredProgram:
             self._jitted = self._build()
         return self._jitted
 
-    def lower(self, *args):
-        return self.jitted.lower(*args)
-
     def __call__(self, *args):
         import jax
 

@@ -232,7 +232,7 @@ class DaskExecutor:
                 shared = False
         t0 = time.perf_counter()
         # the client compiles the chunks' programs into the store while the cluster starts
-        ahead = _CompileAhead(exp, meta, cache) if shared else None
+        ahead = _CompileAhead(exp, cache) if shared else None
         client, cluster, cores = self._client()
         key = f"vbmsweep-{exp.sha256[:12]}"
         self.workers, self.tasks = [], []
@@ -240,7 +240,7 @@ class DaskExecutor:
             text = client.scatter(exp.text, broadcast=True)  # the design travels once per worker
             output = str(Path(exp.output).resolve())
             if shared:
-                if not (ahead is not None and ahead.done()):  # else the workers share the compile
+                if not ahead.done():  # else the workers share the compile
                     self._compile(client, text, output, meta, cores, cache, key)
                 self.compile_seconds = time.perf_counter() - t0
             futures = [client.submit(run_chunk_task, text, output, i, meta, self.devices_per_worker, cores, cache,
@@ -269,18 +269,16 @@ class _CompileAhead:
     first chunk instead of compiling.  ``done()`` waits for it and says whether every program is
     in the store (else the workers compile as before)."""
 
-    def __init__(self, exp, meta: dict, cache: str):
+    def __init__(self, exp, cache: str):
         import threading
 
         self.ok = False
-        self._thread = threading.Thread(target=self._run, args=(exp, meta, cache), daemon=True,
+        self._thread = threading.Thread(target=self._run, args=(exp, cache), daemon=True,
                                         name="vbmsweep-compile-ahead")
         self._thread.start()
 
-    def _run(self, exp, meta, cache):
+    def _run(self, exp, cache):
         try:
-            import dataclasses
-
             import jax
 
             from ..engine.stored import store_dir
@@ -290,9 +288,7 @@ class _CompileAhead:
                 _use_compile_cache(cache)
             if store_dir() is None or len(jax.devices()) != 1:  # the workers' programs are for one device
                 return
-            if meta.get("engine") == "per-period":
-                exp = dataclasses.replace(exp, leap=False)
-            compile_chunks(exp)
+            compile_chunks(exp)  # `exp` is the run's own (`--no-leap` already applied)
             self.ok = True
         except Exception:  # the workers compile instead; their errors are the ones users see
             self.ok = False

@@ -16,7 +16,7 @@ from ..analysis.energy import (
     pareto_front,
     verdict_22,
 )
-from ..analysis.tune import PID_BOX
+from ..analysis.tune import DEFAULT_BUDGET, PID_BOX
 from ..sweep import store
 from .plots import new_subplots, save_figure
 
@@ -26,12 +26,7 @@ def pareto_figure(df: pd.DataFrame, pid_runs: pd.DataFrame, drive: dict | None =
     the PID runs the tuning evaluated, with each family's Pareto front.  ``drive`` picks the drive
     assumptions shown (default: the middle efficiency, no brake energy)."""
     drive = drive or {}
-    sub, psub = df, pid_runs
-    for k, v in drive.items():
-        if k in sub:
-            sub = sub[np.isclose(sub[k].to_numpy(float), v)]
-        if len(psub) and k in psub:
-            psub = psub[np.isclose(psub[k].to_numpy(float), v)]
+    sub, psub = _at_drive(df, drive), _at_drive(pid_runs, drive)
     conds = list(dict.fromkeys(sub["scenario"]))
     ncol = min(4, len(conds))
     nrow = -(-len(conds) // ncol)
@@ -67,12 +62,23 @@ def pareto_figure(df: pd.DataFrame, pid_runs: pd.DataFrame, drive: dict | None =
     return fig
 
 
+def _at_drive(df: pd.DataFrame, drive: dict) -> pd.DataFrame:
+    """The rows of ``df`` at the drive assumptions ``drive`` (column -> value; a column ``df``
+    lacks does not select)."""
+    sel = np.ones(len(df), bool)
+    for k, v in drive.items():
+        if k in df:
+            sel &= np.isclose(df[k].to_numpy(float), v)
+    return df[sel]
+
+
 def _f(x, fmt=".1f"):
     return "–" if not np.isfinite(x) else format(x, fmt)
 
 
 def report(dataset: str | Path, out_dir: str | Path | None = None, reference: dict[str, float] = REFERENCE,
-           tune: str = "de", budget: int = 1600, seed: int = 0, progress: bool = False, fairness: bool = True) -> Path:
+           tune: str = "de", budget: int = DEFAULT_BUDGET, seed: int = 0, progress: bool = False,
+           fairness: bool = True) -> Path:
     """Write ``energy.md``, ``energy_conditions.csv``, ``pid_runs.parquet`` (every PID run the
     tuning evaluated), ``pareto.png``, ``mechanism.csv``, ``start_energy.csv`` and (``fairness``,
     with ``tune = "de"``) ``fairness.csv``.  ``tune``: ``de`` (differential evolution, ``budget``
@@ -161,27 +167,25 @@ def report(dataset: str | Path, out_dir: str | Path | None = None, reference: di
               f"- reference VSC brake releases per hour: median {np.median(table['vsc_brake_releases']):.0f}; tuned PID: "
               f"median {np.nanmedian(table['pid_brake_releases']):.0f}",
               "", f"![Pareto fronts]({fig.name})", ""]
-    mech_lines, mech = _mechanism_lines(table, reference, drive, out_dir)
+    at_drive = _at_drive(table, drive)
+    mech_lines, mech = _mechanism_lines(at_drive, reference, drive, out_dir)
     lines += mech_lines + _start_energy_lines(mech, out_dir)
     if fairness and tune == "de":
-        lines += _fairness_lines(table, reference, drive, budget, seed, observer, out_dir, progress)
+        lines += _fairness_lines(at_drive, reference, drive, budget, seed, observer, out_dir, progress)
     path = out_dir / "energy.md"
     store.write_text_atomic(path, "\n".join(lines) + "\n")
     return path
 
 
 def _mechanism_lines(table: pd.DataFrame, reference: dict, drive: dict, out_dir: Path) -> list[str]:
-    """The mechanism, measured: per scenario (at the middle drive efficiency and the lowest brake
-    energy), the reference VSC and the tuned PID with F_net feedback re-run with their trajectories
-    (:func:`vbmsweep.analysis.energy.mechanism`); also written to ``mechanism.csv``."""
+    """The mechanism, measured: per scenario of ``table`` (its rows at ``drive``, the middle drive
+    efficiency and the lowest brake energy), the reference VSC and the tuned PID with F_net
+    feedback re-run with their trajectories (:func:`vbmsweep.analysis.energy.mechanism`); also
+    written to ``mechanism.csv``."""
     from ..analysis.energy import TUNED, mechanism
 
-    sel = np.ones(len(table), bool)
-    for k, v in drive.items():
-        if k in table:
-            sel &= np.isclose(table[k].to_numpy(float), v)
     rows = []
-    for _, r in table[sel].iterrows():
+    for _, r in table.iterrows():
         inputs = condition_inputs_of(r)
         for who, extra in (("VSC", {**reference, "controller_id": 0.0}),
                            ("tuned PID", {"controller_id": 1.0, **{k: r[f"pid_{k}"] for k in TUNED}})):
@@ -232,19 +236,14 @@ def _start_energy_lines(mech: pd.DataFrame, out_dir: Path) -> list[str]:
 
 
 def _fairness_lines(table, reference, drive, budget, seed, observer, out_dir: Path, progress: bool) -> list[str]:
-    """The fairness variants (:func:`vbmsweep.analysis.energy.fairness`) at the mechanism's drive
-    assumption, also written to ``fairness.csv``."""
+    """The fairness variants (:func:`vbmsweep.analysis.energy.fairness`) per scenario of ``table``
+    (its rows at the mechanism's drive assumption ``drive``), also written to ``fairness.csv``."""
     from ..analysis.energy import FAIR_SENSOR, OFF_TRIM_N, fairness
     from ..sweep.progress import bar
 
-    sel = np.ones(len(table), bool)
-    for k, v in drive.items():
-        if k in table:
-            sel &= np.isclose(table[k].to_numpy(float), v)
-    sub = table[sel]
-    n = len(sub) * (3 if observer else 5)
+    n = len(table) * (3 if observer else 5)
     with bar(n, "fairness", progress, unit="tunings") as b:
-        fair = fairness(sub, reference, budget=budget, seed=seed, observer=observer, progress=b.update)
+        fair = fairness(table, reference, budget=budget, seed=seed, observer=observer, progress=b.update)
     store.write_text_atomic(out_dir / "fairness.csv", fair.to_csv(index=False))
     lines = ["## Fairness variants", "",
              f"Per scenario at η = {drive.get('drive_efficiency', float('nan')):g} and {drive.get('brake_release_j', 0):g} J "
