@@ -122,28 +122,44 @@ def test_psi_zero_is_refused_naming_it():
         ct.simulate(_batch([dict(e0=2.0)], psi=0.0))
 
 
-def test_the_proofs_return_map_predicts_the_continuous_time_limit_cycle_within_5_percent():
-    # the fixed point of the corrected half-cycle map (vbmsweep.analysis.repaired) against the
-    # settled turning points of the continuous-time reference on a grid of the paper's ranges of
-    # U_switch, b and Z_ref (a = 0.5 m).  Within about 1 V of the pressure load at b = 0.07 N the map
-    # overestimates by up to 10 % (docs/theorem.md): this grid's points are not that close to it.
+def test_the_proofs_return_map_predicts_the_continuous_time_limit_cycle():
+    # the fixed point of the half-cycle map (vbmsweep.analysis.repaired, region 2 crossed in the
+    # motor mode's closed form) against the settled turning points of the continuous-time reference,
+    # over the paper's ranges of b and Z_ref and U_switch from 0.05 V above the pressure load
+    # (kz/ku Z_ref) to the battery, a = 0.5 m: the same value where the run stays bounded, no cycle
+    # (inf) where it diverges
     from vbmsweep.analysis.repaired import predicted_limit_cycle_m
 
-    g = np.array([(u, b, z) for u in np.linspace(2.0, 14.8, 7) for b in (0.0175, 0.035, 0.07)
-                  for z in (10.0, 40.0, 70.0, 100.0)])
+    g = np.array([(min(3.31e-2 * z + du, 14.8), b, z) for du in (0.05, 0.1, 0.15, 0.3, 1.0, 4.0, 14.8)
+                  for b in (0.0175, 0.035, 0.07) for z in (10.0, 40.0, 70.0, 100.0)])
     n = len(g)
-    p, _ = make_params(u_switch_v=g[:, 0], b_n=g[:, 1], z_ref_m=g[:, 2], e0_m=np.full(n, 2.0),
+    p, _ = make_params(u_switch_v=g[:, 0], b_n=g[:, 1], z_ref_m=g[:, 2], e0_m=np.full(n, 1.0),
                        horizon_s=np.full(n, 3600.0), div_depth_m=np.full(n, 1000.0))
     out = ct.simulate(p)
     above, below = predicted_limit_cycle_m(g[:, 0], 0.5, g[:, 1], g[:, 2])
     ok = ~out["diverged"]
-    settled = [(np.mean([x for x in pk[-6:] if x > 0]), -np.mean([x for x in pk[-6:] if x < 0]))
-               for pk, good in zip(out["peak_errors_m"], ok) if good]
-    assert ok.sum() >= 0.9 * n
-    meas = np.array(settled)
-    ratio = np.r_[above[ok] / meas[:, 0], below[ok] / meas[:, 1]]
-    assert np.all(np.abs(ratio - 1) < 0.05), np.max(np.abs(ratio - 1))
-    # 2 V cannot beat the pressure load at 100 m (3.3 V): the map has no finite cycle there
+    assert 0.8 * n <= ok.sum() < n  # both kinds of setting are on the grid
+    assert not np.isfinite(above[~ok]).any() and not np.isfinite(below[~ok]).any()
+    last = [np.asarray(pk[-6:]) for pk in out["peak_errors_m"]]
+    meas = np.array([(x[x > 0].mean(), -x[x < 0].mean()) for x, good in zip(last, ok) if good])
+    np.testing.assert_allclose(above[ok], meas[:, 0], rtol=1e-6)
+    np.testing.assert_allclose(below[ok], meas[:, 1], rtol=1e-6)
+
+
+def test_the_limit_cycle_near_the_pressure_limit_against_the_independent_scipy_simulator():
+    # tests/reference_ct.py shares no code with vbmsweep; the proof's own crossing (constant speed,
+    # linear F_net) overestimates the cycle below the band there by more than 5 %
+    from vbmsweep.analysis.repaired import predicted_limit_cycle_m
+
+    for u, b, z in ((2.0, 0.07, 56.3), (3.31e-2 * 56.3 + 0.15, 0.07, 56.3), (3.31e-2 * 30.0 + 0.05, 0.0175, 30.0)):
+        turns = np.array(ct_run(u_switch=u, b=b, z_ref=z, e0=1.0, horizon=3600.0)["turns"])[-6:, 1]
+        want = (turns[turns > 0].mean(), -turns[turns < 0].mean())
+        assert np.ptp(turns[turns < 0]) < 1e-9  # settled
+        np.testing.assert_allclose(predicted_limit_cycle_m(u, 0.5, b, z), want, rtol=1e-6)
+        linear_below = predicted_limit_cycle_m(u, 0.5, b, z, crossing="linear")[1]
+        assert linear_below > 1.03 * want[1], (u, b, z)
+    assert predicted_limit_cycle_m(2.0, 0.5, 0.07, 56.3, crossing="linear")[1] > 1.05 * 2.0509
+    # 2 V cannot beat the pressure load at 100 m (3.3 V): no finite cycle
     assert not np.isfinite(predicted_limit_cycle_m(2.0, 0.5, 0.035, 100.0)[1])
 
 

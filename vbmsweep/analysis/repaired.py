@@ -21,9 +21,14 @@ point (L_a on alpha's side, L_b on the other) is the **predicted limit cycle**
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import numpy as np
 
+from ..engine.continuous import ClosedForms
 from .bounds import delta_e_m, plant_or_default
+
+PLANT_ATTRS = ("rho", "g", "K1", "A_m2", "psi", "K2", "T2_s", "kz_ku")
 
 
 def _rg(p):
@@ -60,10 +65,12 @@ def _brake_exit(e_in, a, b, p):
     return t, c1 * l1 * np.exp(l1 * t) + c2 * l2 * np.exp(l2 * t)
 
 
-def half_cycle_m(e_in, u_switch_v, a_m, b_n, z_ref_m, towards: int, p=None):
-    """|E| at the next turning point from a turning point with |E| = ``e_in`` (module docstring).
-    ``towards`` = +1 when the far side is below the band (E < -a, region 2b: the motor raises F
-    against the pressure), -1 when it is above (region 2a: the pressure helps)."""
+def half_cycle_linear_m(e_in, u_switch_v, a_m, b_n, z_ref_m, towards: int, p=None):
+    """The proof's own half-cycle (module docstring, step 2 as the proof takes it: region 2 crossed at
+    constant speed and a linear F_net): |E| at the next turning point from a turning point with
+    |E| = ``e_in`` at the end of a slide.  ``towards`` = +1 when the far side is below the band
+    (E < -a, region 2b: the motor raises F against the pressure), -1 when it is above (region 2a:
+    the pressure helps).  It overestimates where the crossing is long (:func:`half_cycle_m`)."""
     p = plant_or_default(p)
     rg = _rg(p)
     q, k, t2 = p.psi * rg, p.K2 / (p.T2_s * rg), p.T2_s
@@ -82,22 +89,200 @@ def half_cycle_m(e_in, u_switch_v, a_m, b_n, z_ref_m, towards: int, p=None):
         return np.where(ok, e_gamma1 + delta_e_m(np.where(ok, v_gamma1, 1.0), b, p), np.inf)
 
 
-def predicted_limit_cycle_m(u_switch_v, a_m, b_n, z_ref_m, p=None, iterations: int = 200):
+
+# ----- the half-cycle with region 2 crossed exactly ----------------------------------------------
+
+CROSSING_GRID = 32
+"""Grid points per look for the end of a region-2 crossing (then bisection to the last bit)."""
+CROSSING_MAX_S = 20_000.0
+"""A crossing not finished by then is not made (the motor does not beat the pressure load) [s]."""
+
+
+def _first_event(forms, idx, x0, s, event, t_guess):
+    """The first time after ``x0`` (m, 3) at which ``event(states, rows) >= 0`` under U = s U_switch
+    (the motor mode's closed form): a grid over [0, T], T doubled from ``t_guess`` until it brackets
+    the event (inf where none by CROSSING_MAX_S), then bisection.  ``(t, state)``."""
+    m = len(idx)
+    lo, hi = np.zeros(m), np.full(m, np.nan)
+    start = np.zeros(m)
+    span = np.clip(np.where(np.isfinite(t_guess), 2.0 * t_guess, 100.0), 1.0, CROSSING_MAX_S)
+    frac = np.arange(1, CROSSING_GRID + 1) / CROSSING_GRID
+    look = np.arange(m)
+    with np.errstate(over="ignore", invalid="ignore"):  # the look past a crossing never made
+        while len(look):
+            tau = start[look, None] + span[look, None] * frac[None, :]
+            hit = event(forms.motor_state(idx[look], x0[look], tau, s[look]), look) >= 0
+            found = hit.any(axis=1)
+            j = np.argmax(hit, axis=1)[found]
+            got = look[found]
+            hi[got] = tau[found, j]
+            lo[got] = np.where(j > 0, tau[found, np.maximum(j - 1, 0)], start[got])
+            look = look[~found]
+            start[look] += span[look]
+            span[look] *= 2.0
+            look = look[start[look] < CROSSING_MAX_S]
+        rows = np.flatnonzero(np.isfinite(hi))
+        lo, hi = lo[rows], hi[rows]
+        for _ in range(64):
+            mid = 0.5 * (lo + hi)
+            past = event(forms.motor_state(idx[rows], x0[rows], mid[:, None], s[rows]), rows)[:, 0] >= 0
+            lo, hi = np.where(past, lo, mid), np.where(past, mid, hi)
+    t, state = np.full(m, np.inf), np.full((m, 3), np.nan)
+    t[rows] = hi
+    state[rows] = forms.motor_state(idx[rows], x0[rows], hi[:, None], s[rows])[:, 0]
+    return t, state
+
+
+def _brake_to_edge(forms, idx, x0, edge, towards):
+    """Brake mode from ``x0`` (moving towards the far band edge) to that edge, Z = ``edge``: the state
+    there (the brake mode's two exponentials; the distance grows monotonically)."""
+    m = len(idx)
+    short = lambda t: towards * (forms.brake(idx, x0, t[:, None])[:, 0, 0] - edge) < 0  # noqa: E731
+    lo, hi = np.zeros(m), np.ones(m)
+    for _ in range(200):
+        s = short(hi)
+        if not s.any():
+            break
+        hi = np.where(s, 2.0 * hi, hi)
+    for _ in range(100):
+        mid = 0.5 * (lo + hi)
+        s = short(mid)
+        lo, hi = np.where(s, mid, lo), np.where(s, hi, mid)
+    return forms.brake(idx, x0, hi[:, None])[:, 0]
+
+
+def _half_cycle_exact(forms, pl, idx, e_in, phi_in, towards):
+    """One half-cycle from a turning point (|E| = ``e_in``, V = 0, the force towards the target
+    ``phi_in`` = -towards F_net, b at the end of a slide) on the side ``-towards`` of the band:
+    ``(e_out, phi_out)`` at the next turning point, on the side ``towards`` (inf: not reached).
+
+    1. Where ``phi_in < b`` (the turn came inside a motor stretch, F_net not yet at the surface) the
+       motor goes on until -towards F_net = b;
+    2. the brake holds F until the far band edge (beta);
+    3. the motor (U = towards U_switch) crosses region 2, in the motor mode's closed form, until
+       towards F_net = b (gamma1, eq. 94 to +-b) or V = 0 first (then that is the turning point);
+    4. from gamma1 it slides on F_net = towards b until V = 0 (eq. 50)."""
+    n = len(idx)
+    towards = np.broadcast_to(np.asarray(towards, float), (n,))
+    pl = pl.take(idx)
+    q, b = pl.q, pl.b_n
+    z0 = pl.z_ref_m - towards * e_in
+    x = np.stack([z0, np.zeros(n), -towards * phi_in + q * z0], axis=-1)
+    e_out, phi_out = np.full(n, np.inf), np.full(n, np.nan)
+    alive = np.isfinite(e_in)
+    fnet = lambda st, w: st[..., 2] - q[w][:, None] * st[..., 0] if st.ndim == 3 else st[..., 2] - q[w] * st[..., 0]  # noqa: E731
+
+    pre = alive & (phi_in < b * (1 - 1e-12))
+    if pre.any():
+        w = np.flatnonzero(pre)
+        ev = lambda st, j: -towards[w][j][:, None] * fnet(st, w[j]) - b[w][j][:, None]  # noqa: E731
+        t, st = _first_event(forms, idx[w], x[w], -towards[w], ev, np.full(len(w), 1.0))
+        x[w] = st
+        alive[w[~np.isfinite(t)]] = False
+    w = np.flatnonzero(alive)
+    if len(w) == 0:
+        return e_out, phi_out
+    xb = _brake_to_edge(forms, idx[w], x[w], pl.z_ref_m[w] + towards[w] * pl.a_m[w], towards[w])
+    tw = towards[w]
+    rg_k1a = pl.r[w]
+    eta = rg_k1a * (pl.u_switch_v[w] - tw * pl.kz[w] * xb[:, 0]) - q[w] * np.abs(xb[:, 1])
+    force = tw * fnet(xb, w) + b[w]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        guess = np.where(eta > 0, np.abs(force) / eta, np.nan)
+
+    def ev(st, j):
+        ww = w[j]
+        return np.maximum(towards[ww][:, None] * fnet(st, ww) - b[ww][:, None], -towards[ww][:, None] * st[..., 1])
+
+    t, st = _first_event(forms, idx[w], xb, tw, ev, guess)
+    made = np.isfinite(t)
+    v_end = tw * st[:, 1]
+    e_end = tw * (st[:, 0] - pl.z_ref_m[w])
+    on_surface = made & (v_end > 0)
+    with np.errstate(invalid="ignore"):
+        slide = _slide_m(np.where(on_surface, v_end, 1.0), pl, w)
+    e_out[w] = np.where(made, e_end + np.where(on_surface, slide, 0.0), np.inf)
+    phi_out[w] = np.where(on_surface, b[w], np.clip(tw * fnet(st, w), 0.0, b[w]))
+    return e_out, phi_out
+
+
+def _slide_m(v, pl, w):
+    """Delta E(V) of eq. 50 (the slide on F_net = +-b from speed V to rest) with the plant of runs ``w``."""
+    c = pl.k[w] * pl.t2[w] * pl.b_n[w]  # K2 b / (rho g)
+    return pl.t2[w] * (v - c * np.log1p(v / c))
+
+
+def _settings(u_switch_v, a_m, b_n, z_ref_m, p, *extra):
+    """The distinct settings among broadcast (U_switch, a, b, Z_ref, plant, ``extra`` columns):
+    ``(closed loop of each, the extra columns of each, the index of each input's setting)``."""
+    from ..engine.continuous import Plant
+
+    cols = np.broadcast_arrays(*(np.asarray(x, float) for x in (u_switch_v, a_m, b_n, z_ref_m)),
+                               *(np.asarray(getattr(p, k), float) for k in PLANT_ATTRS),
+                               *(np.asarray(x, float) for x in extra))
+    shape = cols[0].shape
+    table = np.stack([c.ravel() for c in cols], axis=1)
+    uniq, inverse = np.unique(table, axis=0, return_inverse=True)
+    plant = SimpleNamespace(**{k: uniq[:, 4 + i] for i, k in enumerate(PLANT_ATTRS)})
+    pl = Plant.of_setting(plant, uniq[:, 0], uniq[:, 1], uniq[:, 2], uniq[:, 3])
+    return pl, uniq[:, 4 + len(PLANT_ATTRS):].T, inverse.reshape(shape)
+
+
+def half_cycle_m(e_in, u_switch_v, a_m, b_n, z_ref_m, towards: int, p=None):
+    """|E| at the next turning point from a turning point with |E| = ``e_in`` at the end of a slide
+    (V = 0, F_net = -towards b), region 2 crossed exactly (:func:`_half_cycle_exact`); ``towards`` as
+    in :func:`half_cycle_linear_m`.  inf where the crossing is not made."""
+    p = plant_or_default(p)
+    e_in = np.asarray(e_in, float)
+    pl, (e_each,), inv = _settings(u_switch_v, a_m, b_n, z_ref_m, p, e_in)
+    e, _ = _half_cycle_exact(ClosedForms(pl), pl, np.arange(len(pl.b_n)), e_each, pl.b_n, towards)
+    return e[inv]
+
+
+def predicted_limit_cycle_m(u_switch_v, a_m, b_n, z_ref_m, p=None, crossing: str = "exact",
+                            iterations: int = 400):
     """The fixed point of the proof's return map: ``(L_above, L_below)``, the predicted |E| of the
     limit cycle's turning points above the band (E > a) and below it (E < -a) [m]; inf where a
-    crossing cannot be made (the motor does not beat the pressure load)."""
+    crossing cannot be made (the motor does not beat the pressure load).  ``crossing``: ``"exact"``
+    (region 2 in the motor mode's closed form, :func:`half_cycle_m`) or ``"linear"`` (as the proof
+    takes it, :func:`half_cycle_linear_m`)."""
+    p = plant_or_default(p)
+    if crossing == "linear":
+        return _fixed_point_linear(u_switch_v, a_m, b_n, z_ref_m, p, iterations)
+    if crossing != "exact":
+        raise ValueError(f"crossing: {crossing!r} is not one of 'exact', 'linear'")
+    pl, _, inv = _settings(u_switch_v, a_m, b_n, z_ref_m, p)
+    forms = ClosedForms(pl)
+    n = len(pl.b_n)
+    e, phi = 2.0 * pl.a_m, pl.b_n.copy()
+    below, above = np.full(n, np.inf), np.full(n, np.inf)
+    active = np.arange(n)
+    for _ in range(iterations):
+        lo, phi_lo = _half_cycle_exact(forms, pl, active, e[active], phi[active], +1.0)
+        hi, phi_hi = _half_cycle_exact(forms, pl, active, lo, phi_lo, -1.0)
+        below[active], above[active] = lo, hi
+        with np.errstate(invalid="ignore"):
+            settled = ~np.isfinite(hi) | (np.abs(hi - e[active]) <= 1e-12 * np.maximum(1.0, hi))
+        e[active], phi[active] = hi, np.where(np.isfinite(hi), phi_hi, phi[active])
+        active = active[~settled]
+        if len(active) == 0:
+            break
+    below = np.where(np.isfinite(above), below, np.inf)
+    return above[inv], below[inv]
+
+
+def _fixed_point_linear(u_switch_v, a_m, b_n, z_ref_m, p, iterations):
     e = 2.0 * np.asarray(a_m, float) * np.ones(np.broadcast(u_switch_v, a_m, b_n, z_ref_m).shape)
     for _ in range(iterations):
-        below = half_cycle_m(e, u_switch_v, a_m, b_n, z_ref_m, +1, p)  # from above the band to below it
-        above = half_cycle_m(below, u_switch_v, a_m, b_n, z_ref_m, -1, p)
+        below = half_cycle_linear_m(e, u_switch_v, a_m, b_n, z_ref_m, +1, p)  # from above the band to below it
+        above = half_cycle_linear_m(below, u_switch_v, a_m, b_n, z_ref_m, -1, p)
         with np.errstate(invalid="ignore"):
             done = np.all(~np.isfinite(above) | (np.abs(above - e) < 1e-12))
         if done:
             e = above
             break
         e = np.where(np.isfinite(above), above, np.inf)
-    below = half_cycle_m(e, u_switch_v, a_m, b_n, z_ref_m, +1, p)
-    return e, below
+    return e, half_cycle_linear_m(e, u_switch_v, a_m, b_n, z_ref_m, +1, p)
 
 
 # ----- the repaired variant: checkable before the run --------------------------------------------

@@ -55,6 +55,9 @@ N_EXITS = 64
 """Band exits after alpha kept per run (3(b) compares each with the previous one on its side)."""
 
 
+_PLANT_NAMES = ("rho", "g", "K1", "A_m2", "psi", "K2", "T2_s", "kz_ku")
+
+
 @dataclass(frozen=True)
 class Plant:
     """The per-run constants of the closed loop (arrays over runs, SI)."""
@@ -89,6 +92,18 @@ class Plant:
                      f_max=rg * a(p.vbm_volume_m3), div_depth_m=a(p.div_depth_m), div_error_m=a(p.div_error_m),
                      div_surface=a(p.div_surface))
 
+    @staticmethod
+    def of_setting(p, u_switch_v, a_m, b_n, z_ref_m) -> "Plant":
+        """The closed loop of the settings (U_switch, a, b, Z_ref) with the plant ``p`` (anything with
+        :class:`vbmsweep.engine.params.RunParams`' plant attribute names), without a disturbance."""
+        n = np.broadcast(u_switch_v, a_m, b_n, z_ref_m, *(getattr(p, k) for k in _PLANT_NAMES)).size
+        a = lambda x: np.broadcast_to(np.asarray(x, dtype=float), (n,)).copy()  # noqa: E731
+        rg = a(p.rho) * a(p.g)
+        return Plant(u_switch_v=a(u_switch_v), a_m=a(a_m), b_n=a(b_n), z_ref_m=a(z_ref_m), f_dist_n=a(0.0),
+                     horizon_s=a(np.inf), r=rg * a(p.K1) * a(p.A_m2), q=a(p.psi) * rg,
+                     k=a(p.K2) / (a(p.T2_s) * rg), t2=a(p.T2_s), kz=a(p.kz_ku), f_max=rg * a(getattr(p, "vbm_volume_m3", np.inf)),
+                     div_depth_m=a(np.inf), div_error_m=a(np.inf), div_surface=a(0.0))
+
     def take(self, idx) -> "Plant":
         return Plant(**{k: v[idx] for k, v in self.__dict__.items()})
 
@@ -113,8 +128,9 @@ def _b(v, x):
 
 # ----- closed forms of the modes ---------------------------------------------------------------
 
-class _Modes:
-    """Closed-form propagators of the four modes for a set of runs."""
+class ClosedForms:
+    """Closed-form propagators of the four modes for a set of runs (``brake``, ``slide``,
+    ``motor_state``: states at times ``tau`` (m, G) after ``x0`` (m, 3) of the runs ``idx``)."""
 
     def __init__(self, pl: Plant):
         self.pl = pl
@@ -409,7 +425,7 @@ def simulate(p, start: str = "trimmed", record: bool = False, max_iterations: in
     bracketing of the same events: a check of the result's numerical uncertainty)."""
     pl = Plant.of(p)
     n = pl.r.shape[0]
-    modes = _Modes(pl)
+    modes = ClosedForms(pl)
     x = initial_state(pl, np.broadcast_to(np.asarray(p.e0_m, float), (n,)), start)
     t = np.zeros(n)
     book = _Book(pl, x, n)
@@ -531,7 +547,7 @@ def _take(seg: _Segment, sel) -> _Segment:  # the segments of the runs ``sel`` s
     return _Segment(*(getattr(seg, k)[sel] for k in SEGMENT_FIELDS))
 
 
-def _refine(pl: Plant, modes: _Modes, idx, seg: _Segment, x0, lo, hi, col: int):
+def _refine(pl: Plant, modes: ClosedForms, idx, seg: _Segment, x0, lo, hi, col: int):
     """The first time in [lo, hi] where event function ``col`` becomes > 0 (it is <= 0 at ``lo`` and
     > 0 at ``hi``): Illinois steps, then the bracket's upper end, so the state returned lies just
     past the surface (its side decides the next mode)."""
@@ -572,7 +588,7 @@ def trajectory(p, start: str = "trimmed", dt_s: float = 0.01) -> dict[str, np.nd
 
     batch = RunParams(*(np.asarray(x, float)[None] for x in p))
     pl = Plant.of(batch)
-    modes = _Modes(pl)
+    modes = ClosedForms(pl)
     ev = simulate(batch, start=start, record=True)["events"][0]
     ts, zs, vs, fs, us = [], [], [], [], []
     code = {name: i for i, name in enumerate(MODE_NAMES)}
