@@ -183,6 +183,29 @@ def test_the_repaired_condition_is_checked_before_the_run_and_refuses_the_known_
     assert first_below <= overshoot_bound_m(3.0, 14.0, 0.5, 0.035, 50.0, 1)
 
 
+def test_the_overshoot_bound_is_an_upper_bound_on_the_exact_half_cycle():
+    # random settings far past the paper's ranges (a to 5 m, b to 0.5 N, |E_in| to 25 m, U_switch
+    # from the pressure load up): wherever the exact half-cycle reaches a turning point the bound is
+    # at least as far out, and wherever it does not (the run sinks away) the bound is inf
+    from vbmsweep.analysis.repaired import half_cycle_m, overshoot_bound_m
+
+    rng = np.random.default_rng(2)
+    n = 4000
+    a, b, z = rng.uniform(0.1, 5, n), rng.uniform(0.005, 0.5, n), rng.uniform(10, 100, n)
+    e = a + rng.uniform(0, 20, n)
+    u = np.minimum(3.31e-2 * z + 10 * rng.uniform(0.0, 1.0, n) ** 2, 14.8)
+    for towards in (1, -1):
+        exact, bound = half_cycle_m(e, u, a, b, z, towards), overshoot_bound_m(e, u, a, b, z, towards)
+        made = np.isfinite(exact)
+        assert made.mean() > 0.7
+        assert np.all(bound[made] >= exact[made]) and not np.isfinite(bound[~made]).any()
+    # one such run, by the independent scipy simulator: from 15.7 m above the band at rest on
+    # F_net = -b it sinks away (the bound once read 6.9 m there)
+    u, a, b, z, e0 = 3.361318, 3.4646194, 0.0094887, 95.533489, 15.740146
+    assert len(ct_run(u_switch=u, a=a, b=b, z_ref=z, e0=e0, f_dist=-b, neutral=True, horizon=4000.0)["turns"]) == 1
+    assert not np.isfinite(overshoot_bound_m(e0, u, a, b, z, 1))
+
+
 def test_the_repaired_condition_refuses_a_mission_that_can_surface():
     # found by an independent review: a shallow target reached from 23 m below with a wide band
     # overshoots above the surface in continuous time; the a-priori peak above the band (11.6 m)

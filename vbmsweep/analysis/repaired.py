@@ -8,11 +8,20 @@ V = 0, F_net = -+b: the end of a slide, gamma2 or eps2) to the next turning poin
    and past the target, and (w, V) is the brake mode's pair of exponentials from rest: the closed
    form, solved for the far band edge w = E_in + a (beta, eq. 39), gives V(beta) exactly;
 2. region 2 is crossed from F_net(beta) = -b - psi rho g (a + E_in) (eq. 38) to +b, the corrected
-   eq. 94 (the paper stops at 0): t = (2 b + psi rho g (a + E_in)) / eta with the plant's own rate
-   eta = rho g K1 A (U_switch -+ (kz/ku) Z) - psi rho g V at the band edge (eq. 12; on the 2a side
-   the pressure helps the motor); over t the vehicle moves V t and V changes by -t (V/T2 + k F_mean)
-   with F_mean the mean F_net of the crossing (F_net is linear in time there);
+   eq. 94 (the paper stops at 0), under the motor (eq. 12's rate, the pressure load growing as the
+   vehicle sinks on; on the 2a side the pressure helps);
 3. it slides along F_net = +-b until V = 0 (eq. 50, exact): |E(gamma2)| = |E(gamma1)| + Delta E(V(gamma1)).
+
+The proof takes step 2 at constant speed with F_net linear in time: t = (2 b + psi rho g (a + E_in))
+/ eta at the band edge's rate eta = rho g K1 A (U_switch -+ (kz/ku) Z) - psi rho g V
+(:func:`half_cycle_linear_m`).  That holds while the crossing is short; where the motor barely beats
+the load it is long (tens of seconds, against T2 = 36.3 s), V decays and the vehicle sinks on into
+a rising load, and the constant-speed step overestimates the next turning point (by 9.6 % at 2.0 V,
+b = 0.07 N, Z_ref = 56.3 m).  :func:`half_cycle_m` crosses region 2 in the motor mode's closed form
+instead (the 3-D affine system with U = +-U_switch, :class:`vbmsweep.engine.continuous.ClosedForms`),
+ending at F_net = +-b or where V turns first; a turn inside that motor stretch (F_net short of the
+surface) starts the next half-cycle with the motor still on until F_net reaches the surface, so the
+map carries (|E|, F_net) at each turning point.
 
 Composed for both sides this is the return map |E(alpha)| -> |E(eps2)| of the proof; its fixed
 point (L_a on alpha's side, L_b on the other) is the **predicted limit cycle**
@@ -92,8 +101,11 @@ def half_cycle_linear_m(e_in, u_switch_v, a_m, b_n, z_ref_m, towards: int, p=Non
 
 # ----- the half-cycle with region 2 crossed exactly ----------------------------------------------
 
-CROSSING_GRID = 32
+CROSSING_GRID = 8
 """Grid points per look for the end of a region-2 crossing (then bisection to the last bit)."""
+CROSSING_TIME_TOL_S = 1e-11
+"""The bisection stops once every crossing time is bracketed this closely [s] (the turning point to
+about 1e-12 m)."""
 CROSSING_MAX_S = 20_000.0
 """A crossing not finished by then is not made (the motor does not beat the pressure load) [s]."""
 
@@ -123,7 +135,7 @@ def _first_event(forms, idx, x0, s, event, t_guess):
             look = look[start[look] < CROSSING_MAX_S]
         rows = np.flatnonzero(np.isfinite(hi))
         lo, hi = lo[rows], hi[rows]
-        for _ in range(64):
+        while len(rows) and np.max(hi - lo) > CROSSING_TIME_TOL_S:
             mid = 0.5 * (lo + hi)
             past = event(forms.motor_state(idx[rows], x0[rows], mid[:, None], s[rows]), rows)[:, 0] >= 0
             lo, hi = np.where(past, lo, mid), np.where(past, mid, hi)
@@ -233,10 +245,11 @@ def half_cycle_m(e_in, u_switch_v, a_m, b_n, z_ref_m, towards: int, p=None):
     (V = 0, F_net = -towards b), region 2 crossed exactly (:func:`_half_cycle_exact`); ``towards`` as
     in :func:`half_cycle_linear_m`.  inf where the crossing is not made."""
     p = plant_or_default(p)
-    e_in = np.asarray(e_in, float)
-    pl, (e_each,), inv = _settings(u_switch_v, a_m, b_n, z_ref_m, p, e_in)
-    e, _ = _half_cycle_exact(ClosedForms(pl), pl, np.arange(len(pl.b_n)), e_each, pl.b_n, towards)
-    return e[inv]
+    pl, _, inv = _settings(u_switch_v, a_m, b_n, z_ref_m, p)
+    e_in = np.broadcast_to(np.asarray(e_in, float), np.broadcast_shapes(np.shape(e_in), inv.shape))
+    runs = np.broadcast_to(inv, e_in.shape).ravel()
+    e, _ = _half_cycle_exact(ClosedForms(pl), pl, runs, e_in.ravel(), pl.b_n[runs], towards)
+    return e.reshape(e_in.shape)
 
 
 def predicted_limit_cycle_m(u_switch_v, a_m, b_n, z_ref_m, p=None, crossing: str = "exact",
@@ -288,26 +301,29 @@ def _fixed_point_linear(u_switch_v, a_m, b_n, z_ref_m, p, iterations):
 # ----- the repaired variant: checkable before the run --------------------------------------------
 
 def overshoot_bound_m(e_in, u_switch_v, a_m, b_n, z_ref_m, towards: int, p=None):
-    """A proven upper bound on the next turning point's |E| from a turning point at ``e_in``: the
-    half-cycle of :func:`half_cycle_m` with every speed at the eq. 92 bound V_gamma1 = K2 psi
-    (a + E_in) + K2 b/(rho g) (no speed exceeds the steady sink speed of the largest |F_net|, reached
-    at beta) and the crossing's rate taken at its deepest point; inf where the motor cannot make the
-    crossing."""
+    """A proven upper bound on the next turning point's |E| from a turning point at ``e_in``.
+
+    No speed of the half-cycle exceeds the eq. 92 bound v = K2 psi (a + E_in) + K2 b/(rho g), the
+    steady sink speed of the largest |F_net| (reached at beta; F_net then rises monotonically to
+    the surface).  So after t s of the crossing the vehicle is at most v t past the band edge, where
+    the motor's rate is at least eta0 - r (kz/ku) v t (eta0 = r (U_switch -+ (kz/ku) Z_edge) - psi
+    rho g v, r = rho g K1 A), and F_net has gained at least eta0 t - r (kz/ku) v t^2 / 2: the crossing
+    of 2 b + psi rho g (a + E_in) is made by the first root t* of that quadratic, and the turning
+    point lies within a + v t* + Delta E(v) (eq. 50, increasing in V).  inf where no root exists
+    (the motor cannot be shown to beat the load before the vehicle has sunk too far)."""
     from .bounds import v_gamma1_mps
 
     p = plant_or_default(p)
     rg = _rg(p)
-    q = p.psi * rg
+    q, r = p.psi * rg, rg * p.K1 * p.A_m2
     e_in, a, b = (np.asarray(x, float) for x in (e_in, a_m, b_n))
     v = v_gamma1_mps(e_in, b, a, p)
     force = 2 * b + q * (a + e_in)
-    t = np.zeros(np.shape(v))
-    for _ in range(4):  # the deepest point of the crossing depends on its duration
-        with np.errstate(divide="ignore", invalid="ignore"):
-            z = np.asarray(z_ref_m, float) + towards * (a + v * np.where(np.isfinite(t), t, 0.0))
-            eta = rg * p.K1 * p.A_m2 * (np.asarray(u_switch_v, float) - towards * p.kz_ku * z) - q * v
-            t = np.where(eta > 0, force / eta, np.inf)
-    with np.errstate(invalid="ignore"):
+    z_edge = np.asarray(z_ref_m, float) + towards * a
+    with np.errstate(divide="ignore", invalid="ignore"):  # e_in = inf: a crossing not made before
+        eta0 = r * (np.asarray(u_switch_v, float) - towards * p.kz_ku * z_edge) - q * v
+        disc = eta0 ** 2 - 2.0 * r * p.kz_ku * v * force
+        t = np.where((eta0 > 0) & (disc >= 0), 2.0 * force / (eta0 + np.sqrt(np.maximum(disc, 0.0))), np.inf)
         return np.where(np.isfinite(t), a + v * t + delta_e_m(v, b, p), np.inf)
 
 
@@ -375,10 +391,21 @@ def repaired_growths(peaks, exits, alpha_e_m, u_switch_v, a_m, b_n, z_ref_m, p=N
     with np.errstate(invalid="ignore"), np.errstate(all="ignore"):
         cap_a = np.maximum(ea, l_side)
         g3a = np.nanmax(np.where(np.isfinite(mine), mine - cap_a[:, None], -np.inf), axis=1, initial=-np.inf)
-        other = np.where(s > 0, half_cycle_m(ea, u_switch_v, a_m, b_n, z_ref_m, 1, p),
-                         half_cycle_m(ea, u_switch_v, a_m, b_n, z_ref_m, -1, p))
+        other = np.full(np.shape(ea), np.nan)
+        for side in (1, -1):  # the half-cycle from alpha's turning point, to the other side
+            rows = np.flatnonzero((s == side) & np.isfinite(ea))
+            if len(rows):
+                pick = lambda x: np.broadcast_to(np.asarray(x, float), np.shape(ea))[rows]  # noqa: E731
+                other[rows] = half_cycle_m(ea[rows], pick(u_switch_v), pick(a_m), pick(b_n), pick(z_ref_m), side,
+                                           _rows_of(p, rows, np.shape(ea)))
         e_cap = np.nanmax(np.stack([ea, l_above * np.ones_like(ea), l_below * np.ones_like(ea),
                                     np.where(np.isfinite(other), other, np.nan)]), axis=0)
         f_cap = np.asarray(b_n, float) + q * (np.asarray(a_m, float) + e_cap)
         g3b = np.nanmax(np.where(np.isfinite(exits), exits - f_cap[:, None], -np.inf), axis=1, initial=-np.inf)
     return np.where(np.isfinite(g3a), g3a, np.nan), np.where(np.isfinite(g3b), g3b, np.nan)
+
+
+def _rows_of(p, rows, shape):
+    """The plant of ``rows`` only (per-row plant arrays of ``shape`` taken; scalars kept)."""
+    return SimpleNamespace(**{k: (np.broadcast_to(np.asarray(getattr(p, k), float), shape)[rows]
+                                  if np.ndim(getattr(p, k)) else getattr(p, k)) for k in PLANT_ATTRS})

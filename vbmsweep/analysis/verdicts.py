@@ -142,8 +142,9 @@ def three_way(value, tol, unc) -> np.ndarray:
                         np.where(margin > unc, "confirmed", np.where(margin < -unc, "cleared", "unresolved")))
 
 
-CONFIRMATION_FORMAT = 2
-"""Bumped whenever what a stored confirmation holds changes (its columns, the variants)."""
+CONFIRMATION_FORMAT = 3
+"""Bumped whenever what a stored confirmation holds changes (its columns, the variants, how a
+variant's margins are computed)."""
 
 
 def cache_key(dataset_fingerprint: str, tol, z_max) -> dict:
