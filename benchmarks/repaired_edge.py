@@ -78,7 +78,7 @@ def check(m, u, horizon_s):
     width = max([len(x) for x in out["peak_errors_m"]] + [1])
     peaks = np.array([list(x) + [np.nan] * (width - len(x)) for x in out["peak_errors_m"]])
     g3a, g3b = repaired_growths(peaks, out["exit_f_net_n"], out["alpha_e_m"], u[sel], m["a"][sel],
-                                m["b"][sel], m["z"][sel])
+                                m["b"][sel], m["z"][sel], e0_m=m["e0"][sel])
     return dict(runs=k, diverged=np.asarray(out["diverged"], bool), g3a=g3a / (0.02 * m["a"][sel]),
                 g3b=g3b / (0.02 * m["b"][sel]), u=u[sel], sel=sel)
 

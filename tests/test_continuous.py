@@ -183,6 +183,42 @@ def test_the_repaired_condition_is_checked_before_the_run_and_refuses_the_known_
     assert first_below <= overshoot_bound_m(3.0, 14.0, 0.5, 0.035, 50.0, 1)
 
 
+def test_the_cycle_nearest_the_band_is_found_where_a_start_at_2a_lies_outside_its_basin():
+    # an independent review's cases (its own DOP853 simulator, starts at +-(a + 0.01 m)): the
+    # iteration once started at 2a and returned inf although these cycles exist
+    from vbmsweep.analysis.repaired import predicted_limit_cycle_m
+
+    for (u, a, b, z), want in (((0.3738, 0.5, 0.0175, 10.0), (0.716001, 1.244959)),
+                               ((1.92623, 0.5, 0.035, 56.3), (0.838518, 1.875637)),
+                               ((1.826, 2.0, 0.07, 50.0), (2.851679, 4.988066))):
+        np.testing.assert_allclose(predicted_limit_cycle_m(u, a, b, z), want, rtol=1e-5)
+        turns = np.array(ct_run(u_switch=u, a=a, b=b, z_ref=z, e0=a + 0.01, horizon=7200.0)["turns"])[-4:, 1]
+        np.testing.assert_allclose(sorted(np.abs(turns))[::3], sorted(want), rtol=1e-5)
+
+
+def test_the_turning_points_predicted_from_the_start_are_the_runs_own():
+    # the exact map from rest at E0 (F_net = 0): the first turning points of the continuous-time run,
+    # a start farther out than the cycle returning from above it
+    from vbmsweep.analysis.repaired import predicted_turns_m, repaired_growths
+
+    cases = [dict(u_switch=1.80836, a=0.476, b=0.1908, z_ref=42.63, e0=-3.661), dict(u_switch=6.0, e0=2.0),
+             dict(u_switch=2.1, b=0.07, z_ref=56.3, e0=-1.7)]
+    out = ct.simulate(_batch(cases, horizon=3600.0))
+    for i, c in enumerate(cases):
+        want = np.asarray(out["peak_errors_m"][i][1:4])
+        got = predicted_turns_m(c["e0"], c["u_switch"], c.get("a", 0.5), c.get("b", 0.035), c.get("z_ref", 50.0))
+        np.testing.assert_allclose(got, want, rtol=1e-9)
+        assert np.asarray(ct_run(horizon=1200.0, **c)["turns"])[1, 1] == pytest.approx(want[0], rel=1e-8)
+    # the first case's turning points below the band (alpha's side) come down onto the cycle from
+    # above while |E(alpha)| is below it: the cap holds them, to rounding
+    c = cases[0]
+    width = max(len(x) for x in out["peak_errors_m"])
+    peaks = np.array([list(x) + [np.nan] * (width - len(x)) for x in out["peak_errors_m"]])[:1]
+    g3a, _ = repaired_growths(peaks, out["exit_f_net_n"][:1], out["alpha_e_m"][:1], c["u_switch"], c["a"], c["b"],
+                              c["z_ref"], e0_m=c["e0"])
+    assert abs(out["alpha_e_m"][0]) < 3.4559 < abs(peaks[0, 2]) and -1e-9 < g3a[0] < 1e-9
+
+
 def test_the_overshoot_bound_is_an_upper_bound_on_the_exact_half_cycle():
     # random settings far past the paper's ranges (a to 5 m, b to 0.5 N, |E_in| to 25 m, U_switch
     # from the pressure load up): wherever the exact half-cycle reaches a turning point the bound is

@@ -103,6 +103,11 @@ def half_cycle_linear_m(e_in, u_switch_v, a_m, b_n, z_ref_m, towards: int, p=Non
 
 CROSSING_GRID = 8
 """Grid points per look for the end of a region-2 crossing (then bisection to the last bit)."""
+START_TURNS = 3
+"""Turning points predicted from the start for the repaired conclusions' caps (the return map is
+increasing, so later ones lie between these and the cycle)."""
+START_OUTSIDE_BAND = 1e-3
+"""The fixed-point iteration starts at |E| = a (1 + this), at rest on the surface."""
 CROSSING_TIME_TOL_S = 1e-11
 """The bisection stops once every crossing time is bracketed this closely [s] (the turning point to
 about 1e-12 m)."""
@@ -168,8 +173,8 @@ def _half_cycle_exact(forms, pl, idx, e_in, phi_in, towards):
     ``phi_in`` = -towards F_net, b at the end of a slide) on the side ``-towards`` of the band:
     ``(e_out, phi_out)`` at the next turning point, on the side ``towards`` (inf: not reached).
 
-    1. Where ``phi_in < b`` (the turn came inside a motor stretch, F_net not yet at the surface) the
-       motor goes on until -towards F_net = b;
+    1. Where ``phi_in < b`` (the turn came inside a motor stretch, F_net not yet at the surface, or
+       the start at rest with F_net = 0) the motor goes on until -towards F_net = b or the band edge;
     2. the brake holds F until the far band edge (beta);
     3. the motor (U = towards U_switch) crosses region 2, in the motor mode's closed form, until
        towards F_net = b (gamma1, eq. 94 to +-b) or V = 0 first (then that is the turning point);
@@ -187,7 +192,11 @@ def _half_cycle_exact(forms, pl, idx, e_in, phi_in, towards):
     pre = alive & (phi_in < b * (1 - 1e-12))
     if pre.any():
         w = np.flatnonzero(pre)
-        ev = lambda st, j: -towards[w][j][:, None] * fnet(st, w[j]) - b[w][j][:, None]  # noqa: E731
+        def ev(st, j):  # the surface reached, or the band entered first (the brake then takes over)
+            ww = w[j]
+            into_band = towards[ww][:, None] * (st[..., 0] - pl.z_ref_m[ww][:, None]) + pl.a_m[ww][:, None]
+            return np.maximum(-towards[ww][:, None] * fnet(st, ww) - b[ww][:, None], into_band)
+
         t, st = _first_event(forms, idx[w], x[w], -towards[w], ev, np.full(len(w), 1.0))
         x[w] = st
         alive[w[~np.isfinite(t)]] = False
@@ -267,7 +276,9 @@ def predicted_limit_cycle_m(u_switch_v, a_m, b_n, z_ref_m, p=None, crossing: str
     pl, _, inv = _settings(u_switch_v, a_m, b_n, z_ref_m, p)
     forms = ClosedForms(pl)
     n = len(pl.b_n)
-    e, phi = 2.0 * pl.a_m, pl.b_n.copy()
+    # from a turning point just outside the band: the return map is increasing, so the orbit climbs
+    # to the cycle nearest the band (a start farther out, 2a, can lie outside that cycle's basin)
+    e, phi = pl.a_m * (1.0 + START_OUTSIDE_BAND), pl.b_n.copy()
     below, above = np.full(n, np.inf), np.full(n, np.inf)
     active = np.arange(n)
     for _ in range(iterations):
@@ -282,6 +293,34 @@ def predicted_limit_cycle_m(u_switch_v, a_m, b_n, z_ref_m, p=None, crossing: str
             break
     below = np.where(np.isfinite(above), below, np.inf)
     return above[inv], below[inv]
+
+
+def predicted_turns_m(e0_m, u_switch_v, a_m, b_n, z_ref_m, p=None, count: int = 3):
+    """The first ``count`` turning points (signed E [m], in order) of a run started at rest at E0
+    with F_net = 0 (the trimmed start), by the exact half-cycle map (:func:`half_cycle_m`; the start
+    is a turn with the motor still to bring F_net to the surface): known before the run.  NaN for a
+    start inside the band (it stays at rest); inf once a crossing is not made.  Shape
+    ``broadcast + (count,)``."""
+    p = plant_or_default(p)
+    pl, _, inv = _settings(u_switch_v, a_m, b_n, z_ref_m, p)
+    e0 = np.broadcast_to(np.asarray(e0_m, float), np.broadcast_shapes(np.shape(e0_m), inv.shape))
+    runs = np.broadcast_to(inv, e0.shape).ravel()
+    e = np.abs(e0.ravel())
+    towards = np.sign(e0.ravel())  # the first turn is on the other side
+    moves = e > pl.a_m[runs]
+    phi = np.zeros(len(e))
+    out = np.full((len(e), count), np.nan)
+    forms = ClosedForms(pl)
+    for k in range(count):
+        live = np.flatnonzero(moves & np.isfinite(e))
+        if len(live) == 0:
+            break
+        e_next, phi_next = _half_cycle_exact(forms, pl, runs[live], e[live], phi[live], towards[live])
+        out[live, k] = -towards[live] * e_next
+        e[live], phi[live] = e_next, phi_next
+        towards = -towards
+    out[moves[:, None] & ~np.isfinite(out)] = np.inf
+    return out.reshape(e0.shape + (count,))
 
 
 def _fixed_point_linear(u_switch_v, a_m, b_n, z_ref_m, p, iterations):
@@ -367,15 +406,21 @@ def admissible_repaired(u_switch_v, e0_m, a_m, b_n, z_ref_m, p=None):
     return (np.asarray(u_switch_v, float) > lower) & submerged, z_max, lower
 
 
-def repaired_growths(peaks, exits, alpha_e_m, u_switch_v, a_m, b_n, z_ref_m, p=None):
+def repaired_growths(peaks, exits, alpha_e_m, u_switch_v, a_m, b_n, z_ref_m, p=None, e0_m=None):
     """The repaired conclusions' margins per run (> 0: broken) from its turning points ``peaks``
     (signed, in order, NaN-padded rows; the first, the start's excursion, precedes alpha) and the
-    |F_net| of its band exits after alpha ``exits``:
+    |F_net| of its band exits after alpha ``exits``.  The caps are known before the run: L (the
+    predicted limit cycle, :func:`predicted_limit_cycle_m`) and the first turning points the exact
+    map predicts from the start at E0 (:func:`predicted_turns_m`; ``e0_m`` defaults to the first
+    peak, the start itself):
 
-    - 3(a)': every later turning point on alpha's side has |E| <= max(|E(alpha)|, L) (L the predicted
-      limit cycle on that side): ``max |peak| - max(|E(alpha)|, L)``;
-    - 3(b)': every band exit has |F_net| <= b + psi rho g (a + E_cap), E_cap = max(|E(alpha)|, L on
-      both sides, the half-cycle from |E(alpha)|): the exit force of a turning point no farther out.
+    - 3(a)': every later turning point on alpha's side has |E| <= E_cap_a = max(|E(alpha)|, L on
+      that side, the predicted first turning points on that side): the run contracts onto the
+      cycle from wherever its start puts it (a start beyond the cycle returns from above it, with
+      |E(alpha)| below it); ``max |peak| - E_cap_a``;
+    - 3(b)': every band exit has |F_net| <= b + psi rho g (a + E_cap), E_cap = the largest of
+      |E(alpha)|, L on both sides, the half-cycle from |E(alpha)| and the predicted first turning
+      points: the exit force of a turning point no farther out (eq. 38).
 
     NaN where there is nothing to compare."""
     p = plant_or_default(p)
@@ -384,22 +429,32 @@ def repaired_growths(peaks, exits, alpha_e_m, u_switch_v, a_m, b_n, z_ref_m, p=N
     exits = np.atleast_2d(np.asarray(exits, float))
     ea = np.abs(np.asarray(alpha_e_m, float))
     s = np.sign(np.asarray(alpha_e_m, float))
+    shape = np.shape(ea)
+    e0 = peaks[:, 0] if e0_m is None else np.broadcast_to(np.asarray(e0_m, float), shape)
     l_above, l_below = predicted_limit_cycle_m(u_switch_v, a_m, b_n, z_ref_m, p)
+    l_above, l_below = (np.broadcast_to(x, shape) for x in (l_above, l_below))
     l_side = np.where(s > 0, l_above, l_below)
     later = peaks[:, 1:] if peaks.shape[1] > 1 else np.full((len(peaks), 0), np.nan)
     mine = np.where(np.sign(later) == s[:, None], np.abs(later), np.nan)
+    turns = np.full(shape + (START_TURNS,), np.nan)
+    other = np.full(shape, np.nan)
+    live = np.flatnonzero(np.isfinite(ea) & np.isfinite(e0))
+    pick = lambda x, rows: np.broadcast_to(np.asarray(x, float), shape)[rows]  # noqa: E731
+    if len(live):
+        turns[live] = predicted_turns_m(e0[live], pick(u_switch_v, live), pick(a_m, live), pick(b_n, live),
+                                        pick(z_ref_m, live), _rows_of(p, live, shape), START_TURNS)
+    turns = np.where(np.isfinite(turns), turns, np.nan)  # a turn the map misses raises no cap
     with np.errstate(invalid="ignore"), np.errstate(all="ignore"):
-        cap_a = np.maximum(ea, l_side)
+        same = np.where(np.sign(turns) == s[:, None], np.abs(turns), np.nan)
+        cap_a = np.fmax(np.maximum(ea, l_side), np.nanmax(np.where(np.isnan(same), -np.inf, same), axis=1))
         g3a = np.nanmax(np.where(np.isfinite(mine), mine - cap_a[:, None], -np.inf), axis=1, initial=-np.inf)
-        other = np.full(np.shape(ea), np.nan)
         for side in (1, -1):  # the half-cycle from alpha's turning point, to the other side
             rows = np.flatnonzero((s == side) & np.isfinite(ea))
             if len(rows):
-                pick = lambda x: np.broadcast_to(np.asarray(x, float), np.shape(ea))[rows]  # noqa: E731
-                other[rows] = half_cycle_m(ea[rows], pick(u_switch_v), pick(a_m), pick(b_n), pick(z_ref_m), side,
-                                           _rows_of(p, rows, np.shape(ea)))
-        e_cap = np.nanmax(np.stack([ea, l_above * np.ones_like(ea), l_below * np.ones_like(ea),
-                                    np.where(np.isfinite(other), other, np.nan)]), axis=0)
+                other[rows] = half_cycle_m(ea[rows], pick(u_switch_v, rows), pick(a_m, rows), pick(b_n, rows),
+                                           pick(z_ref_m, rows), side, _rows_of(p, rows, shape))
+        e_cap = np.nanmax(np.column_stack([ea, l_above, l_below, np.where(np.isfinite(other), other, np.nan),
+                                           np.abs(turns)]), axis=1)
         f_cap = np.asarray(b_n, float) + q * (np.asarray(a_m, float) + e_cap)
         g3b = np.nanmax(np.where(np.isfinite(exits), exits - f_cap[:, None], -np.inf), axis=1, initial=-np.inf)
     return np.where(np.isfinite(g3a), g3a, np.nan), np.where(np.isfinite(g3b), g3b, np.nan)

@@ -173,7 +173,7 @@ def repaired_columns(df: pd.DataFrame) -> tuple[np.ndarray, np.ndarray]:
     return repaired_growths(list_matrix(df["peak_errors_m"]), list_matrix(df["exit_f_net_n"]),
                             column_or_default(df, "alpha_e_m", np.nan), column_or_default(df, "u_switch_v"),
                             column_or_default(df, "a_m"), column_or_default(df, "b_n"),
-                            column_or_default(df, "z_ref_m"), plant_of(df))
+                            column_or_default(df, "z_ref_m"), plant_of(df), column_or_default(df, "e0_m"))
 
 
 def broken(df: pd.DataFrame, tol: Tolerances = Tolerances(), variant: str = "paper") -> dict[str, np.ndarray]:

@@ -72,7 +72,8 @@ def _one_batch(args):
     n = len(rows)
     col = lambda x: np.broadcast_to(np.asarray(x, float), (n,))  # noqa: E731
     out["growth_3a_rep_m"], out["growth_3b_rep_n"] = repaired_growths(
-        peaks, out["exit_f_net_n"], out["alpha_e_m"], col(p.u_switch_v), col(p.a_m), col(p.b_n), col(p.z_ref_m), p)
+        peaks, out["exit_f_net_n"], out["alpha_e_m"], col(p.u_switch_v), col(p.a_m), col(p.b_n), col(p.z_ref_m), p,
+        col(p.e0_m))
     return {k: np.asarray(out[k]) for k in CT_COLUMNS}
 
 
@@ -142,7 +143,7 @@ def three_way(value, tol, unc) -> np.ndarray:
                         np.where(margin > unc, "confirmed", np.where(margin < -unc, "cleared", "unresolved")))
 
 
-CONFIRMATION_FORMAT = 3
+CONFIRMATION_FORMAT = 4
 """Bumped whenever what a stored confirmation holds changes (its columns, the variants, how a
 variant's margins are computed)."""
 
