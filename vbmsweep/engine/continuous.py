@@ -82,27 +82,27 @@ class Plant:
     def of(p) -> "Plant":
         """From :class:`vbmsweep.engine.params.RunParams` with numpy leaves of shape (n,)."""
         n = max(np.size(p.e0_m), np.size(p.u_switch_v), np.size(p.z_ref_m), np.size(p.K2))
-        a = lambda x: np.broadcast_to(np.asarray(x, dtype=float), (n,)).copy()  # noqa: E731
-        rg = a(p.rho) * a(p.g)
-        if np.any(a(p.psi) <= 0):
+        if np.any(np.asarray(p.psi) <= 0):
             raise ValueError("psi: the continuous-time reference needs psi > 0 (the brake mode's exponentials)")
-        return Plant(u_switch_v=a(p.u_switch_v), a_m=a(p.a_m), b_n=a(p.b_n), z_ref_m=a(p.z_ref_m),
-                     f_dist_n=a(p.f_dist_n), horizon_s=a(p.horizon_s), r=rg * a(p.K1) * a(p.A_m2),
-                     q=a(p.psi) * rg, k=a(p.K2) / (a(p.T2_s) * rg), t2=a(p.T2_s), kz=a(p.kz_ku),
-                     f_max=rg * a(p.vbm_volume_m3), div_depth_m=a(p.div_depth_m), div_error_m=a(p.div_error_m),
-                     div_surface=a(p.div_surface))
+        return Plant.of_setting(p, p.u_switch_v, p.a_m, p.b_n, p.z_ref_m, n=n, f_dist_n=p.f_dist_n,
+                                horizon_s=p.horizon_s, div_depth_m=p.div_depth_m, div_error_m=p.div_error_m,
+                                div_surface=p.div_surface)
 
     @staticmethod
-    def of_setting(p, u_switch_v, a_m, b_n, z_ref_m) -> "Plant":
+    def of_setting(p, u_switch_v, a_m, b_n, z_ref_m, n: int | None = None, f_dist_n=0.0, horizon_s=np.inf,
+                   div_depth_m=np.inf, div_error_m=np.inf, div_surface=0.0) -> "Plant":
         """The closed loop of the settings (U_switch, a, b, Z_ref) with the plant ``p`` (anything with
-        :class:`vbmsweep.engine.params.RunParams`' plant attribute names), without a disturbance."""
-        n = np.broadcast(u_switch_v, a_m, b_n, z_ref_m, *(getattr(p, k) for k in _PLANT_NAMES)).size
+        :class:`vbmsweep.engine.params.RunParams`' plant attribute names), by default without a
+        disturbance, a horizon or a divergence limit; ``n`` runs (default: the broadcast size)."""
+        if n is None:
+            n = np.broadcast(u_switch_v, a_m, b_n, z_ref_m, *(getattr(p, k) for k in _PLANT_NAMES)).size
         a = lambda x: np.broadcast_to(np.asarray(x, dtype=float), (n,)).copy()  # noqa: E731
         rg = a(p.rho) * a(p.g)
-        return Plant(u_switch_v=a(u_switch_v), a_m=a(a_m), b_n=a(b_n), z_ref_m=a(z_ref_m), f_dist_n=a(0.0),
-                     horizon_s=a(np.inf), r=rg * a(p.K1) * a(p.A_m2), q=a(p.psi) * rg,
-                     k=a(p.K2) / (a(p.T2_s) * rg), t2=a(p.T2_s), kz=a(p.kz_ku), f_max=rg * a(getattr(p, "vbm_volume_m3", np.inf)),
-                     div_depth_m=a(np.inf), div_error_m=a(np.inf), div_surface=a(0.0))
+        return Plant(u_switch_v=a(u_switch_v), a_m=a(a_m), b_n=a(b_n), z_ref_m=a(z_ref_m), f_dist_n=a(f_dist_n),
+                     horizon_s=a(horizon_s), r=rg * a(p.K1) * a(p.A_m2), q=a(p.psi) * rg,
+                     k=a(p.K2) / (a(p.T2_s) * rg), t2=a(p.T2_s), kz=a(p.kz_ku),
+                     f_max=rg * a(getattr(p, "vbm_volume_m3", np.inf)), div_depth_m=a(div_depth_m),
+                     div_error_m=a(div_error_m), div_surface=a(div_surface))
 
     def take(self, idx) -> "Plant":
         return Plant(**{k: v[idx] for k, v in self.__dict__.items()})
